@@ -1,0 +1,220 @@
+"""Recurrent encoder ``zeta``: a GRU over a fixed history window (SPEC §3 "Encoder zeta").
+
+``zeta`` maps the window of the last ``H`` (observation, previous action) rows (built by
+:class:`~cadiff_torchrl.bisim.history.HistoryWindow`) to the noised causal state
+``s_tilde_t`` (paper §IV: "an RNN zeta(o_t) approximates P(s_tilde_t | o_t)"). The output
+head is layer-normalised without affine parameters, so ``s_tilde`` has per-sample mean 0
+and RMS 1: the normalised units the ADM expects (SPEC §2 "Units").
+
+Design choice (window + transforms rather than a collector-carried ``GRUModule`` state)
+and its measured cost and effect: ``docs/encoder.md``.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from tensordict.utils import NestedKey, unravel_key
+from torch import nn
+from torchrl.envs import EnvBase, TransformedEnv
+
+from cadiff_torchrl import keys
+from cadiff_torchrl.bisim.history import HistoryWindow, history_row_dim, is_clean
+
+__all__ = ["WindowGRUEncoder", "encode_transitions", "encoder_transforms", "make_encoder"]
+
+
+def _check_positive_int(name: str, value: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+
+
+class WindowGRUEncoder(nn.Module):
+    """GRU over a left-padded window; padded rows are skipped exactly.
+
+    The valid rows of a window form a contiguous suffix. They are rotated to the front
+    and the GRU output is read at the last valid row; since a GRU is causal, the trailing
+    padding never influences it. Hence the output on a window with ``n < H`` valid rows
+    equals a GRU run from the episode start with a zero hidden state (what a
+    collector-carried ``GRUModule`` with ``is_init`` computes).
+
+    Args:
+        obs_dim: observation width.
+        action_dim: action width.
+        hidden: GRU hidden size.
+        latent_dim: width of ``s_tilde``.
+        num_layers: GRU layers.
+
+    Example:
+        >>> net = WindowGRUEncoder(obs_dim=2, action_dim=1, hidden=32, latent_dim=8)
+        >>> net(torch.zeros(5, 4, 4)).shape  # (*batch, H, obs_dim + action_dim + 1)
+        torch.Size([5, 8])
+    """
+
+    def __init__(
+        self,
+        *,
+        obs_dim: int,
+        action_dim: int,
+        hidden: int = 64,
+        latent_dim: int = 16,
+        num_layers: int = 1,
+    ) -> None:
+        super().__init__()
+        for name, value in (
+            ("obs_dim", obs_dim),
+            ("action_dim", action_dim),
+            ("hidden", hidden),
+            ("latent_dim", latent_dim),
+            ("num_layers", num_layers),
+        ):
+            _check_positive_int(name, value)
+        if latent_dim < 2:
+            raise ValueError(
+                f"latent_dim must be >= 2 for a layer-normalised head, got {latent_dim}"
+            )
+        self.row_dim = history_row_dim(obs_dim, action_dim)
+        self.hidden = hidden
+        self.gru = nn.GRU(self.row_dim, hidden, num_layers=num_layers, batch_first=True)
+        self.head = nn.Linear(hidden, latent_dim)
+        # Fixed units for the ADM (SPEC §2 "Units"): no learnable scale to drift.
+        self.norm = nn.LayerNorm(latent_dim, elementwise_affine=False)
+
+    def _check(self, window: torch.Tensor) -> None:
+        if window.ndim < 2 or window.shape[-1] != self.row_dim:
+            raise ValueError(
+                f"window must have shape (*batch, H, {self.row_dim}), got {tuple(window.shape)}"
+            )
+        if not torch.isfinite(window).all():
+            raise ValueError("window contains NaN or inf")
+
+    def forward(self, window: torch.Tensor) -> torch.Tensor:
+        """Encode windows.
+
+        Args:
+            window: ``(*batch, H, obs_dim + action_dim + 1)``, last channel = valid flag.
+
+        Returns:
+            ``(*batch, latent_dim)``: ``s_tilde``.
+        """
+        self._check(window)
+        batch, (h, f) = window.shape[:-2], window.shape[-2:]
+        flat = window.reshape(-1, h, f)
+        valid = flat[..., -1] > 0.5  # (N, H)
+        n_valid = valid.sum(-1)  # (N,)
+        steps = torch.arange(h, device=window.device)
+        n_pad = h - n_valid
+        if not torch.equal(valid, steps >= n_pad.unsqueeze(-1)):
+            raise ValueError("window's valid rows must be a contiguous suffix (left padding)")
+        # Rotate valid rows to the front: row i of `rolled` is row (i + n_pad) % H.
+        index = (steps + n_pad.unsqueeze(-1)) % h
+        rolled = flat.gather(1, index.unsqueeze(-1).expand(-1, -1, f))
+        out, _ = self.gru(rolled)  # (N, H, hidden)
+        last = (n_valid - 1).clamp(min=0).view(-1, 1, 1).expand(-1, 1, self.hidden)
+        features = out.gather(1, last).squeeze(1)
+        # An all-padding window (e.g. a spec's zero()) encodes as the zero hidden state.
+        features = features * (n_valid > 0).unsqueeze(-1).to(features.dtype)
+        z = self.norm(self.head(features))
+        return z.reshape(*batch, z.shape[-1])
+
+
+def make_encoder(
+    obs_dim: int,
+    action_dim: int,
+    *,
+    hidden: int = 64,
+    latent_dim: int = 16,
+    num_layers: int = 1,
+    in_key: NestedKey = keys.HISTORY,
+    out_key: NestedKey = keys.STATE_NOISY,
+) -> TensorDictModule:
+    """Build ``zeta`` as a ``TensorDictModule`` reading the window, writing ``s_tilde``.
+
+    Args:
+        obs_dim: observation width (after masking).
+        action_dim: action width.
+        hidden: GRU hidden size.
+        latent_dim: width of ``s_tilde``.
+        num_layers: GRU layers.
+        in_key: window entry written by :func:`encoder_transforms`.
+        out_key: output entry, ``keys.STATE_NOISY`` by default.
+
+    Returns:
+        ``TensorDictModule`` with ``in_keys == [in_key]`` and ``out_keys == [out_key]``;
+        its ``.module`` is the :class:`WindowGRUEncoder`.
+
+    Example:
+        >>> zeta = make_encoder(2, 1, hidden=32, latent_dim=8)
+        >>> td = TensorDict({keys.HISTORY: torch.zeros(3, 8, 4)}, batch_size=[3])
+        >>> zeta(td)[keys.STATE_NOISY].shape
+        torch.Size([3, 8])
+    """
+    if is_clean(in_key):
+        raise ValueError(f"in_key must not be a clean key, got {in_key!r}")
+    net = WindowGRUEncoder(
+        obs_dim=obs_dim,
+        action_dim=action_dim,
+        hidden=hidden,
+        latent_dim=latent_dim,
+        num_layers=num_layers,
+    )
+    return TensorDictModule(net, in_keys=[in_key], out_keys=[out_key])
+
+
+def encoder_transforms(
+    env: EnvBase,
+    *,
+    history: int,
+    observation_key: NestedKey = keys.OBSERVATION,
+    action_key: NestedKey = keys.ACTION,
+    out_key: NestedKey = keys.HISTORY,
+) -> TransformedEnv:
+    """Append the transforms the encoder needs (one :class:`HistoryWindow`) to ``env``.
+
+    Call it last, after masking and perturbation, so the window holds what the agent sees.
+    A ``TransformedEnv`` gets the transform appended in place; any other env is wrapped.
+
+    Args:
+        env: the (perturbed) environment.
+        history: window length ``H``.
+        observation_key: observation entry to stack.
+        action_key: action entry to stack (as the previous action).
+        out_key: window entry, ``keys.HISTORY`` by default.
+
+    Returns:
+        The env with the window transform.
+    """
+    transform = HistoryWindow(
+        history=history, observation_key=observation_key, action_key=action_key, out_key=out_key
+    )
+    if isinstance(env, TransformedEnv):
+        env.append_transform(transform)
+        return env
+    return TransformedEnv(env, transform)
+
+
+def encode_transitions(
+    encoder: TensorDictModuleBase, batch: TensorDictBase
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Run ``encoder`` on ``o_t`` and ``o_{t+1}`` of a transition batch in one call.
+
+    Reads the encoder's ``in_keys`` at the root and under ``"next"``; ``batch`` is not
+    modified. Gradients flow to the encoder's parameters.
+
+    Args:
+        encoder: module whose single out_key is the latent (e.g. :func:`make_encoder`).
+        batch: transitions of batch size ``[*B]`` (``[B]`` or ``[B, T]``).
+
+    Returns:
+        ``(s_tilde_t, s_tilde_{t+1})``, each ``(*B, latent_dim)``.
+    """
+    if len(encoder.out_keys) != 1:
+        raise ValueError(f"encoder must have one out_key, got {encoder.out_keys}")
+    stacked = {
+        key: torch.stack([batch.get(key), batch.get(unravel_key((keys.NEXT, key)))], dim=0)
+        for key in encoder.in_keys
+    }
+    pair = TensorDict(stacked, batch_size=[2, *batch.batch_size])
+    out = encoder(pair).get(encoder.out_keys[0])
+    return out[0], out[1]

@@ -1,0 +1,226 @@
+"""``AsyncDiffusionDenoiser``: denoise a perturbed tensordict entry given guidance (SPEC §2)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Literal
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import Tensor, nn
+
+from cadiff_torchrl import keys
+from cadiff_torchrl.diffusion.samplers import ddim_sample, ddpm_sample, diffuse_forward
+from cadiff_torchrl.diffusion.schedule import NoiseSchedule
+
+__all__ = ["AsyncDiffusionDenoiser", "check_finite"]
+
+SamplerName = Literal["ddim", "ddpm"]
+
+
+def check_finite(name: str, t: Tensor) -> None:
+    """Raise ``ValueError`` if ``t`` holds NaN or inf (they would spread silently)."""
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name} contains NaN or inf values; refusing to propagate them.")
+
+
+class AsyncDiffusionDenoiser(TensorDictModuleBase):
+    """Asynchronous-diffusion denoiser: reads ``x`` as ``x^delta`` and runs the reverse chain.
+
+    The perturbed input ``x`` (normalised by ``data_std``) is read as the clean value
+    after ``delta`` forward steps. In the variance-preserving parameterisation this is
+    ``x^delta = sqrt(abar_delta) * x / data_std``: then ``x = x^0 + std * eps`` with
+    ``std = sqrt((1 - abar_delta) / abar_delta)``, which is exactly SPEC's "auto" rule.
+    The chain optionally first jumps to ``k* >= delta`` (SDEdit), then runs DDIM or
+    DDPM to step 0; the result is mapped back by ``* data_std``.
+
+    Args:
+        network: noise predictor ``net(x, k, guidance=None, drop=None) -> eps`` with
+            attributes ``x_dim`` and ``guidance_dim`` (see ``networks.py``).
+        schedule: the :class:`NoiseSchedule`.
+        in_key: the perturbed entry, shape ``(*batch, x_dim)``.
+        guidance_keys: guidance entries, concatenated on the last dim to
+            ``(*batch, guidance_dim)``; may be empty (unconditional).
+        out_key: where the denoised value is written, shape ``(*batch, x_dim)``.
+        delta: noise intensity, an int in ``[0, K]`` or ``"auto"`` (needs ``noise_std``).
+        noise_std: known perturbation std, used by ``delta="auto"``.
+        data_std: std the input is normalised by.
+        sampler: ``"ddim"`` (deterministic, default) or ``"ddpm"`` (ancestral).
+        num_sampling_steps: network evaluations of the reverse chain (capped at ``k*``).
+        start_step: ``k* >= delta``; default ``delta``.
+        guidance_weight: classifier-free guidance weight ``w`` (0: purely conditional).
+        generator: RNG for DDPM and SDEdit noise (None: the global RNG).
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> from cadiff_torchrl.diffusion.networks import ResidualMLPScoreNet
+        >>> net = ResidualMLPScoreNet(x_dim=4, guidance_dim=6)
+        >>> den = AsyncDiffusionDenoiser(network=net, schedule=NoiseSchedule(), delta=10)
+        >>> td = TensorDict({"state_noisy": torch.randn(8, 4),
+        ...     "prev_state_denoised": torch.randn(8, 4), "prev_action": torch.randn(8, 2)}, [8])
+        >>> den(td)["state_denoised"].shape
+        torch.Size([8, 4])
+    """
+
+    def __init__(
+        self,
+        *,
+        network: nn.Module,
+        schedule: NoiseSchedule,
+        in_key: NestedKey = keys.STATE_NOISY,
+        guidance_keys: Sequence[NestedKey] = (keys.PREV_STATE, keys.PREV_ACTION),
+        out_key: NestedKey = keys.STATE,
+        delta: int | Literal["auto"] = 2,
+        noise_std: float | None = None,
+        data_std: float = 1.0,
+        sampler: SamplerName = "ddim",
+        num_sampling_steps: int = 2,
+        start_step: int | None = None,
+        guidance_weight: float = 0.0,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__()
+        if not isinstance(schedule, NoiseSchedule):
+            raise TypeError(f"schedule must be a NoiseSchedule, got {type(schedule).__name__}.")
+        for attr in ("x_dim", "guidance_dim"):
+            if not isinstance(getattr(network, attr, None), int):
+                raise TypeError(f"network must expose an int attribute {attr!r}.")
+        if not math.isfinite(float(data_std)) or float(data_std) <= 0:
+            raise ValueError(f"data_std must be a finite float > 0, got {data_std!r}.")
+        guidance_keys = list(guidance_keys)
+        for key in [in_key, *guidance_keys]:
+            if keys.is_clean_key(key):
+                raise ValueError(f"denoiser in_keys may not read a clean key, got {key!r}.")
+        if (network.guidance_dim == 0) != (len(guidance_keys) == 0):
+            raise ValueError(
+                f"network.guidance_dim={network.guidance_dim} but guidance_keys={guidance_keys}; "
+                "an unconditional network needs guidance_keys=() and vice versa."
+            )
+        if sampler not in ("ddim", "ddpm"):
+            raise ValueError(f"sampler must be 'ddim' or 'ddpm', got {sampler!r}.")
+        self.network = network
+        self.schedule = schedule
+        self.in_keys = [in_key, *guidance_keys]
+        self.out_keys = [out_key]
+        self.data_std = float(data_std)
+        self.delta = self._resolve_delta(delta, noise_std)
+        self.start_step = self._resolve_start(start_step)
+        self.sampler = sampler
+        if isinstance(num_sampling_steps, bool) or not isinstance(num_sampling_steps, int):
+            raise ValueError(f"num_sampling_steps must be an int >= 1, got {num_sampling_steps!r}.")
+        if num_sampling_steps < 1:
+            raise ValueError(f"num_sampling_steps must be an int >= 1, got {num_sampling_steps!r}.")
+        self.num_sampling_steps = num_sampling_steps
+        self.guidance_weight = float(guidance_weight)
+        self.generator = generator
+
+    def _resolve_delta(self, delta: int | str, noise_std: float | None) -> int:
+        if delta == "auto":
+            if noise_std is None:
+                raise ValueError('delta="auto" needs noise_std (the known perturbation std).')
+            return self.schedule.delta_for_std(noise_std, self.data_std)
+        if isinstance(delta, bool) or not isinstance(delta, int):
+            raise ValueError(f'delta must be an int in [0, K] or "auto", got {delta!r}.')
+        return self.schedule.check_step(delta, "delta")
+
+    def _resolve_start(self, start_step: int | None) -> int:
+        if start_step is None:
+            return self.delta
+        k_star = self.schedule.check_step(start_step, "start_step")
+        if k_star < self.delta:
+            raise ValueError(f"start_step must be >= delta={self.delta}, got {start_step}.")
+        return k_star
+
+    # ------------------------------------------------------------ unit mapping
+    def to_diffusion(self, x: Tensor) -> Tensor:
+        """Perturbed input ``(*batch, x_dim)`` -> ``x^delta = sqrt(abar_delta) x / data_std``."""
+        return x * (math.sqrt(self.schedule.abar64[self.delta]) / self.data_std)
+
+    def from_diffusion(self, x0: Tensor) -> Tensor:
+        """Clean diffusion-space value ``x^0`` -> data units (``* data_std``)."""
+        return x0 * self.data_std
+
+    def check_inputs(self, x: Tensor, guidance: Tensor | None) -> None:
+        """Shape and finiteness checks at the boundary (names the offending input)."""
+        x_dim, g_dim = self.network.x_dim, self.network.guidance_dim
+        if x.shape[-1:] != (x_dim,):
+            raise ValueError(f"{self.in_keys[0]!r} must have last dim {x_dim}, got {tuple(x.shape)}.")
+        check_finite(str(self.in_keys[0]), x)
+        if g_dim == 0:
+            return
+        if guidance is None or guidance.shape[-1:] != (g_dim,):
+            got = None if guidance is None else tuple(guidance.shape)
+            raise ValueError(
+                f"guidance {self.in_keys[1:]} must concatenate to last dim {g_dim}, got {got}."
+            )
+        if guidance.shape[:-1] != x.shape[:-1]:
+            raise ValueError(
+                f"guidance batch shape {tuple(guidance.shape[:-1])} != input batch shape "
+                f"{tuple(x.shape[:-1])}."
+            )
+        check_finite(f"guidance {self.in_keys[1:]}", guidance)
+
+    # ------------------------------------------------------------------ denoise
+    def denoise(
+        self,
+        x: Tensor,
+        guidance: Tensor | None,
+        *,
+        generator: torch.Generator | None = None,
+        requires_grad: bool = False,
+    ) -> Tensor:
+        """Denoise ``x`` of shape ``(*batch, x_dim)`` given guidance ``(*batch, guidance_dim)``.
+
+        Args:
+            x: perturbed input (read as ``x^delta``).
+            guidance: guidance ``y`` or None for an unconditional network.
+            generator: overrides the module's generator for this call.
+            requires_grad: reparameterised sample, differentiable w.r.t. the inputs.
+
+        Returns:
+            Denoised value, same shape as ``x``; ``x`` itself when ``delta == 0``.
+        """
+        self.check_inputs(x, guidance)
+        if self.delta == 0 and self.start_step == 0:
+            return x  # SPEC §2: delta = 0 is the identity
+        gen = self.generator if generator is None else generator
+        batch = x.shape[:-1]
+        n = batch.numel()
+        xd = self.to_diffusion(x.reshape(n, x.shape[-1]))
+        g = None if guidance is None else guidance.reshape(n, guidance.shape[-1])
+        with torch.set_grad_enabled(requires_grad):
+            x_start = diffuse_forward(self.schedule, xd, self.delta, self.start_step, generator=gen)
+        common = {
+            "start_step": self.start_step,
+            "num_steps": self.num_sampling_steps,
+            "guidance_weight": self.guidance_weight,
+            "requires_grad": requires_grad,
+        }
+        if self.sampler == "ddim":
+            x0 = ddim_sample(self.network, self.schedule, x_start, g, **common)
+        else:
+            x0 = ddpm_sample(self.network, self.schedule, x_start, g, generator=gen, **common)
+        return self.from_diffusion(x0).reshape(*batch, x.shape[-1])
+
+    def read_inputs(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor | None]:
+        """``(x, guidance)`` from ``tensordict``: guidance is the last-dim concatenation."""
+        x = tensordict.get(self.in_keys[0])
+        parts = [tensordict.get(k) for k in self.in_keys[1:]]
+        guidance = torch.cat(parts, dim=-1) if parts else None
+        return x, guidance
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Write the denoised ``out_key`` into ``tensordict`` (and return it).
+
+        The chain runs without grad unless grad is enabled and an input requires it;
+        then the sample is reparameterised (the bisimulation loss needs this).
+        """
+        x, guidance = self.read_inputs(tensordict)
+        inputs = [x] if guidance is None else [x, guidance]
+        requires_grad = torch.is_grad_enabled() and any(t.requires_grad for t in inputs)
+        out = self.denoise(x, guidance, requires_grad=requires_grad)
+        tensordict.set(self.out_keys[0], out)
+        return tensordict

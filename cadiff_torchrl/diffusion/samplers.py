@@ -1,0 +1,206 @@
+"""Reverse chains from a perturbed input at step ``k*`` down to 0 (SPEC §2, sampling).
+
+One algorithm per function (diffusers style): :func:`ddim_sample` (deterministic,
+Song et al. 2021, eta = 0) and :func:`ddpm_sample` (ancestral, Ho et al. 2020, on a
+possibly respaced step sequence). Both run under ``no_grad`` unless
+``requires_grad=True``, which gives reparameterised, differentiable samples.
+:func:`diffuse_forward` is the optional SDEdit-style jump ``delta -> k*``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Protocol
+
+import torch
+from torch import Tensor
+
+from cadiff_torchrl.diffusion.schedule import NoiseSchedule
+
+__all__ = ["ddim_sample", "ddpm_sample", "diffuse_forward", "guided_eps", "sampling_timesteps"]
+
+
+class ScoreNetwork(Protocol):
+    """``net(x, k, guidance=None, drop=None) -> eps``, all ``(*batch, .)`` (see networks.py)."""
+
+    def __call__(
+        self, x: Tensor, k: Tensor, guidance: Tensor | None = None, drop: Tensor | None = None
+    ) -> Tensor: ...
+
+
+def sampling_timesteps(start_step: int, num_steps: int) -> list[int]:
+    """Evenly spaced, strictly decreasing steps ``[start_step, ..., 0]``.
+
+    Args:
+        start_step: ``k*``, the step the chain starts from (>= 0).
+        num_steps: number of network evaluations (>= 1); capped at ``start_step``.
+
+    Returns:
+        List of ``min(num_steps, start_step) + 1`` ints (``[0]`` when ``start_step == 0``).
+    """
+    if isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 1:
+        raise ValueError(f"num_sampling_steps must be an int >= 1, got {num_steps!r}.")
+    if start_step == 0:
+        return [0]
+    n = min(num_steps, start_step)
+    return [round(start_step * (n - i) / n) for i in range(n + 1)]
+
+
+def guided_eps(
+    network: ScoreNetwork, x: Tensor, k: int, guidance: Tensor | None, guidance_weight: float
+) -> Tensor:
+    """Classifier-free guided noise ``(1 + w) eps(x, y, k) - w eps(x, null, k)`` (SPEC §2).
+
+    Args:
+        network: noise predictor.
+        x: input at step ``k``, shape ``(n, dim)``.
+        k: scalar step.
+        guidance: ``(n, g)`` or None (null token).
+        guidance_weight: ``w``; 0 is purely conditional and costs one call.
+
+    Returns:
+        ``eps``, shape ``(n, dim)``.
+    """
+    n = x.shape[0]
+    if guidance is None or guidance_weight == 0.0:
+        return network(x, torch.full((n,), k, device=x.device), guidance)
+    # one batched call for the conditional and the unconditional branch
+    drop = torch.cat([x.new_zeros(n, dtype=torch.bool), x.new_ones(n, dtype=torch.bool)])
+    kk = torch.full((2 * n,), k, device=x.device)
+    eps = network(torch.cat([x, x]), kk, torch.cat([guidance, guidance]), drop)
+    eps_c, eps_u = eps[:n], eps[n:]
+    return (1.0 + guidance_weight) * eps_c - guidance_weight * eps_u
+
+
+def diffuse_forward(
+    schedule: NoiseSchedule,
+    x_delta: Tensor,
+    delta: int,
+    start_step: int,
+    *,
+    generator: torch.Generator | None = None,
+    noise: Tensor | None = None,
+) -> Tensor:
+    """SDEdit-style jump: sample ``q(x^{k*} | x^delta)`` (identity when ``k* == delta``).
+
+    Args:
+        schedule: the noise schedule.
+        x_delta: perturbed input read as ``x^delta``, shape ``(n, dim)``.
+        delta: its step.
+        start_step: ``k* >= delta``.
+        generator: RNG for the noise when ``noise`` is None.
+        noise: optional injected standard normal noise, shape ``(n, dim)``.
+
+    Returns:
+        ``x^{k*}``, shape ``(n, dim)``.
+    """
+    if start_step == delta:
+        return x_delta
+    if noise is None:
+        noise = torch.randn(
+            x_delta.shape, generator=generator, device=x_delta.device, dtype=x_delta.dtype
+        )
+    return schedule.add_noise_from(x_delta, delta, noise, start_step)
+
+
+def ddim_sample(
+    network: ScoreNetwork,
+    schedule: NoiseSchedule,
+    x_start: Tensor,
+    guidance: Tensor | None,
+    *,
+    start_step: int,
+    num_steps: int,
+    guidance_weight: float = 0.0,
+    requires_grad: bool = False,
+) -> Tensor:
+    """Deterministic DDIM chain ``k* -> 0`` (Song et al. 2021, eq. 12 with eta = 0).
+
+    Args:
+        network: noise predictor.
+        schedule: the noise schedule.
+        x_start: ``x^{k*}``, shape ``(n, dim)``.
+        guidance: ``(n, g)`` or None.
+        start_step: ``k*``.
+        num_steps: network evaluations (capped at ``k*``).
+        guidance_weight: classifier-free guidance weight ``w``.
+        requires_grad: build an autograd graph through the chain.
+
+    Returns:
+        ``x^0``, shape ``(n, dim)``.
+    """
+    ts = sampling_timesteps(schedule.check_step(start_step, "start_step"), num_steps)
+    abar = schedule.abar64
+    x = x_start
+    with torch.set_grad_enabled(requires_grad):
+        for k, k_prev in zip(ts[:-1], ts[1:], strict=True):
+            eps = guided_eps(network, x, k, guidance, guidance_weight)
+            x0 = (x - math.sqrt(1.0 - abar[k]) * eps) / math.sqrt(abar[k])  # eq. 9
+            x = math.sqrt(abar[k_prev]) * x0 + math.sqrt(1.0 - abar[k_prev]) * eps
+    return x
+
+
+def ddpm_sample(
+    network: ScoreNetwork,
+    schedule: NoiseSchedule,
+    x_start: Tensor,
+    guidance: Tensor | None,
+    *,
+    start_step: int,
+    num_steps: int | None = None,
+    guidance_weight: float = 0.0,
+    generator: torch.Generator | None = None,
+    noise: Tensor | None = None,
+    requires_grad: bool = False,
+) -> Tensor:
+    """Ancestral DDPM chain ``k* -> 0``: ``x^{k'} ~ q(x^{k'} | x^k, x_hat^0)`` at each step.
+
+    With ``num_steps=None`` every step ``k* .. 1`` is taken (Ho et al. 2020, Alg. 2);
+    otherwise the chain is respaced on :func:`sampling_timesteps` with the exact
+    posterior between non-adjacent steps (Nichol & Dhariwal 2021, respacing).
+
+    Args:
+        network: noise predictor.
+        schedule: the noise schedule.
+        x_start: ``x^{k*}``, shape ``(n, dim)``.
+        guidance: ``(n, g)`` or None.
+        start_step: ``k*``.
+        num_steps: network evaluations, None for all ``k*`` steps.
+        guidance_weight: classifier-free guidance weight ``w``.
+        generator: RNG for the ancestral noise when ``noise`` is None.
+        noise: optional injected noise, shape ``(num_transitions, n, dim)``.
+        requires_grad: build an autograd graph (noise is then an exogenous input).
+
+    Returns:
+        ``x^0``, shape ``(n, dim)``.
+    """
+    k_star = schedule.check_step(start_step, "start_step")
+    ts = sampling_timesteps(k_star, k_star if num_steps is None else num_steps)
+    if k_star == 0:
+        return x_start
+    n_trans = len(ts) - 1
+    if noise is not None and noise.shape != (n_trans, *x_start.shape):
+        raise ValueError(
+            f"noise must have shape {(n_trans, *x_start.shape)}, got {tuple(noise.shape)}."
+        )
+    abar = schedule.abar64
+    x = x_start
+    with torch.set_grad_enabled(requires_grad):
+        for i, (k, k_prev) in enumerate(zip(ts[:-1], ts[1:], strict=True)):
+            eps = guided_eps(network, x, k, guidance, guidance_weight)
+            x0 = (x - math.sqrt(1.0 - abar[k]) * eps) / math.sqrt(abar[k])  # eq. 9
+            ratio = abar[k] / abar[k_prev]  # alpha of the (respaced) transition
+            beta = 1.0 - ratio
+            # posterior q(x^{k'} | x^k, x^0), Ho et al. 2020 eqs. 6-7 with abar_{k-1} -> abar_{k'}
+            c0 = math.sqrt(abar[k_prev]) * beta / (1.0 - abar[k])
+            ck = math.sqrt(ratio) * (1.0 - abar[k_prev]) / (1.0 - abar[k])
+            x = c0 * x0 + ck * x
+            if k_prev > 0:
+                var = beta * (1.0 - abar[k_prev]) / (1.0 - abar[k])
+                z = noise[i] if noise is not None else _randn_like(x, generator)
+                x = x + math.sqrt(var) * z
+    return x
+
+
+def _randn_like(x: Tensor, generator: torch.Generator | None) -> Tensor:
+    return torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)

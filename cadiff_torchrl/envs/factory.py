@@ -1,0 +1,141 @@
+"""``make_env``: a Gymnasium/PyBullet task as a perturbed POMDP (SPEC §1)."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import torch
+from torchrl.envs import (
+    Compose,
+    DoubleToFloat,
+    EnvBase,
+    GymEnv,
+    ParallelEnv,
+    RewardSum,
+    StepCounter,
+    TransformedEnv,
+)
+
+from cadiff_torchrl import keys
+from cadiff_torchrl.envs.transforms import CleanCopy, GaussianNoise, ObservationMask
+
+_POMDP_KINDS = (None, "P", "V")
+#: Offsets that give the observation and reward noise independent random streams.
+_OBS_STREAM, _REWARD_STREAM = 0, 1
+
+
+def noise_generator(seed: int | None, worker: int, stream: int) -> torch.Generator:
+    """A private generator for one noise stream of one worker.
+
+    ``seed=None`` draws an OS-random seed, so unseeded envs never share noise.
+    Seeds are mixed with ``numpy.random.SeedSequence`` so that nearby seeds,
+    workers and streams give unrelated sequences.
+    """
+    gen = torch.Generator()
+    if seed is None:
+        gen.seed()
+    else:
+        mixed = np.random.SeedSequence([seed, worker, stream]).generate_state(1, np.uint64)[0]
+        gen.manual_seed(int(mixed) & ((1 << 63) - 1))
+    return gen
+
+
+def _check_args(pomdp: str | None, obs_noise: float, reward_noise: float, num_envs: int) -> None:
+    if pomdp not in _POMDP_KINDS:
+        raise ValueError(f"pomdp must be one of {_POMDP_KINDS}, got {pomdp!r}")
+    for name, value in (("obs_noise", obs_noise), ("reward_noise", reward_noise)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise TypeError(f"{name} must be a float, got {type(value).__name__}")
+        if not np.isfinite(value) or value < 0:
+            raise ValueError(f"{name} must be a finite float >= 0, got {value}")
+    if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+        raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
+
+
+def _make_single_env(
+    env_id: str,
+    *,
+    pomdp: str | None,
+    obs_noise: float,
+    reward_noise: float,
+    seed: int | None,
+    worker: int,
+    clean_copies: bool,
+    device: str,
+) -> TransformedEnv:
+    # Imported here so that spawned worker processes see the PyBullet registrations.
+    import pybullet_envs_gymnasium  # noqa: F401
+
+    base = GymEnv(env_id, device=device)
+    transforms: list = [DoubleToFloat()]
+    if pomdp is not None:
+        transforms.append(ObservationMask.pomdp(env_id, pomdp))
+    if clean_copies:
+        transforms.append(CleanCopy())
+    if obs_noise > 0:
+        gen = noise_generator(seed, worker, _OBS_STREAM)
+        transforms.append(GaussianNoise(obs_noise, generator=gen))
+    if reward_noise > 0:
+        gen = noise_generator(seed, worker, _REWARD_STREAM)
+        transforms.append(GaussianNoise(reward_noise, in_keys=(keys.REWARD,), generator=gen))
+    reward_keys = [keys.REWARD, keys.REWARD_CLEAN] if clean_copies else [keys.REWARD]
+    transforms += [RewardSum(in_keys=reward_keys), StepCounter()]
+    env = TransformedEnv(base, Compose(*transforms))
+    if seed is not None:
+        env.set_seed(seed + worker)
+    return env
+
+
+def make_env(
+    env_id: str,
+    *,
+    pomdp: str | None = None,
+    obs_noise: float = 0.0,
+    reward_noise: float = 0.0,
+    seed: int | None = None,
+    num_envs: int = 1,
+    clean_copies: bool = True,
+    device: str = "cpu",
+) -> EnvBase:
+    """Builds ``env_id`` as a P²OMDP: GymEnv -> float32 -> mask -> clean copies -> noise.
+
+    Then ``RewardSum`` (``episode_reward`` and, with clean copies,
+    ``episode_reward_clean``) and ``StepCounter``.
+
+    Args:
+        env_id: a Gymnasium id (PyBullet ids such as ``"HopperBulletEnv-v0"`` included).
+        pomdp: ``None`` (full observation), ``"P"`` (positions) or ``"V"`` (velocities).
+        obs_noise: std of the Gaussian observation noise (normalised by nothing: raw units).
+        reward_noise: std of the Gaussian reward noise.
+        seed: seeds the base env and the noise streams; ``None`` draws fresh randomness.
+        num_envs: ``> 1`` gives a ``ParallelEnv`` whose workers draw independent noise.
+        clean_copies: keep ``"observation_clean"`` / ``("next", "reward_clean")`` for evaluation.
+        device: device of the env's tensors.
+
+    Examples:
+        >>> env = make_env("Pendulum-v1", pomdp="P", obs_noise=0.1, reward_noise=0.1, seed=0)
+        >>> env.observation_spec["observation"].shape
+        torch.Size([2])
+    """
+    _check_args(pomdp, obs_noise, reward_noise, num_envs)
+    if pomdp is not None:
+        ObservationMask.pomdp(env_id, pomdp)  # fail fast on an env without a preset
+    factory = functools.partial(
+        _make_single_env,
+        env_id,
+        pomdp=pomdp,
+        obs_noise=float(obs_noise),
+        reward_noise=float(reward_noise),
+        seed=seed,
+        clean_copies=clean_copies,
+        device=device,
+    )
+    if num_envs == 1:
+        return factory(worker=0)
+    env = ParallelEnv(
+        num_envs,
+        [functools.partial(factory, worker=i) for i in range(num_envs)],
+        device=device,
+    )
+    return env

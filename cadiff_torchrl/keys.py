@@ -1,0 +1,34 @@
+"""Default tensordict keys, defined once and used everywhere (SPEC §1, §4)."""
+
+from __future__ import annotations
+
+OBSERVATION = "observation"
+ACTION = "action"
+REWARD = "reward"
+DONE = "done"
+TERMINATED = "terminated"
+TRUNCATED = "truncated"
+NEXT = "next"
+
+#: Suffix of the clean (masked, not noised) copies kept for evaluation only.
+CLEAN_SUFFIX = "_clean"
+OBSERVATION_CLEAN = OBSERVATION + CLEAN_SUFFIX
+REWARD_CLEAN = REWARD + CLEAN_SUFFIX
+
+#: Encoder output (noised causal state ``s_tilde``) and ADM outputs.
+STATE_NOISY = "state_noisy"
+STATE = "state_denoised"
+REWARD_DENOISED = "reward_denoised"
+PREV_ACTION = "prev_action"
+
+
+def is_clean_key(key: str | tuple[str, ...]) -> bool:
+    """Whether ``key`` names a clean copy, which no policy or loss may read."""
+    leaf = key if isinstance(key, str) else key[-1]
+    return leaf.endswith(CLEAN_SUFFIX)
+
+#: Guidance of the ADM at step t: the previous denoised causal state and action.
+PREV_STATE = "prev_state_denoised"
+
+#: Window of the last H (observation, previous action) rows read by the encoder zeta.
+HISTORY = "observation_history"

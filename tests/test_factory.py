@@ -1,0 +1,93 @@
+"""make_env: composition, seeding and validation on real envs."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torchrl.envs import ParallelEnv, check_env_specs
+
+from cadiff_torchrl import CleanCopy, GaussianNoise, ObservationMask, make_env
+
+HOPPER, PENDULUM = "HopperBulletEnv-v0", "Pendulum-v1"
+
+
+def _noise(td):
+    return td["observation"] - td["observation_clean"], td["next", "reward"] - td["next", "reward_clean"]
+
+
+def _rollout(env, steps=8, seed=0):
+    torch.manual_seed(seed)  # the random policy's actions
+    return env.rollout(steps, break_when_any_done=False)
+
+
+def test_composition_order_mask_clean_noise():
+    env = make_env(PENDULUM, pomdp="P", obs_noise=0.1, reward_noise=0.1, seed=0)
+    kinds = [type(t) for t in env.transform]
+    order = [kinds.index(ObservationMask), kinds.index(CleanCopy), kinds.index(GaussianNoise)]
+    assert order == sorted(order)
+    assert env.observation_spec["observation_clean"].shape == (2,)
+    check_env_specs(env, seed=0)
+
+
+def test_hopper_pomdp_noise_specs_and_clean_return():
+    env = make_env(HOPPER, pomdp="P", obs_noise=0.5, reward_noise=0.5, seed=0)
+    check_env_specs(env, seed=0)
+    torch.manual_seed(0)
+    td = env.rollout(10)  # stops at the first done, so the whole rollout is one episode
+    assert td["observation"].shape[-1] == 9
+    obs_noise, reward_noise = _noise(td)
+    assert (obs_noise != 0).all() and (reward_noise != 0).all()
+    clean_return = td["next", "reward_clean"].sum()
+    assert torch.allclose(td["next", "episode_reward_clean"][-1].sum(), clean_return)
+    assert not torch.allclose(td["next", "episode_reward"][-1].sum(), clean_return)
+
+
+def test_same_seed_same_trajectory_different_seed_different():
+    a = _rollout(make_env(PENDULUM, pomdp="P", obs_noise=0.1, reward_noise=0.1, seed=3))
+    b = _rollout(make_env(PENDULUM, pomdp="P", obs_noise=0.1, reward_noise=0.1, seed=3))
+    c = _rollout(make_env(PENDULUM, pomdp="P", obs_noise=0.1, reward_noise=0.1, seed=4))
+    assert torch.equal(a["observation"], b["observation"])
+    assert torch.equal(a["next", "reward"], b["next", "reward"])
+    assert not torch.allclose(_noise(a)[0], _noise(c)[0])
+
+
+def test_eval_env_with_other_seed_does_not_replay_training_noise():
+    train = _rollout(make_env(PENDULUM, obs_noise=0.1, reward_noise=0.1, seed=0), 20)
+    evaluation = _rollout(make_env(PENDULUM, obs_noise=0.1, reward_noise=0.1, seed=1), 20)
+    train_noise, eval_noise = _noise(train)[0].flatten(), _noise(evaluation)[0].flatten()
+    # no shared values at any alignment
+    assert not torch.isin(eval_noise, train_noise).any()
+
+
+def test_parallel_make_env_workers_draw_independent_noise():
+    env = make_env(HOPPER, pomdp="V", obs_noise=0.5, reward_noise=0.5, seed=0, num_envs=2)
+    assert isinstance(env, ParallelEnv)
+    check_env_specs(env, seed=0)
+    td = env.rollout(6, break_when_any_done=False)
+    obs_noise, reward_noise = _noise(td)
+    assert not torch.isin(obs_noise[0].flatten(), obs_noise[1].flatten()).any()
+    assert not torch.allclose(reward_noise[0], reward_noise[1])
+    env.close()
+
+
+def test_unseeded_envs_draw_different_noise():
+    a = _rollout(make_env(PENDULUM, obs_noise=0.1))
+    b = _rollout(make_env(PENDULUM, obs_noise=0.1))
+    assert not torch.allclose(_noise(a)[0], _noise(b)[0])
+
+
+@pytest.mark.parametrize("pomdp", ["p", "X", "PV"])
+def test_bad_pomdp_raises(pomdp):
+    with pytest.raises(ValueError, match="pomdp must be one of"):
+        make_env(PENDULUM, pomdp=pomdp)
+
+
+def test_unknown_env_for_preset_lists_supported():
+    with pytest.raises(ValueError, match=r"no POMDP preset; supported: .*Pendulum-v1"):
+        make_env("CartPole-v1", pomdp="P")
+
+
+@pytest.mark.parametrize(("name", "kwargs"), [("obs_noise", {"obs_noise": -1.0}), ("reward_noise", {"reward_noise": float("nan")}), ("num_envs", {"num_envs": 0})])
+def test_bad_numbers_raise_naming_parameter(name, kwargs):
+    with pytest.raises(ValueError, match=name):
+        make_env(PENDULUM, **kwargs)
