@@ -8,6 +8,7 @@ from __future__ import annotations
 from cadiff_torchrl import keys
 
 # --- envs (issue 2) ---
+from cadiff_torchrl.envs.carry import CarryForward
 from cadiff_torchrl.envs.factory import make_env
 from cadiff_torchrl.envs.pomdp import POMDP_PRESETS
 from cadiff_torchrl.envs.transforms import (
@@ -19,5 +20,22 @@ from cadiff_torchrl.envs.transforms import (
 )
 # --- diffusion (issue 3) ---
 # --- bisimulation (issue 4) ---
+from cadiff_torchrl.bisim.tabular import bisimulation_metric, policy_evaluation, value_iteration
+from cadiff_torchrl.bisim.wasserstein import (
+    diagonal_gaussian_w2,
+    empirical_w1_1d,
+    gaussian_w2,
+    point_mass_w2,
+    sample_mean_std,
+)
+from cadiff_torchrl.objectives.bisimulation import BisimulationLoss
+from cadiff_torchrl.objectives.dbc import DBCBisimulationLoss, GaussianTransitionModel
+from cadiff_torchrl.bisim.encoder import (
+    WindowGRUEncoder,
+    encode_transitions,
+    encoder_transforms,
+    make_encoder,
+)
+from cadiff_torchrl.bisim.history import HistoryWindow, history_from_trajectory
 
 __all__ = ["keys"]

@@ -11,6 +11,7 @@ from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs import GymEnv, InitTracker, SerialEnv, StepCounter, TransformedEnv
 from torchrl.envs.utils import check_env_specs
+from torchrl.modules import GRUModule
 
 from cadiff_torchrl import keys, make_env
 from cadiff_torchrl.bisim.encoder import (
@@ -19,7 +20,7 @@ from cadiff_torchrl.bisim.encoder import (
     encoder_transforms,
     make_encoder,
 )
-from cadiff_torchrl.bisim.history import HistoryWindow, history_from_trajectory
+from cadiff_torchrl.bisim.history import HistoryWindow, history_from_trajectory, next_history
 
 H = 4
 OBS_DIM, ACT_DIM = 2, 1  # Pendulum-P: (cos, sin); torque
@@ -78,6 +79,13 @@ def test_next_window_is_the_window_of_the_next_step(rollout: TensorDict) -> None
     assert not torch.equal(nxt[~not_done], cur[~not_done])  # reset windows differ
 
 
+def test_next_window_can_be_rebuilt_from_the_stored_transition(rollout: TensorDict) -> None:
+    rebuilt = next_history(rollout[keys.HISTORY], rollout["next", "observation"], rollout["action"])
+    assert torch.equal(rebuilt, rollout["next", keys.HISTORY])
+    with pytest.raises(ValueError, match="does not match"):
+        next_history(rollout[keys.HISTORY], rollout["next", "observation"][:-1], rollout["action"])
+
+
 def test_online_window_equals_offline_window_from_trajectory(rollout: TensorDict) -> None:
     offline = history_from_trajectory(
         rollout["observation"], rollout["action"], rollout["is_init"], history=H
@@ -108,6 +116,26 @@ def test_window_encoding_equals_gru_carried_from_episode_start() -> None:
             out, _ = net.gru(rows.unsqueeze(0))  # zero initial hidden state
             expected = net.norm(net.head(out[0]))
             torch.testing.assert_close(got[start : start + 3], expected, rtol=1e-5, atol=1e-6)
+
+
+def test_window_encoding_equals_torchrl_gru_module_carried_by_the_env() -> None:
+    """Episodes of 3 < H steps: zeta == TorchRL GRUModule (primer + is_init), same weights."""
+    env = _pendulum_p(max_steps=3, seed=2)
+    zeta = _encoder()
+    net = zeta.module
+    gru = GRUModule(gru=net.gru, in_keys=["row", "rs"], out_keys=["feat", ("next", "rs")])
+    env.append_transform(gru.make_tensordict_primer())
+    carried = TensorDictSequential(
+        TensorDictModule(lambda w: w[..., -1, :], in_keys=[keys.HISTORY], out_keys=["row"]),
+        gru,
+        TensorDictModule(lambda f: net.norm(net.head(f)), in_keys=["feat"], out_keys=["z_gru"]),
+    )
+    with torch.no_grad():
+        data = env.rollout(
+            12, TensorDictSequential(carried, zeta, _actor()), break_when_any_done=False
+        )
+    assert data["is_init"].sum() == 4
+    torch.testing.assert_close(data["z_gru"], data[keys.STATE_NOISY], rtol=1e-5, atol=1e-6)
 
 
 def test_padding_content_never_reaches_the_output() -> None:

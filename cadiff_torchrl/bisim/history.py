@@ -23,7 +23,13 @@ from torchrl.envs.transforms import Transform
 
 from cadiff_torchrl import keys
 
-__all__ = ["HistoryWindow", "history_from_trajectory", "history_row_dim", "is_clean"]
+__all__ = [
+    "HistoryWindow",
+    "history_from_trajectory",
+    "history_row_dim",
+    "is_clean",
+    "next_history",
+]
 
 
 def is_clean(key: NestedKey) -> bool:
@@ -118,10 +124,10 @@ class HistoryWindow(Transform):
                 f"HistoryWindow: the input tensordict has no {self.out_key!r} entry; "
                 "step from a tensordict returned by reset() / step_mdp()"
             )
-        row = _row(next_tensordict.get(self.observation_key), tensordict.get(self.action_key))
-        # Shift out the oldest row, append [o_{t+1}, a_t, 1].
-        next_window = torch.cat([window[..., 1:, :], row.unsqueeze(-2)], dim=-2)
-        next_tensordict.set(self.out_key, next_window)
+        next_obs = next_tensordict.get(self.observation_key)
+        next_tensordict.set(
+            self.out_key, next_history(window, next_obs, tensordict.get(self.action_key))
+        )
         return next_tensordict
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -190,3 +196,33 @@ def history_from_trajectory(
     ids = torch.cat([pad_ids, episode], dim=-1).unfold(-1, history, 1)  # (*b, T, H)
     same_episode = ids == episode.unsqueeze(-1)
     return rows.transpose(-1, -2) * same_episode.unsqueeze(-1).to(rows.dtype)
+
+
+def next_history(
+    window: torch.Tensor, next_observation: torch.Tensor, action: torch.Tensor
+) -> torch.Tensor:
+    """Window at ``t + 1``: drop the oldest row, append ``[o_{t+1}, a_t, 1]``.
+
+    This is exactly what :class:`HistoryWindow` stores under ``("next", ...)`` (a reset
+    only changes the *following* root window), so a replay buffer may drop the
+    ``("next", history)`` entry to halve the window memory and rebuild it at sample time.
+
+    Args:
+        window: ``(*batch, H, obs_dim + action_dim + 1)``, the window at ``t``.
+        next_observation: ``(*batch, obs_dim)``, ``o_{t+1}``.
+        action: ``(*batch, action_dim)``, ``a_t``.
+
+    Returns:
+        ``(*batch, H, obs_dim + action_dim + 1)``.
+    """
+    batch = window.shape[:-2]
+    width = next_observation.shape[-1] + action.shape[-1] + 1
+    if not (
+        next_observation.shape[:-1] == action.shape[:-1] == batch and window.shape[-1] == width
+    ):
+        raise ValueError(
+            f"window {tuple(window.shape)} does not match next_observation "
+            f"{tuple(next_observation.shape)} and action {tuple(action.shape)}"
+        )
+    row = _row(next_observation, action)
+    return torch.cat([window[..., 1:, :], row.unsqueeze(-2)], dim=-2)

@@ -83,19 +83,27 @@ def _cheapest_path(
     """
     dist_src = np.where(supply > _MASS_TOL, 0.0, np.inf)
     pred_src = np.full(supply.size, -1)
+    dist_snk = np.full(demand.size, np.inf)
+    pred_snk = np.zeros(demand.size, dtype=np.int64)
     has_flow = flow > _MASS_TOL
+    cols, rows = np.arange(demand.size), np.arange(supply.size)
+    # Strict improvements only: a tie would let a forward edge and its own reverse edge
+    # (a zero-cost 2-cycle) point at each other in the predecessor tree.
     for _ in range(supply.size + demand.size + 1):
         via = dist_src[:, None] + cost
-        pred_snk = via.argmin(0)
-        dist_snk = via[pred_snk, np.arange(demand.size)]
+        best_src = via.argmin(0)
+        cand_snk = via[best_src, cols]
+        better_snk = cand_snk < dist_snk - 1e-13
+        dist_snk = np.where(better_snk, cand_snk, dist_snk)
+        pred_snk = np.where(better_snk, best_src, pred_snk)
         back = np.where(has_flow, dist_snk[None, :] - cost, np.inf)
-        best = back.argmin(1)
-        cand = back[np.arange(supply.size), best]
-        better = cand < dist_src - 1e-13
-        if not better.any():
+        best_snk = back.argmin(1)
+        cand_src = back[rows, best_snk]
+        better_src = cand_src < dist_src - 1e-13
+        if not (better_src.any() or better_snk.any()):
             break
-        dist_src = np.where(better, cand, dist_src)
-        pred_src = np.where(better, best, pred_src)
+        dist_src = np.where(better_src, cand_src, dist_src)
+        pred_src = np.where(better_src, best_snk, pred_src)
     open_snk = np.where(demand > _MASS_TOL, dist_snk, np.inf)
     sink = int(open_snk.argmin())
     sources, sinks = [], []
@@ -109,14 +117,39 @@ def _cheapest_path(
         j = int(pred_src[i])
 
 
-def _wasserstein_ground(a: np.ndarray, b: np.ndarray, ground: np.ndarray, p: float) -> float:
-    """``W_p(ground)(a, b)`` between two distributions on the same finite set."""
+def _wasserstein_ground(
+    a: np.ndarray, b: np.ndarray, ground: np.ndarray, p: float, is_metric: bool
+) -> float:
+    """``W_p(ground)(a, b)`` between two distributions on the same finite set.
+
+    For ``p == 1`` and a (pseudo)metric ground cost, W1 depends only on ``a - b``
+    (Kantorovich-Rubinstein), so shared mass stays put and only the surplus is transported.
+    """
     if np.array_equal(a, b):
         return 0.0
-    return transport_cost(a, b, ground**p) ** (1.0 / p)
+    if p == 1 and is_metric:
+        net = a - b
+        src, snk = net > _MASS_TOL, net < -_MASS_TOL
+        a, b, cost = net[src], -net[snk], ground[np.ix_(src, snk)]
+        b = b * (a.sum() / b.sum())  # round-off only: both are the total surplus
+    else:
+        src, snk = a > _MASS_TOL, b > _MASS_TOL
+        a, b, cost = a[src], b[snk], ground[np.ix_(src, snk)] ** p
+    if a.size == 1 or b.size == 1:  # a single source or sink: the plan is forced
+        return float((np.outer(a, b) / max(a.sum(), _MASS_TOL) * cost).sum()) ** (1.0 / p)
+    return transport_cost(a, b, cost) ** (1.0 / p)
 
 
-def _wasserstein_1d(xa: np.ndarray, wa: np.ndarray, xb: np.ndarray, wb: np.ndarray, p: float) -> float:
+def _is_pseudometric(d: np.ndarray) -> bool:
+    """Symmetric, zero diagonal, non-negative and the triangle inequality (to round-off)."""
+    if (d < 0).any() or np.abs(d - d.T).max(initial=0.0) > 1e-12 or np.abs(np.diag(d)).max() > 0:
+        return False
+    return bool((d[:, None, :] <= d[:, :, None] + d[None, :, :] + 1e-12).all())
+
+
+def _wasserstein_1d(
+    xa: np.ndarray, wa: np.ndarray, xb: np.ndarray, wb: np.ndarray, p: float
+) -> float:
     """Exact ``W_p(|.|)`` between finite distributions on the real line, via quantile functions."""
     oa, ob = np.argsort(xa), np.argsort(xb)
     xa, wa, xb, wb = xa[oa], wa[oa], xb[ob], wb[ob]
@@ -166,7 +199,7 @@ def bisimulation_metric(
 
     Example:
         >>> P = np.array([[[0.0, 1.0]], [[0.0, 1.0]]])
-        >>> bisimulation_metric(P, np.array([[1.0], [0.0]]), c_r=0.5, c_s=0.4)[0, 1]
+        >>> float(bisimulation_metric(P, np.array([[1.0], [0.0]]), c_r=0.5, c_s=0.4)[0, 1])
         0.5
     """
     _check_weights(c_r, c_s)
@@ -185,9 +218,10 @@ def bisimulation_metric(
     stop = tol * (1.0 - c_s) / c_s
     for _ in range(max_iter):
         new = np.zeros((n, n))
+        is_metric = _is_pseudometric(d)
         for i, j in pairs:
             new[i, j] = new[j, i] = max(
-                r_term + c_s * _wasserstein_ground(t[i], t[j], d, p)
+                r_term + c_s * _wasserstein_ground(t[i], t[j], d, p, is_metric)
                 for r_term, t in zip(reward_terms[(i, j)], trans, strict=True)
             )
         gap = np.abs(new - d).max(initial=0.0)

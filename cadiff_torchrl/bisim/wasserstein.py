@@ -30,13 +30,13 @@ class _SafeSqrt(torch.autograd.Function):
     """``sqrt(max(x, 0))`` whose gradient is ``0`` (not ``inf``/``NaN``) where the value is 0."""
 
     @staticmethod
-    def forward(ctx, x: Tensor) -> Tensor:  # type: ignore[override]
+    def forward(ctx, x: Tensor) -> Tensor:
         out = x.clamp_min(0).sqrt()
         ctx.save_for_backward(out)
         return out
 
     @staticmethod
-    def backward(ctx, grad: Tensor) -> Tensor:  # type: ignore[override]
+    def backward(ctx, grad: Tensor) -> Tensor:
         (out,) = ctx.saved_tensors
         positive = out > 0
         safe_out = torch.where(positive, out, torch.ones_like(out))
@@ -57,7 +57,7 @@ class _PSDSqrt(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, mat: Tensor, eps: float) -> Tensor:  # type: ignore[override]
+    def forward(ctx, mat: Tensor, eps: float) -> Tensor:
         sym = 0.5 * (mat + mat.mT)
         evals, evecs = torch.linalg.eigh(sym)
         roots = evals.clamp_min(0).sqrt()
@@ -66,7 +66,7 @@ class _PSDSqrt(torch.autograd.Function):
         return (evecs * roots.unsqueeze(-2)) @ evecs.mT
 
     @staticmethod
-    def backward(ctx, grad: Tensor) -> tuple[Tensor, None]:  # type: ignore[override]
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, None]:
         roots, evecs = ctx.saved_tensors
         grad_sym = 0.5 * (grad + grad.mT)
         rotated = evecs.mT @ grad_sym @ evecs
@@ -121,7 +121,9 @@ def gaussian_w2(mean1: Tensor, cov1: Tensor, mean2: Tensor, cov2: Tensor) -> Ten
     return safe_sqrt(gaussian_w2_squared(mean1, cov1, mean2, cov2))
 
 
-def diagonal_gaussian_w2_squared(mean1: Tensor, std1: Tensor, mean2: Tensor, std2: Tensor) -> Tensor:
+def diagonal_gaussian_w2_squared(
+    mean1: Tensor, std1: Tensor, mean2: Tensor, std2: Tensor
+) -> Tensor:
     """Squared W2 between diagonal Gaussians: ``|m1 - m2|^2 + |s1 - s2|^2`` (SPEC §3).
 
     Args:
@@ -208,6 +210,7 @@ def empirical_w1_1d(x: Tensor, y: Tensor) -> Tensor:
             f"x and y must be (*batch, n) and (*batch, m) with equal batch, got "
             f"{tuple(x.shape)} and {tuple(y.shape)}"
         )
+    _check_finite(x=x, y=y)
     xs, _ = torch.sort(x, dim=-1)
     ys, _ = torch.sort(y, dim=-1)
     grid, _ = torch.sort(torch.cat([x, y], dim=-1), dim=-1)

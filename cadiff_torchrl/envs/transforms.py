@@ -74,6 +74,7 @@ class _AdditiveNoise(Transform):
             raise ValueError("in_keys must name at least one entry")
         super().__init__(in_keys=in_keys, out_keys=list(in_keys))
         self.register_buffer("scale", _as_scale(scale, self._scale_name))
+        self._identity = not bool(self.scale.any())
         self.generator = generator
 
     def _draw(self, shape: torch.Size, device: torch.device) -> Tensor:
@@ -87,12 +88,18 @@ class _AdditiveNoise(Transform):
             )
 
     def _apply_transform(self, value: Tensor) -> Tensor:
-        if not bool(self.scale.any()):
-            return value  # std == 0 is the identity, and draws nothing.
-        self._check_dim(value.shape[-1] if value.ndim else 1, "input")
-        device = self.generator.device if self.generator is not None else value.device
-        eps = self._draw(value.shape, device).to(value.device, value.dtype)
-        return value + self.scale.to(value.device, value.dtype) * eps
+        if self._identity:
+            return value  # std == 0 draws nothing.
+        scale = self.scale
+        if scale.numel() > 1:
+            self._check_dim(value.shape[-1], "input")
+        device = value.device if self.generator is None else self.generator.device
+        eps = self._draw(value.shape, device)
+        if eps.device != value.device:
+            eps = eps.to(value.device)
+        if scale.device != value.device:
+            scale = scale.to(value.device)
+        return value + scale * eps
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase):
         # Rewards are absent at reset: perturb whatever in_keys are present.
@@ -215,6 +222,7 @@ class ObservationMask(ObservationTransform):
         in_keys = list(in_keys)
         super().__init__(in_keys=in_keys, out_keys=list(in_keys))
         self.keep = _validated_keep(keep)
+        self._max_index = max(self.keep)
         self.register_buffer("keep_index", torch.tensor(self.keep, dtype=torch.long))
 
     @classmethod
@@ -232,8 +240,12 @@ class ObservationMask(ObservationTransform):
             )
 
     def _apply_transform(self, obs: Tensor) -> Tensor:
-        self._check_dim(obs.shape[-1])
-        return obs.index_select(-1, self.keep_index.to(obs.device))
+        if obs.shape[-1] <= self._max_index:
+            self._check_dim(obs.shape[-1])
+        index = self.keep_index
+        if index.device != obs.device:
+            index = index.to(obs.device)
+        return obs.index_select(-1, index)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase):
         return self._call(tensordict_reset)

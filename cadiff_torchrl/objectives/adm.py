@@ -185,24 +185,23 @@ class ADMLoss(LossModule):
         x, g = self._read(tensordict)
         n = x.shape[0]
         drop = torch.rand(n, generator=self.generator, device=x.device) < self.guidance_dropout
-        if self.asynchronous:
-            x_delta = den.to_diffusion(x)
-            xb, kb, cb, eps_b = self._term_b_inputs(x_delta, den.delta)
-            if den.delta >= den.schedule.num_steps:  # empty k-range: term B vanishes
-                cb = torch.zeros_like(cb)
-            xa, ka, eps_a = self._term_a_inputs(x_delta, g)
-        else:
+        if not self.asynchronous:
             xb, kb, cb, eps_b = self._term_b_inputs(x / den.data_std, 0)
-        if self.asynchronous:
+            term_b = (cb * den.network(xb, kb, g, drop) - eps_b).pow(2).mean()  # plain DDPM
+            term_a = x.new_zeros(())
+        elif den.delta >= den.schedule.num_steps:  # empty k-range for term B
+            xa, ka, eps_a = self._term_a_inputs(den.to_diffusion(x), g)
+            term_a = (den.network(xa, ka, g, drop) - eps_a).pow(2).mean()
+            term_b = x.new_zeros(())
+        else:
+            x_delta = den.to_diffusion(x)
+            xa, ka, eps_a = self._term_a_inputs(x_delta, g)
+            xb, kb, cb, eps_b = self._term_b_inputs(x_delta, den.delta)
             # one batched network call for both terms
             g2 = None if g is None else torch.cat([g, g])
             pred = den.network(torch.cat([xa, xb]), torch.cat([ka, kb]), g2, torch.cat([drop, drop]))
-            pred_a, pred_b = pred[:n], pred[n:]
-            term_a = (pred_a - eps_a).pow(2).mean()  # eq. 8, from x_hat^0
-        else:
-            pred_b = den.network(xb, kb, g, drop)
-            term_a = x.new_zeros(())
-        term_b = (cb * pred_b - eps_b).pow(2).mean()  # eq. 10, sigma_{k|delta}^2-weighted DSM
+            term_a = (pred[:n] - eps_a).pow(2).mean()  # eq. 8, from x_hat^0
+            term_b = (cb * pred[n:] - eps_b).pow(2).mean()  # eq. 10, sigma_{k|delta}^2-weighted
         loss = term_a + term_b
         return TensorDict(
             {"loss_adm": loss, "adm_term_a": term_a.detach(), "adm_term_b": term_b.detach()},

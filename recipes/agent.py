@@ -1,0 +1,283 @@
+"""The CaDiff agent and its baselines: modules, acting policy and the per-update losses.
+
+SPEC §4. Acting: history -> zeta -> s_tilde_t -> theta(. | s_hat_{t-1}, a_{t-1}) -> s_hat_t
+-> SAC actor. The recursion for s_hat inside an update uses the *stored* acting-time
+guidance: ``prev_state_denoised`` (s_hat_{t-1}) and ``prev_action`` are written into each
+transition by :class:`cadiff_torchrl.envs.carry.CarryForward`; the update recomputes
+
+    s_hat_t     = theta(zeta(o_t)     | stored s_hat_{t-1}, a_{t-1})
+    s_hat_{t+1} = theta(zeta(o_{t+1}) | s_hat_t,            a_t)
+
+so acting and updating apply the same rule, truncated one step back (docs/recipe.md).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from torch import nn
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.modules.distributions import NormalParamExtractor
+from torchrl.objectives import SACLoss
+
+from cadiff_torchrl import (
+    ADMLoss,
+    AsyncDiffusionDenoiser,
+    BisimulationLoss,
+    DBCBisimulationLoss,
+    NoiseSchedule,
+    ResidualMLPScoreNet,
+    UNet1DScoreNet,
+    keys,
+    make_encoder,
+)
+from recipes.variants import VARIANT_SPECS, VariantSpec
+
+
+def frozen(module: nn.Module):
+    """Context in which ``module`` runs with detached parameters (no gradient reaches them)."""
+    return TensorDict.from_module(module).detach().to_module(module)
+
+
+class Agent(nn.Module):
+    """All trainable parts of one variant, built from the config and the env's sizes.
+
+    Args:
+        cfg: the recipe config.
+        obs_dim: observation width seen by the agent (after masking).
+        action_dim: action width.
+        action_spec: the env's action spec (bounds of the tanh-normal policy).
+    """
+
+    def __init__(self, cfg, *, obs_dim: int, action_dim: int, action_spec) -> None:
+        super().__init__()
+        self.spec: VariantSpec = VARIANT_SPECS[cfg.variant]
+        net = cfg.network
+        self.obs_dim, self.action_dim = obs_dim, action_dim
+        self.encoder: TensorDictModuleBase | None = None
+        if self.spec.encoder:
+            self.encoder = make_encoder(
+                obs_dim, action_dim, hidden=net.encoder_hidden, latent_dim=net.latent_dim
+            )
+        self.state_dim = net.latent_dim if self.spec.encoder else obs_dim
+        self.theta = self._make_state_denoiser(cfg)
+        self.phi = self._make_reward_denoiser(cfg)
+        self.policy_key = self._policy_key()
+        self.actor = _make_actor(self.policy_key, self.state_dim, action_dim, action_spec, net.hidden)
+        qvalue = ValueOperator(
+            MLP(in_features=self.state_dim + action_dim, num_cells=[net.hidden, net.hidden],
+                out_features=1, activation_class=nn.ReLU),
+            in_keys=[self.policy_key, keys.ACTION],
+        )
+        self.sac_loss = SACLoss(
+            actor_network=self.actor,
+            qvalue_network=qvalue,
+            num_qvalue_nets=2,
+            loss_function="l2",
+            delay_qvalue=True,
+            alpha_init=1.0,
+            target_entropy=cfg.optim.target_entropy,
+            action_spec=action_spec,
+        )
+        self.sac_loss.make_value_estimator(gamma=cfg.optim.gamma)
+        _ = self.sac_loss.target_entropy  # registers its lazy buffer, so state_dicts match
+        if self.phi is not None:
+            self.sac_loss.set_keys(reward=keys.REWARD_DENOISED)
+        self.adm_state_loss = self._adm_loss(self.theta, self.spec.train_state_denoiser)
+        self.adm_reward_loss = self._adm_loss(self.phi, self.spec.train_reward_denoiser)
+        self.bisim_loss = self._make_bisim_loss(cfg)
+
+    # ------------------------------------------------------------------ builders
+    def _policy_key(self) -> str:
+        if self.theta is not None:
+            return keys.STATE
+        return keys.STATE_NOISY if self.spec.encoder else keys.OBSERVATION
+
+    def _denoiser(self, cfg, *, x_dim: int, in_key, out_key, train: bool) -> AsyncDiffusionDenoiser:
+        adm = cfg.adm
+        guidance_dim = self.state_dim + self.action_dim
+        if adm.network == "unet":
+            network: nn.Module = UNet1DScoreNet(x_dim=x_dim, guidance_dim=guidance_dim)
+        else:
+            network = ResidualMLPScoreNet(x_dim=x_dim, guidance_dim=guidance_dim, hidden_dim=adm.hidden)
+        delta = adm.delta if train else 0
+        noise_std = None
+        if delta == "auto":
+            noise_std = cfg.env.reward_noise if x_dim == 1 else cfg.env.obs_noise
+        return AsyncDiffusionDenoiser(
+            network=network,
+            schedule=NoiseSchedule(num_steps=adm.num_steps),
+            in_key=in_key,
+            guidance_keys=(keys.PREV_STATE, keys.PREV_ACTION),
+            out_key=out_key,
+            delta=delta,
+            noise_std=noise_std,
+            num_sampling_steps=adm.sampling_steps,
+        )
+
+    def _make_state_denoiser(self, cfg) -> AsyncDiffusionDenoiser | None:
+        kind = self.spec.state_denoiser
+        if kind is None:
+            return None
+        in_key = keys.STATE_NOISY if kind == "latent" else keys.OBSERVATION
+        return self._denoiser(
+            cfg, x_dim=self.state_dim, in_key=in_key, out_key=keys.STATE,
+            train=self.spec.train_state_denoiser,
+        )
+
+    def _make_reward_denoiser(self, cfg) -> AsyncDiffusionDenoiser | None:
+        if not self.spec.reward_denoiser:
+            return None
+        return self._denoiser(
+            cfg, x_dim=1, in_key=keys.REWARD, out_key=keys.REWARD_DENOISED,
+            train=self.spec.train_reward_denoiser,
+        )
+
+    def _adm_loss(self, denoiser, train: bool) -> ADMLoss | None:
+        if denoiser is None or not train:
+            return None
+        return ADMLoss(denoiser, asynchronous=self.spec.asynchronous)
+
+    def _make_bisim_loss(self, cfg) -> nn.Module | None:
+        if self.spec.bisim == "cadiff":
+            return BisimulationLoss(
+                self.encoder, self.theta, self.phi,
+                c_r=cfg.bisim.c_r, c_s=cfg.bisim.c_s, num_samples=cfg.bisim.num_samples,
+            )
+        if self.spec.bisim == "dbc":
+            return DBCBisimulationLoss(
+                self.encoder, latent_dim=self.state_dim, action_dim=self.action_dim,
+                gamma=cfg.optim.gamma,
+            )
+        return None
+
+    # ------------------------------------------------------------------ acting
+    def policy(self) -> TensorDictSequential:
+        """encoder -> theta -> actor (whichever exist) as one TensorDictSequential."""
+        parts = [m for m in (self.encoder, self.theta, self.actor) if m is not None]
+        return TensorDictSequential(*parts)
+
+    def module_groups(self) -> dict[str, list[nn.Parameter]]:
+        """Trainable parameters by the names used in the gradient table."""
+        groups: dict[str, list[nn.Parameter]] = {
+            "actor": list(self.sac_loss.actor_network_params.values(True, True)),
+            "qvalue": list(self.sac_loss.qvalue_network_params.values(True, True)),
+            "alpha": [self.sac_loss.log_alpha],
+        }
+        if self.encoder is not None:
+            groups["encoder"] = list(self.encoder.parameters())
+        if self.theta is not None:
+            groups["theta"] = list(self.theta.network.parameters())
+        if self.phi is not None:
+            groups["phi"] = list(self.phi.network.parameters())
+        if self.spec.bisim == "dbc":
+            groups["dbc_models"] = [
+                p for n, p in self.bisim_loss.named_parameters() if not n.startswith("encoder")
+            ]
+        return groups
+
+    # ------------------------------------------------------------------ update
+    def losses(self, batch: TensorDictBase) -> TensorDict:
+        """All loss entries of one update; each reaches only its GRADIENT_TABLE modules."""
+        out: dict[str, torch.Tensor] = {}
+        sac_td = self._sac_inputs(batch, out)
+        loss_q, _ = self.sac_loss.qvalue_v2_loss(sac_td)
+        actor_td = sac_td.clone(False)
+        actor_td.set(self.policy_key, sac_td.get(self.policy_key).detach())
+        loss_actor, meta = self.sac_loss.actor_loss(actor_td)
+        out["loss_qvalue"] = loss_q
+        out["loss_actor"] = loss_actor
+        out["loss_alpha"] = self.sac_loss.alpha_loss(meta["log_prob"]).mean()
+        return TensorDict(out, batch_size=[])
+
+    def _encode(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """s_tilde_t (with grad, for the critic) and s_tilde_{t+1} (a target: no grad)."""
+        assert self.encoder is not None
+        td_t = self.encoder(batch.select(*self.encoder.in_keys))
+        with torch.no_grad():
+            td_next = self.encoder(batch.get(keys.NEXT).select(*self.encoder.in_keys))
+        return td_t.get(keys.STATE_NOISY), td_next.get(keys.STATE_NOISY)
+
+    def _guided(self, denoiser, x: torch.Tensor, prev_state: torch.Tensor, prev_action: torch.Tensor) -> TensorDict:
+        td = TensorDict(
+            {denoiser.in_keys[0]: x, keys.PREV_STATE: prev_state, keys.PREV_ACTION: prev_action},
+            batch_size=x.shape[:-1],
+        )
+        return td
+
+    def _sac_inputs(self, batch: TensorDictBase, out: dict[str, torch.Tensor]) -> TensorDict:
+        """The (state, action, next state, reward) tensordict SACLoss reads, per variant."""
+        nxt = batch.get(keys.NEXT)
+        action = batch.get(keys.ACTION)
+        if self.encoder is not None:
+            s_t, s_next = self._encode(batch)
+        else:
+            s_t, s_next = batch.get(keys.OBSERVATION), nxt.get(keys.OBSERVATION)
+        reward_key = keys.REWARD
+        reward = nxt.get(keys.REWARD)
+        if self.theta is not None:
+            with frozen(self.theta.network):
+                td_t = self._guided(self.theta, s_t, batch.get(keys.PREV_STATE), batch.get(keys.PREV_ACTION))
+                s_hat_t = self.theta(td_t).get(keys.STATE)
+            guidance_next = self._guided(self.theta, s_next.detach(), s_hat_t.detach(), action)
+            with torch.no_grad():
+                s_hat_next = self.theta(guidance_next.clone(False)).get(keys.STATE)
+            if self.adm_state_loss is not None:
+                out["loss_adm_state"] = self.adm_state_loss(guidance_next).get("loss_adm")
+        else:
+            s_hat_t, s_hat_next = s_t, s_next
+        if self.phi is not None:
+            td_r = self._guided(self.phi, reward, s_hat_t.detach(), action)
+            with torch.no_grad():
+                reward = self.phi(td_r.clone(False)).get(keys.REWARD_DENOISED)
+            reward_key = keys.REWARD_DENOISED
+            if self.adm_reward_loss is not None:
+                out["loss_adm_reward"] = self.adm_reward_loss(td_r).get("loss_adm")
+        if self.bisim_loss is not None:
+            out.update(self._bisim(batch, s_hat_t, s_t, s_next))
+        return TensorDict(
+            {
+                self.policy_key: s_hat_t,
+                keys.ACTION: action,
+                keys.NEXT: {
+                    self.policy_key: s_hat_next.detach(),
+                    reward_key: reward,
+                    keys.DONE: nxt.get(keys.DONE),
+                    keys.TERMINATED: nxt.get(keys.TERMINATED),
+                },
+            },
+            batch_size=batch.batch_size,
+        )
+
+    def _bisim(self, batch, s_hat_t, s_t, s_next) -> dict[str, torch.Tensor]:
+        assert self.encoder is not None
+        td = batch.select(*self.encoder.in_keys, keys.ACTION)
+        if self.spec.bisim == "cadiff":
+            td.set(keys.STATE, s_hat_t.detach())
+            td.set((keys.NEXT, keys.STATE_NOISY), s_next.detach())
+            td.set((keys.NEXT, keys.REWARD), batch.get((keys.NEXT, keys.REWARD)))
+            res = self.bisim_loss(td)
+            return {k: res.get(k) for k in ("loss_bisim_state", "loss_bisim_reward")}
+        td.set((keys.NEXT, keys.REWARD), batch.get((keys.NEXT, keys.REWARD)))
+        for key in self.encoder.in_keys:
+            td.set((keys.NEXT, key), batch.get((keys.NEXT, key)))
+        res = self.bisim_loss(td)
+        return {k: res.get(k) for k in ("loss_bisim", "loss_transition", "loss_reward")}
+
+
+def _make_actor(in_key: str, state_dim: int, action_dim: int, action_spec, hidden: int) -> ProbabilisticActor:
+    net = nn.Sequential(
+        MLP(in_features=state_dim, num_cells=[hidden, hidden], out_features=2 * action_dim,
+            activation_class=nn.ReLU),
+        NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=0.1),
+    )
+    module = TensorDictModule(net, in_keys=[in_key], out_keys=["loc", "scale"])
+    return ProbabilisticActor(
+        module=module,
+        in_keys=["loc", "scale"],
+        spec=action_spec,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
+        return_log_prob=False,
+    )

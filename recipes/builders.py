@@ -1,0 +1,151 @@
+"""Shared builders of the recipe: envs, normalisation, collector, replay buffer, optimiser, logger.
+
+Every variant goes through these; baselines and ablations differ only in the
+:class:`recipes.agent.Agent` they build (``recipes/variants.py``).
+"""
+
+from __future__ import annotations
+
+import functools
+import tempfile
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import EnvBase, ObservationNorm, RewardScaling, TransformedEnv
+from torchrl.record.loggers import Logger, get_logger
+
+from cadiff_torchrl import CarryForward, encoder_transforms, keys, make_env
+from recipes.variants import VARIANT_SPECS
+
+
+@dataclass(frozen=True)
+class Normalisation:
+    """Running-normalisation statistics fitted once on random-policy frames (SPEC §2 "Units")."""
+
+    obs_loc: tuple[float, ...]
+    obs_scale: tuple[float, ...]
+    reward_scale: float
+
+
+def fit_normalisation(cfg, seed: int) -> Normalisation:
+    """Observation mean/std and reward std of ``cfg.env.norm_frames`` random (perturbed) frames."""
+    env = make_env(
+        cfg.env.name, pomdp=cfg.env.pomdp, obs_noise=cfg.env.obs_noise,
+        reward_noise=cfg.env.reward_noise, seed=seed, clean_copies=False,
+    )
+    td = env.rollout(cfg.env.norm_frames, break_when_any_done=False)
+    env.close()
+    obs = td.get(keys.OBSERVATION).double()
+    reward_std = float(td.get((keys.NEXT, keys.REWARD)).double().std().clamp_min(1e-3))
+    return Normalisation(
+        obs_loc=tuple(obs.mean(0).tolist()),
+        obs_scale=tuple(obs.std(0).clamp_min(1e-3).tolist()),
+        reward_scale=reward_std,
+    )
+
+
+def build_env(cfg, norm: Normalisation, *, seed: int, state_dim: int, action_dim: int) -> EnvBase:
+    """The perturbed POMDP of ``cfg.env`` plus what the variant's policy reads.
+
+    make_env -> observation/reward normalisation -> [history window] -> [carried guidance].
+    """
+    spec = VARIANT_SPECS[cfg.variant]
+    env = make_env(
+        cfg.env.name, pomdp=cfg.env.pomdp, obs_noise=cfg.env.obs_noise,
+        reward_noise=cfg.env.reward_noise, seed=seed, device=cfg.device,
+    )
+    assert isinstance(env, TransformedEnv)
+    env.append_transform(
+        ObservationNorm(
+            loc=torch.tensor(norm.obs_loc, dtype=torch.float32),
+            scale=torch.tensor(norm.obs_scale, dtype=torch.float32),
+            in_keys=[keys.OBSERVATION],
+            standard_normal=True,
+        )
+    )
+    env.append_transform(RewardScaling(loc=0.0, scale=norm.reward_scale, standard_normal=True))
+    if spec.encoder:
+        env = encoder_transforms(env, history=cfg.network.history)
+    if spec.state_denoiser is not None:
+        env.append_transform(CarryForward(keys.ACTION, keys.PREV_ACTION, shape=(action_dim,)))
+        env.append_transform(CarryForward(keys.STATE, keys.PREV_STATE, shape=(state_dim,)))
+    return env
+
+
+def env_factory(cfg, norm: Normalisation, *, seed: int, state_dim: int, action_dim: int):
+    """A picklable zero-argument factory (collector workers build their own env)."""
+    return functools.partial(build_env, cfg, norm, seed=seed, state_dim=state_dim, action_dim=action_dim)
+
+
+def build_collector(cfg, factory, policy, *, frames: int, init_random_frames: int, worker_seed: int):
+    """Collector (or MultiSyncCollector with ``collector.num_workers > 1``) for ``frames`` frames."""
+    common = dict(
+        policy=policy,
+        frames_per_batch=cfg.collector.frames_per_batch,
+        total_frames=frames,
+        init_random_frames=init_random_frames,
+        device=cfg.device,
+    )
+    if cfg.collector.distributed:
+        from torchrl.collectors.distributed import DistributedCollector
+
+        return DistributedCollector(
+            [factory] * cfg.collector.num_workers,
+            launcher=cfg.collector.distributed_launcher,
+            sync=True,
+            **common,
+        )
+    if cfg.collector.num_workers > 1:
+        seeds = [worker_seed + 7919 * i for i in range(cfg.collector.num_workers)]
+        factories = [functools.partial(factory.func, *factory.args, **{**factory.keywords, "seed": s})
+                     for s in seeds]
+        return MultiSyncCollector(factories, **common)
+    return Collector(factory(), auto_register_policy_transforms=False, **common)
+
+
+def build_replay_buffer(cfg) -> TensorDictReplayBuffer:
+    """Uniform replay (``LazyTensorStorage``, or memory-mapped with ``buffer.memmap``)."""
+    if cfg.buffer.memmap:
+        scratch = cfg.buffer.scratch_dir or tempfile.mkdtemp(prefix="cadiff_rb_")
+        storage = LazyMemmapStorage(cfg.buffer.size, scratch_dir=scratch)
+    else:
+        storage = LazyTensorStorage(cfg.buffer.size)
+    return TensorDictReplayBuffer(storage=storage, batch_size=cfg.buffer.batch_size)
+
+
+#: Entries written by the acting policy that the update recomputes: not stored.
+EPHEMERAL_KEYS = (keys.STATE, keys.STATE_NOISY, "loc", "scale", "collector")
+
+
+def storable(data: TensorDictBase) -> TensorDictBase:
+    """Flatten a collector batch to transitions and drop what the update recomputes."""
+    data = data.reshape(-1)
+    return data.exclude(*EPHEMERAL_KEYS, *[(keys.NEXT, k) for k in EPHEMERAL_KEYS])
+
+
+def build_optimizer(agent, lr: float) -> torch.optim.Optimizer:
+    """One Adam over every trainable group (all learning rates are 3e-4 in the paper)."""
+    seen: set[int] = set()
+    groups = []
+    for name, params in agent.module_groups().items():
+        unique = [p for p in params if id(p) not in seen and p.requires_grad]
+        seen.update(id(p) for p in unique)
+        if unique:
+            groups.append({"params": unique, "lr": lr, "name": name})
+    return torch.optim.Adam(groups)
+
+
+def build_logger(cfg, exp_name: str, log_dir: str) -> Logger:
+    logger = get_logger(cfg.logger.backend, logger_name=log_dir, experiment_name=exp_name)
+    assert logger is not None
+    return logger
+
+
+def seed_everything(seed: int) -> None:
+    """The one place randomness is seeded (library code takes generators)."""
+    torch.manual_seed(seed)
+    np.random.seed(seed)

@@ -1,0 +1,253 @@
+"""Train SAC on the denoised causal state of a perturbed POMDP (CaDiff, SPEC §4-5).
+
+    python recipes/sac_cadiff.py                                  # default: Hopper-P, noise 0.5
+    python recipes/sac_cadiff.py preset=pendulum variant=sac       # fast CPU sanity run
+    python recipes/sac_cadiff.py env.name=AntBulletEnv-v0 env.pomdp=V variant=dbc
+    python recipes/sac_cadiff.py -m variant=cadiff,sac seed=0,1,2  # a sweep
+
+Training runs in *segments* of ``checkpoint.every_frames`` frames. Each segment starts
+a fresh collector on an env seeded by ``(seed, segment)``, so a run resumed from a
+periodic checkpoint replays exactly what an uninterrupted run does (docs/recipe.md).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+if __package__ in (None, ""):  # run as a script: make `recipes` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import SoftUpdate
+from tqdm import tqdm
+
+from cadiff_torchrl import keys
+from recipes import checkpoint
+from recipes.agent import Agent
+from recipes.builders import (
+    Normalisation,
+    build_collector,
+    build_env,
+    build_logger,
+    build_optimizer,
+    build_replay_buffer,
+    env_factory,
+    fit_normalisation,
+    seed_everything,
+    storable,
+)
+from recipes.config import PRESETS, Config, register_configs, validate
+
+#: Seed offsets: normalisation frames and each collection segment get their own streams.
+_NORM_SEED_OFFSET, _SEGMENT_SEED_STRIDE = 20_000, 1_000
+
+
+def make_config(preset: str = "default", overrides: list[str] | None = None) -> DictConfig:
+    """The config ``python recipes/sac_cadiff.py preset=<preset> <overrides>`` would get."""
+    cfg = OmegaConf.structured(Config)
+    cfg = OmegaConf.merge(cfg, PRESETS[preset], OmegaConf.from_dotlist(overrides or []))
+    return cfg
+
+
+class Trainer:
+    """One run: the agent, its optimiser, replay buffer, logger and counters."""
+
+    def __init__(self, cfg: DictConfig) -> None:
+        validate(cfg)
+        self.cfg = cfg
+        seed_everything(cfg.seed)
+        torch.set_num_threads(cfg.threads)
+        exp_name = cfg.logger.exp_name or f"{cfg.variant}_{cfg.env.name}_{cfg.env.pomdp}_s{cfg.seed}"
+        self.exp_dir = Path(cfg.logger.log_dir) / exp_name
+        self.ckpt_path = self.exp_dir / "checkpoint.pt"
+        resume_state = torch.load(cfg.resume, weights_only=True) if cfg.resume else None
+        if resume_state is not None:
+            self.norm = Normalisation(**resume_state["norm"])
+        else:
+            self.norm = fit_normalisation(cfg, cfg.seed + _NORM_SEED_OFFSET)
+        probe = build_env(cfg, self.norm, seed=cfg.seed, state_dim=1, action_dim=1)
+        obs_dim = probe.observation_spec[keys.OBSERVATION].shape[-1]
+        action_spec = probe.action_spec
+        probe.close()
+        self.agent = Agent(cfg, obs_dim=obs_dim, action_dim=action_spec.shape[-1], action_spec=action_spec)
+        self.agent.to(cfg.device)
+        self.optimizer = build_optimizer(self.agent, cfg.optim.lr)
+        self.target_updater = SoftUpdate(self.agent.sac_loss, tau=cfg.optim.tau)
+        self.buffer = build_replay_buffer(cfg)
+        self.loss_fn = torch.compile(self.agent.losses) if cfg.compile else self.agent.losses
+        self.identity = {
+            "variant": cfg.variant, "env": cfg.env.name, "pomdp": cfg.env.pomdp,
+            "obs_dim": obs_dim, "action_dim": action_spec.shape[-1], "state_dim": self.agent.state_dim,
+        }
+        self.frames = self.updates = self.segment = 0
+        self.update_credit = 0.0
+        self.last_eval_frame = 0
+        self.history: list[dict[str, float]] = []
+        if cfg.resume:
+            self._restore(checkpoint.load(cfg.resume, self.identity, self.buffer))
+        self.logger = build_logger(cfg, exp_name, str(Path(cfg.logger.log_dir)))
+
+    # ------------------------------------------------------------------ state
+    def state(self) -> dict[str, Any]:
+        return {
+            "identity": self.identity,
+            "agent": self.agent.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "counters": {"frames": self.frames, "updates": self.updates, "segment": self.segment,
+                         "last_eval_frame": self.last_eval_frame},
+            "update_credit": self.update_credit,
+            "rng_torch": torch.get_rng_state(),
+            "norm": asdict(self.norm),
+            "has_buffer": bool(self.cfg.checkpoint.save_buffer),
+        }
+
+    def _restore(self, state: dict[str, Any]) -> None:
+        self.agent.load_state_dict(state["agent"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        counters = state["counters"]
+        self.frames, self.updates = counters["frames"], counters["updates"]
+        self.segment, self.last_eval_frame = counters["segment"], counters["last_eval_frame"]
+        self.update_credit = float(state["update_credit"])
+        torch.set_rng_state(state["rng_torch"])
+
+    def save_checkpoint(self) -> None:
+        buffer = self.buffer if self.cfg.checkpoint.save_buffer else None
+        checkpoint.save(self.ckpt_path, self.state(), buffer)
+
+    # ------------------------------------------------------------------ update
+    def update(self) -> dict[str, float]:
+        batch = self.buffer.sample().to(self.cfg.device)
+        losses = self.loss_fn(batch)
+        total = torch.zeros((), device=batch.device)
+        for name, value in losses.items():
+            if not torch.isfinite(value):
+                raise FloatingPointError(f"{name} is {value.item()} at frame {self.frames}: stopping")
+            weight = self.cfg.bisim.weight if name.startswith("loss_bisim") else 1.0
+            total = total + weight * value
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        params = [p for g in self.optimizer.param_groups for p in g["params"]]
+        torch.nn.utils.clip_grad_norm_(params, self.cfg.optim.max_grad_norm)
+        self.optimizer.step()
+        self.target_updater.step()
+        self.updates += 1
+        return {k: float(v.detach()) for k, v in losses.items()}
+
+    # ------------------------------------------------------------------ eval
+    def evaluate(self) -> dict[str, float]:
+        """Deterministic episodes on an env with its own seed: clean and perturbed returns."""
+        cfg = self.cfg
+        env = build_env(cfg, self.norm, seed=cfg.seed + cfg.eval.seed_offset + self.frames,
+                        state_dim=self.agent.state_dim, action_dim=self.identity["action_dim"])
+        policy = self.agent.policy()
+        clean, perturbed = [], []
+        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+            for _ in range(cfg.eval.episodes):
+                td = env.rollout(cfg.eval.max_steps, policy, break_when_any_done=True)
+                clean.append(float(td[keys.NEXT, "episode_reward_clean"][-1].sum()))
+                perturbed.append(float(td[keys.NEXT, "episode_reward"][-1].sum()))
+        env.close()
+        return {"eval/return_clean": sum(clean) / len(clean),
+                "eval/return_perturbed": sum(perturbed) / len(perturbed)}
+
+    # ------------------------------------------------------------------ loop
+    def segment_frames(self) -> int:
+        every = self.cfg.checkpoint.every_frames or self.cfg.collector.total_frames
+        return min(every, self.cfg.collector.total_frames - self.frames)
+
+    def run(self) -> dict[str, float]:
+        cfg = self.cfg
+        pbar = tqdm(total=cfg.collector.total_frames, initial=self.frames, disable=not cfg.logger.progress_bar,
+                    desc=f"{cfg.variant} {cfg.env.name}", dynamic_ncols=True)
+        start, start_frames = time.perf_counter(), self.frames
+        metrics: dict[str, float] = {}
+        try:
+            while self.frames < cfg.collector.total_frames:
+                stopped = self._run_segment(pbar, metrics)
+                if cfg.checkpoint.every_frames:
+                    self.save_checkpoint()
+                if stopped:
+                    break
+        except KeyboardInterrupt:
+            self.save_checkpoint()
+            pbar.write(f"interrupted at frame {self.frames}: checkpoint {self.ckpt_path}")
+            raise
+        finally:
+            pbar.close()
+        elapsed = time.perf_counter() - start
+        summary = {"frames": self.frames, "updates": self.updates,
+                   "fps": (self.frames - start_frames) / max(elapsed, 1e-9), **metrics}
+        print("summary: " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                                      for k, v in summary.items()))
+        return summary
+
+    def _run_segment(self, pbar, metrics: dict[str, float]) -> bool:
+        cfg = self.cfg
+        seed = cfg.seed + _SEGMENT_SEED_STRIDE * (self.segment + 1)
+        factory = env_factory(cfg, self.norm, seed=seed, state_dim=self.agent.state_dim,
+                              action_dim=self.identity["action_dim"])
+        collector = build_collector(
+            cfg, factory, self.agent.policy(), frames=self.segment_frames(),
+            init_random_frames=max(0, cfg.collector.init_random_frames - self.frames), worker_seed=seed,
+        )
+        stopped = False
+        try:
+            for data in collector:
+                self._after_batch(data, metrics)
+                pbar.update(data.numel())
+                pbar.set_postfix({k.split("/")[-1]: f"{v:.3g}" for k, v in metrics.items()}, refresh=False)
+                if cfg.stop_after_frames and self.frames >= cfg.stop_after_frames:
+                    stopped = True
+                    break
+        finally:
+            collector.shutdown()
+        self.segment += 1
+        return stopped
+
+    def _after_batch(self, data: TensorDict, metrics: dict[str, float]) -> None:
+        cfg = self.cfg
+        self.buffer.extend(storable(data))
+        self.frames += data.numel()
+        if self.frames >= cfg.collector.init_random_frames:
+            self.update_credit += data.numel() * cfg.optim.utd_ratio
+            n = math.floor(self.update_credit)
+            self.update_credit -= n
+            sums: dict[str, float] = {}
+            for _ in range(n):
+                for k, v in self.update().items():
+                    sums[k] = sums.get(k, 0.0) + v
+            for k, v in sums.items():
+                metrics[f"train/{k}"] = v / max(n, 1)
+        if self.frames - self.last_eval_frame >= cfg.eval.every_frames or self.frames >= cfg.collector.total_frames:
+            self.last_eval_frame = self.frames
+            metrics.update(self.evaluate())
+        for name, value in metrics.items():
+            self.logger.log_scalar(name, value, step=self.frames)
+        self.history.append({"frames": self.frames, **metrics})
+
+
+def main(cfg: DictConfig) -> dict[str, float]:
+    """Train one run of ``cfg``; returns the final summary (frames, updates, fps, last metrics)."""
+    trainer = Trainer(cfg)
+    return trainer.run()
+
+
+register_configs()
+
+
+@hydra.main(version_base=None, config_name="config")
+def _cli(cfg: DictConfig) -> None:
+    main(cfg)
+
+
+if __name__ == "__main__":
+    _cli()
