@@ -137,6 +137,25 @@ def _step(loss: nn.Module, td: TensorDict) -> Callable[[], None]:
     return run
 
 
+class _NoModuleTracker:
+    """Counts everything under "Global": TorchRL's TensorDictParams modules break the
+    default module tracker (they refuse ``bool()``)."""
+
+    parents = frozenset({"Global"})
+
+    def __enter__(self) -> _NoModuleTracker:
+        return self
+
+    def __exit__(self, *args: object) -> None:
+        return None
+
+
+def _flop_counter() -> FlopCounterMode:
+    counter = FlopCounterMode(display=False)
+    counter.mod_tracker = _NoModuleTracker()  # type: ignore[assignment]
+    return counter
+
+
 def _measure(fn: Callable[[], None], repeats: int) -> tuple[float, float, float]:
     for _ in range(3):
         fn()
@@ -145,7 +164,7 @@ def _measure(fn: Callable[[], None], repeats: int) -> tuple[float, float, float]
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    counter = FlopCounterMode(display=False)
+    counter = _flop_counter()
     with counter:
         fn()
     q = statistics.quantiles(times, n=4)

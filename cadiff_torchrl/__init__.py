@@ -19,6 +19,10 @@ from cadiff_torchrl.envs.transforms import (
     UniformNoise,
 )
 # --- diffusion (issue 3) ---
+from cadiff_torchrl.diffusion.denoiser import AsyncDiffusionDenoiser
+from cadiff_torchrl.diffusion.networks import ResidualMLPScoreNet, UNet1DScoreNet
+from cadiff_torchrl.diffusion.schedule import NoiseSchedule
+from cadiff_torchrl.objectives.adm import ADMLoss
 # --- bisimulation (issue 4) ---
 from cadiff_torchrl.bisim.tabular import bisimulation_metric, policy_evaluation, value_iteration
 from cadiff_torchrl.bisim.wasserstein import (

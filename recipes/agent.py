@@ -26,6 +26,7 @@ from cadiff_torchrl import (
     AsyncDiffusionDenoiser,
     BisimulationLoss,
     DBCBisimulationLoss,
+    GaussianTransitionModel,
     NoiseSchedule,
     ResidualMLPScoreNet,
     UNet1DScoreNet,
@@ -139,15 +140,30 @@ class Agent(nn.Module):
             return None
         return ADMLoss(denoiser, asynchronous=self.spec.asynchronous)
 
+    def _cadiff_bisim_terms(self) -> tuple[str, ...]:
+        """The CaDiff bisimulation terms that are not identically zero.
+
+        The target is conditioned on s_hat_t, the prediction on zeta(o_t). With theta the
+        identity (no_obs_denoise) s_hat_t == zeta(o_t) and both terms vanish; with phi the
+        identity (no_reward_denoise) phi ignores its guidance and the reward term vanishes.
+        """
+        if self.spec.bisim != "cadiff" or not self.spec.train_state_denoiser:
+            return ()
+        if not self.spec.train_reward_denoiser:
+            return ("loss_bisim_state",)
+        return ("loss_bisim_state", "loss_bisim_reward")
+
     def _make_bisim_loss(self, cfg) -> nn.Module | None:
-        if self.spec.bisim == "cadiff":
+        if self._cadiff_bisim_terms():
             return BisimulationLoss(
                 self.encoder, self.theta, self.phi,
                 c_r=cfg.bisim.c_r, c_s=cfg.bisim.c_s, num_samples=cfg.bisim.num_samples,
             )
         if self.spec.bisim == "dbc":
             return DBCBisimulationLoss(
-                self.encoder, latent_dim=self.state_dim, action_dim=self.action_dim,
+                self.encoder,
+                GaussianTransitionModel(latent_dim=self.state_dim, action_dim=self.action_dim),
+                nn.Linear(self.state_dim, 1),
                 gamma=cfg.optim.gamma,
             )
         return None
@@ -172,9 +188,8 @@ class Agent(nn.Module):
         if self.phi is not None:
             groups["phi"] = list(self.phi.network.parameters())
         if self.spec.bisim == "dbc":
-            groups["dbc_models"] = [
-                p for n, p in self.bisim_loss.named_parameters() if not n.startswith("encoder")
-            ]
+            groups["dbc_transition"] = list(self.bisim_loss.transition_model.parameters())
+            groups["dbc_reward"] = list(self.bisim_loss.reward_model.parameters())
         return groups
 
     # ------------------------------------------------------------------ update
@@ -258,7 +273,7 @@ class Agent(nn.Module):
             td.set((keys.NEXT, keys.STATE_NOISY), s_next.detach())
             td.set((keys.NEXT, keys.REWARD), batch.get((keys.NEXT, keys.REWARD)))
             res = self.bisim_loss(td)
-            return {k: res.get(k) for k in ("loss_bisim_state", "loss_bisim_reward")}
+            return {k: res.get(k) for k in self._cadiff_bisim_terms()}
         td.set((keys.NEXT, keys.REWARD), batch.get((keys.NEXT, keys.REWARD)))
         for key in self.encoder.in_keys:
             td.set((keys.NEXT, key), batch.get((keys.NEXT, key)))

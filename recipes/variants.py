@@ -25,7 +25,8 @@ VARIANT_SPECS: dict[str, VariantSpec] = {
     "dmbp": VariantSpec(False, "raw", True, False, False, None, asynchronous=False),
     "dbc": VariantSpec(True, None, False, False, False, "dbc"),
     "no_bisim": VariantSpec(True, "latent", True, True, True, None),
-    # theta / phi as the identity (delta = 0): the bisimulation term they feed is then zero.
+    # theta / phi as the identity (delta = 0). The bisimulation terms that then vanish
+    # identically are not computed (Agent._cadiff_bisim_terms; docs/recipe.md).
     "no_obs_denoise": VariantSpec(True, "latent", False, True, True, "cadiff"),
     "no_reward_denoise": VariantSpec(True, "latent", True, True, False, "cadiff"),
 }
@@ -41,6 +42,6 @@ GRADIENT_TABLE: dict[str, frozenset[str]] = {
     "loss_bisim_reward": frozenset({"encoder"}),
     # DBC (Zhang et al. 2021): the metric and the model losses shape the encoder too.
     "loss_bisim": frozenset({"encoder"}),
-    "loss_transition": frozenset({"encoder", "dbc_models"}),
-    "loss_reward": frozenset({"encoder", "dbc_models"}),
+    "loss_transition": frozenset({"encoder", "dbc_transition"}),
+    "loss_reward": frozenset({"encoder", "dbc_transition", "dbc_reward"}),
 }

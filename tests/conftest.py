@@ -1,9 +1,14 @@
-"""Shared fixtures: small, real environments."""
+"""Shared test setup: seeded global RNG, and the repository root importable (for ``recipes``)."""
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import pytest
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 @pytest.fixture(autouse=True)

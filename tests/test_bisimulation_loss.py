@@ -237,3 +237,82 @@ def test_real_async_diffusion_denoisers_give_encoder_only_gradients():
         grads = _named_grads(loss_module, out[loss_key])
         for name, has_grad in grads.items():
             assert has_grad == name.startswith("encoder."), (loss_key, name)
+
+
+@pytest.mark.slow
+def test_encoder_keeps_spread_on_hopper_p_batches():
+    """No collapse: 300 updates of zeta with L_BS + L_BR + a TD critic keep s_tilde spread."""
+    from cadiff_torchrl.bisim.encoder import encode_transitions, encoder_transforms, make_encoder
+    from cadiff_torchrl.diffusion.denoiser import AsyncDiffusionDenoiser
+    from cadiff_torchrl.diffusion.networks import ResidualMLPScoreNet
+    from cadiff_torchrl.diffusion.schedule import NoiseSchedule
+    from cadiff_torchrl.envs.factory import make_env
+    from cadiff_torchrl.objectives.adm import ADMLoss
+
+    torch.manual_seed(0)
+    env = make_env("HopperBulletEnv-v0", pomdp="P", obs_noise=0.5, reward_noise=0.5, seed=0)
+    env = encoder_transforms(env, history=4)
+    data = env.rollout(1024, break_when_any_done=False).reshape(-1)  # random actions
+    env.close()
+    obs_dim, act_dim, latent = 9, 3, 8
+    encoder = make_encoder(obs_dim, act_dim, hidden=32, latent_dim=latent)
+    schedule = NoiseSchedule(num_steps=500)
+    denoisers = [
+        AsyncDiffusionDenoiser(
+            network=ResidualMLPScoreNet(x_dim=dim, guidance_dim=latent + act_dim, hidden_dim=32),
+            schedule=schedule,
+            in_key=x_key,
+            guidance_keys=(keys.STATE, keys.ACTION),
+            out_key=out_key,
+            delta=2,
+        )
+        for x_key, out_key, dim in (
+            ((keys.NEXT, keys.STATE_NOISY), "theta_out", latent),
+            ((keys.NEXT, keys.REWARD), "phi_out", 1),
+        )
+    ]
+    bisim = BisimulationLoss(encoder, *denoisers, c_r=0.4, c_s=0.5)
+    adm = [ADMLoss(d, generator=torch.Generator().manual_seed(i)) for i, d in enumerate(denoisers)]
+    critic = nn.Sequential(nn.Linear(latent + act_dim, 64), nn.ReLU(), nn.Linear(64, 1))
+    params = [*encoder.parameters(), *critic.parameters()]
+    params += [p for d in denoisers for p in d.parameters()]
+    opt = torch.optim.Adam(params, lr=3e-4)
+    gen = torch.Generator().manual_seed(0)
+
+    def spread() -> torch.Tensor:
+        with torch.no_grad():
+            return encoder(data.select(keys.HISTORY).copy())[keys.STATE_NOISY].std(0)
+
+    initial = spread()
+    for _ in range(300):
+        batch = data[torch.randint(0, data.shape[0], (128,), generator=gen)]
+        z, z_next = encode_transitions(encoder, batch)
+        window = batch[keys.HISTORY]
+        prev_action = window[:, -1, obs_dim : obs_dim + act_dim]
+        with torch.no_grad():  # s_hat_t: theta on s_tilde_t guided by (s_tilde_t, a_{t-1})
+            s_hat = denoisers[0].denoise(z.detach(), torch.cat([z.detach(), prev_action], -1))
+        action, reward = batch[keys.ACTION], batch[keys.NEXT, keys.REWARD]
+        td = TensorDict(
+            {
+                keys.HISTORY: window,
+                keys.STATE: s_hat,
+                keys.ACTION: action,
+                keys.NEXT: {keys.STATE_NOISY: z_next.detach(), keys.REWARD: reward},
+            },
+            batch_size=[128],
+        )
+        q = critic(torch.cat([z, action], -1))
+        with torch.no_grad():
+            q_next = critic(torch.cat([z_next, action], -1))  # critic-style grounding term
+        loss_critic = (q - reward - 0.99 * q_next).pow(2).mean()
+        out = bisim(td)
+        loss = out["loss_bisim_state"] + out["loss_bisim_reward"] + loss_critic
+        loss = loss + sum(a(td)["loss_adm"] for a in adm)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    final = spread()
+    print(f"per-dim std of s_tilde: initial {initial.tolist()}, final {final.tolist()}")
+    # Floor: every latent dim keeps a batch std >= 0.1 (the LayerNorm head has RMS 1 per
+    # sample, so a collapsed encoder would give ~0 across the batch).
+    assert (final > 0.1).all(), final

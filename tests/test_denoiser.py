@@ -134,6 +134,15 @@ def test_non_finite_inputs_raise(bad, key):
 
 
 # ------------------------------------------------------ denoising capability
+@pytest.fixture
+def one_thread():
+    # Small nets: intra-op threads only add contention on a shared 2-core runner.
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
 def _manifold_batch(n: int, gen: torch.Generator, std: float) -> tuple[TensorDict, torch.Tensor]:
     """Points on a closed curve embedded in 12 dims (unit per-dim scale), guided by the past.
 
@@ -177,14 +186,14 @@ def _train_and_score(
     return (out - x0).pow(2).mean().item() / perturbed, den.delta
 
 
-def test_mlp_adm_halves_the_perturbation_mse_at_std_half():
+def test_mlp_adm_halves_the_perturbation_mse_at_std_half(one_thread):
     torch.manual_seed(0)
     net = ResidualMLPScoreNet(x_dim=X_DIM, guidance_dim=S_DIM + A_DIM, hidden_dim=64)
     ratio, _ = _train_and_score(net, delta="auto", std=0.5, steps=300, batch=256)
     assert ratio <= 0.5  # measured about 0.19
 
 
-def test_unet_adm_halves_the_perturbation_mse_at_std_half():
+def test_unet_adm_halves_the_perturbation_mse_at_std_half(one_thread):
     torch.manual_seed(0)
     net = UNet1DScoreNet(x_dim=X_DIM, guidance_dim=S_DIM + A_DIM, channels=(8, 16))
     ratio, _ = _train_and_score(net, delta="auto", std=0.5, steps=300, batch=128)
@@ -192,7 +201,7 @@ def test_unet_adm_halves_the_perturbation_mse_at_std_half():
 
 
 @pytest.mark.slow
-def test_auto_delta_lies_in_best_range_of_a_sweep():
+def test_auto_delta_lies_in_best_range_of_a_sweep(one_thread):
     ratios = {}
     auto = NoiseSchedule().delta_for_std(0.5)
     for delta in (15, 35, auto, 120, 200):

@@ -22,7 +22,18 @@ from torchrl.envs import EnvBase, TransformedEnv
 from cadiff_torchrl import keys
 from cadiff_torchrl.bisim.history import HistoryWindow, history_row_dim, is_clean
 
-__all__ = ["WindowGRUEncoder", "encode_transitions", "encoder_transforms", "make_encoder"]
+__all__ = [
+    "DEFAULT_HISTORY",
+    "WindowGRUEncoder",
+    "encode_transitions",
+    "encoder_transforms",
+    "make_encoder",
+]
+
+#: Default window length H: on Pendulum-P a 16-step window recovers the hidden angular
+#: velocity with R^2 0.996 (noise 0.1) / 0.947 (noise 0.5); H = 8 gives 0.990 / 0.833
+#: (benchmarks/bench_encoder.py, docs/encoder.md).
+DEFAULT_HISTORY = 16
 
 
 def _check_positive_int(name: str, value: int) -> None:
@@ -165,7 +176,7 @@ def make_encoder(
 def encoder_transforms(
     env: EnvBase,
     *,
-    history: int,
+    history: int = DEFAULT_HISTORY,
     observation_key: NestedKey = keys.OBSERVATION,
     action_key: NestedKey = keys.ACTION,
     out_key: NestedKey = keys.HISTORY,
@@ -177,7 +188,7 @@ def encoder_transforms(
 
     Args:
         env: the (perturbed) environment.
-        history: window length ``H``.
+        history: window length ``H`` (default :data:`DEFAULT_HISTORY`).
         observation_key: observation entry to stack.
         action_key: action entry to stack (as the previous action).
         out_key: window entry, ``keys.HISTORY`` by default.

@@ -1,0 +1,224 @@
+"""Tests for cadiff_torchrl.objectives.adm.ADMLoss."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from cadiff_torchrl import keys
+from cadiff_torchrl.diffusion.denoiser import AsyncDiffusionDenoiser
+from cadiff_torchrl.diffusion.networks import ResidualMLPScoreNet, UNet1DScoreNet
+from cadiff_torchrl.diffusion.schedule import NoiseSchedule
+from cadiff_torchrl.objectives.adm import ADMLoss
+
+
+@pytest.fixture
+def one_thread():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def _randomised(net: nn.Module) -> nn.Module:
+    # Zero-initialised output layers would hide gradients of the inner layers.
+    with torch.no_grad():
+        for name, p in net.named_parameters():
+            if name.startswith(("out.", "conv_out.")):
+                p.normal_(0.0, 0.3)
+    return net
+
+
+def _denoiser(net_cls=ResidualMLPScoreNet, delta: int = 10) -> AsyncDiffusionDenoiser:
+    kwargs = {"hidden_dim": 16} if net_cls is ResidualMLPScoreNet else {"channels": (8,)}
+    net = _randomised(net_cls(x_dim=4, guidance_dim=6, **kwargs))
+    return AsyncDiffusionDenoiser(network=net, schedule=NoiseSchedule(), delta=delta)
+
+
+def _td(*batch: int) -> TensorDict:
+    return TensorDict(
+        {
+            keys.STATE_NOISY: torch.randn(*batch, 4),
+            keys.PREV_STATE: torch.randn(*batch, 4),
+            keys.PREV_ACTION: torch.randn(*batch, 2),
+            keys.OBSERVATION_CLEAN: torch.randn(*batch, 4),  # present, never read
+        },
+        list(batch),
+    )
+
+
+@pytest.mark.parametrize("net_cls", [ResidualMLPScoreNet, UNet1DScoreNet])
+@pytest.mark.parametrize("batch", [(16,), (4, 5)])
+def test_input_unchanged_outputs_finite_and_terms_sum(net_cls, batch):
+    loss_fn, td = ADMLoss(_denoiser(net_cls)), _td(*batch)
+    before = td.clone()
+    out = loss_fn(td)
+    assert (td == before).all()
+    assert set(td.keys()) == set(before.keys())
+    for key in ("loss_adm", "adm_term_a", "adm_term_b"):
+        assert out[key].shape == () and math.isfinite(out[key].item())
+    assert out["loss_adm"].item() == pytest.approx(
+        out["adm_term_a"].item() + out["adm_term_b"].item(), rel=1e-6
+    )
+    assert not out["adm_term_a"].requires_grad and not out["adm_term_b"].requires_grad
+
+
+def test_gradients_reach_every_network_parameter_and_nothing_else():
+    den = _denoiser()
+    encoder = nn.Linear(3, 4)  # an upstream module producing x and the guidance
+    td = _td(32)
+    obs = torch.randn(32, 3)
+    td.set(keys.STATE_NOISY, encoder(obs))
+    td.set(keys.PREV_STATE, encoder(obs + 1))
+    ADMLoss(den)(td)["loss_adm"].backward()
+    for name, p in den.network.named_parameters():
+        assert p.grad is not None and p.grad.abs().max().item() > 0.0, name
+    for name, p in encoder.named_parameters():
+        assert p.grad is None, name
+    assert [n for n, _ in den.named_parameters() if not n.startswith("network.")] == []
+
+
+def test_no_guidance_dropout_leaves_null_token_without_gradient():
+    den = _denoiser()
+    ADMLoss(den, guidance_dropout=0.0)(_td(32))["loss_adm"].backward()
+    grad = den.network.cond.null_token.grad
+    assert grad is None or grad.abs().max().item() == 0.0
+
+
+def test_full_guidance_dropout_leaves_guidance_projection_without_gradient():
+    den = _denoiser()
+    ADMLoss(den, guidance_dropout=1.0)(_td(32))["loss_adm"].backward()
+    # eps_hat (no grad) uses the guidance; the regressed predictions all use the null token
+    assert den.network.cond.guidance_proj.weight.grad.abs().max().item() < 1e-12
+    assert den.network.cond.null_token.grad.abs().max().item() > 0.0
+
+
+def test_same_generator_seed_gives_identical_loss_and_different_seed_differs():
+    den, td = _denoiser(), _td(16)
+    run = lambda s: ADMLoss(den, generator=torch.Generator().manual_seed(s))(td)  # noqa: E731
+    assert run(3)["loss_adm"].item() == run(3)["loss_adm"].item()
+    assert run(3)["loss_adm"].item() != run(4)["loss_adm"].item()
+
+
+def test_set_keys_reads_renamed_entries():
+    den, td = _denoiser(), _td(16)
+    expected = ADMLoss(den, generator=torch.Generator().manual_seed(0))(td)["loss_adm"]
+    renamed = TensorDict(
+        {
+            ("next", "x"): td[keys.STATE_NOISY],
+            "s": td[keys.PREV_STATE],
+            "a": td[keys.PREV_ACTION],
+        },
+        [16],
+    )
+    loss_fn = ADMLoss(den, generator=torch.Generator().manual_seed(0))
+    loss_fn.set_keys(x=("next", "x"), guidance=["s", "a"])
+    assert loss_fn.in_keys == [("next", "x"), "s", "a"]
+    assert loss_fn(renamed)["loss_adm"].item() == expected.item()
+    with pytest.raises(ValueError, match="not an accepted"):
+        loss_fn.set_keys(reward="r")
+
+
+def test_plain_objective_has_no_term_a():
+    out = ADMLoss(_denoiser(), asynchronous=False)(_td(16))
+    assert out["adm_term_a"].item() == 0.0
+    assert out["loss_adm"].item() == out["adm_term_b"].item() > 0.0
+
+
+def test_delta_at_last_step_has_no_term_b():
+    out = ADMLoss(_denoiser(delta=500))(_td(8))
+    assert out["adm_term_b"].item() == 0.0 and out["adm_term_a"].item() > 0.0
+
+
+def test_term_b_prediction_weight_is_in_unit_interval_and_vanishes_near_delta():
+    loss_fn = ADMLoss(_denoiser(delta=40), generator=torch.Generator().manual_seed(0))
+    _, k, c, _ = loss_fn._term_b_inputs(torch.randn(4096, 4), 40)
+    assert bool(((c > 0) & (c <= 1)).all())
+    assert int(k.min()) == 41 and int(k.max()) == 500
+    ab = NoiseSchedule().abar64
+    expected = math.sqrt(1 - ab[41] / ab[40]) / math.sqrt(1 - ab[41])  # sigma_{41|40}/sigma_41
+    torch.testing.assert_close(c[k == 41], torch.full_like(c[k == 41], expected))
+    assert expected < 0.25  # the unweighted eps-target eps'/c would be > 4x unit noise
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_non_finite_inputs_raise(bad):
+    td = _td(8)
+    td[keys.PREV_STATE][0, 0] = bad
+    with pytest.raises(ValueError, match="NaN or inf"):
+        ADMLoss(_denoiser())(td)
+
+
+def test_guidance_dimension_mismatch_raises():
+    td = _td(8).set(keys.PREV_ACTION, torch.randn(8, 5))
+    with pytest.raises(ValueError, match="last dim 6"):
+        ADMLoss(_denoiser())(td)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [({"k0": 0}, "k0"), ({"k0": 501}, "k0"), ({"guidance_dropout": 1.5}, "guidance_dropout")],
+)
+def test_bad_constructor_arguments_raise(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        ADMLoss(_denoiser(), **kwargs)
+
+
+def test_non_denoiser_raises_type_error():
+    with pytest.raises(TypeError, match="AsyncDiffusionDenoiser"):
+        ADMLoss(nn.Linear(2, 2))  # type: ignore[arg-type]
+
+
+# ------------------------------------------------------------ score matching
+MU, S0, DELTA = 0.4, 0.6, 40
+
+
+def _fit_1d_gaussian(*, asynchronous: bool, k0: int, steps: int = 800) -> nn.Module:
+    """Train on perturbed 1-D data ``x = x0 + std eps`` with ``x0 ~ N(MU, S0^2)``."""
+    torch.manual_seed(0)
+    sched = NoiseSchedule()
+    std = sched.noise_to_signal(DELTA)  # the perturbation is exactly delta forward steps
+    gen = torch.Generator().manual_seed(0)
+    net = ResidualMLPScoreNet(x_dim=1, guidance_dim=0, hidden_dim=64)
+    den = AsyncDiffusionDenoiser(network=net, schedule=sched, guidance_keys=(), delta=DELTA)
+    loss_fn = ADMLoss(den, asynchronous=asynchronous, k0=k0, generator=gen)
+    opt = torch.optim.Adam(net.parameters(), lr=2e-3)
+    lr_decay = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    for _ in range(steps):
+        x = MU + S0 * torch.randn(512, 1, generator=gen) + std * torch.randn(512, 1, generator=gen)
+        loss = loss_fn(TensorDict({keys.STATE_NOISY: x}, [512]))["loss_adm"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        lr_decay.step()
+    return net
+
+
+def _max_eps_error(net: nn.Module, k: int, var0: float) -> float:
+    """Max |eps_theta - eps*| on +-2 marginal std, ``eps* = -sqrt(1 - abar_k) score``."""
+    ab = NoiseSchedule().abar64[k]
+    mean, var = math.sqrt(ab) * MU, ab * var0 + 1 - ab  # closed-form Gaussian marginal
+    xs = mean + math.sqrt(var) * torch.linspace(-2, 2, 41).unsqueeze(-1)
+    eps_true = math.sqrt(1 - ab) * (xs - mean) / var
+    with torch.no_grad():
+        eps = net(xs, torch.full((41,), k))
+    return (eps - eps_true).abs().max().item()
+
+
+def test_term_b_learns_the_clean_data_marginal_score_from_perturbed_data(one_thread):
+    # k0 = K confines term A to k = K, so k in (delta, K) is fitted by term B alone. Since
+    # std^2 = (1 - abar_delta) / abar_delta, the target is the marginal of CLEAN N(MU, S0^2).
+    net = _fit_1d_gaussian(asynchronous=True, k0=500)
+    for k in (80, 150, 300):
+        assert _max_eps_error(net, k, S0**2) < 0.06, k  # |eps*| ~ 0.5-1.2 on this range
+
+
+def test_plain_objective_learns_the_perturbed_data_marginal_score(one_thread):
+    std2 = NoiseSchedule().noise_to_signal(DELTA) ** 2
+    net = _fit_1d_gaussian(asynchronous=False, k0=1)
+    for k in (45, 150, 300):
+        assert _max_eps_error(net, k, S0**2 + std2) < 0.06, k

@@ -1,0 +1,148 @@
+"""recipes/sac_cadiff.py: config checks, gradient flow of the composed agent, end-to-end runs."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from cadiff_torchrl import keys
+from recipes.agent import Agent
+from recipes.builders import Normalisation, build_env, storable
+from recipes.config import VARIANTS, ConfigError
+from recipes.sac_cadiff import Trainer, main, make_config
+from recipes.variants import GRADIENT_TABLE
+
+PENDULUM_NORM = Normalisation(obs_loc=(0.0, 0.0), obs_scale=(0.7, 0.7), reward_scale=3.0)
+
+
+def tiny(tmp_path: Path, variant: str, *extra: str, preset: str = "pendulum"):
+    return make_config(preset, [
+        f"variant={variant}", "collector.total_frames=400", "collector.init_random_frames=200",
+        "collector.frames_per_batch=100", "buffer.batch_size=32", "eval.every_frames=200",
+        "eval.episodes=1", "eval.max_steps=30", "checkpoint.every_frames=200", "env.norm_frames=100",
+        "logger.progress_bar=false", f"logger.log_dir={tmp_path}", "network.hidden=32", "adm.hidden=32",
+        *extra,
+    ])
+
+
+@pytest.mark.parametrize(
+    ("override", "field"),
+    [
+        ("variant=foo", "variant"),
+        ("env.name=CartPole-v1", "env.name"),
+        ("env.pomdp=X", "env.pomdp"),
+        ("collector.total_frames=-5", "collector.total_frames"),
+        ("buffer.size=10", "buffer.batch_size"),
+        ("adm.delta=501", "adm.delta"),
+        ("adm.delta=-1", "adm.delta"),
+        ("env.obs_noise=-0.1", "env.obs_noise"),
+        ("bisim.c_r=0.9", "bisim.c_r/c_s"),
+        ("checkpoint.every_frames=150", "checkpoint.every_frames"),
+    ],
+)
+def test_bad_config_fails_before_training_naming_the_field(tmp_path, override, field):
+    cfg = tiny(tmp_path, "cadiff", override)
+    with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+        main(cfg)
+    assert not any(tmp_path.iterdir())  # nothing was built or written
+
+
+def _agent_and_batch(variant: str, tmp_path: Path):
+    cfg = tiny(tmp_path, variant)
+    probe = build_env(cfg, PENDULUM_NORM, seed=0, state_dim=1, action_dim=1)
+    agent = Agent(cfg, obs_dim=2, action_dim=1, action_spec=probe.action_spec)
+    # Score networks start with a zero output layer (eps = 0, independent of the guidance),
+    # which would hide every gradient path through them; give them a trained-like start.
+    for net in (d.network for d in (agent.theta, agent.phi) if d is not None):
+        for p in net.parameters():
+            if not p.detach().any():
+                torch.nn.init.normal_(p, std=0.1)
+    env = build_env(cfg, PENDULUM_NORM, seed=0, state_dim=agent.state_dim, action_dim=1)
+    with torch.no_grad():
+        data = env.rollout(40, agent.policy(), break_when_any_done=False)
+    return agent, storable(data)
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_each_loss_reaches_exactly_its_table_parameters(variant, tmp_path):
+    agent, batch = _agent_and_batch(variant, tmp_path)
+    groups = agent.module_groups()
+    losses = agent.losses(batch)
+    assert losses.keys(), "no loss computed"
+    for name, value in losses.items():
+        assert torch.isfinite(value), name
+        params = [p for ps in groups.values() for p in ps]
+        grads = torch.autograd.grad(value, params, retain_graph=True, allow_unused=True)
+        by_param = {id(p): g for p, g in zip(params, grads, strict=True)}
+        reached = {
+            group for group, ps in groups.items()
+            if any(by_param[id(p)] is not None and by_param[id(p)].abs().sum() > 0 for p in ps)
+        }
+        assert reached == GRADIENT_TABLE[name] & set(groups), (variant, name, reached)
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_policy_and_losses_never_read_clean_keys(variant, tmp_path):
+    agent, _ = _agent_and_batch(variant, tmp_path)
+    modules = [agent.policy(), agent.sac_loss]
+    modules += [m for m in (agent.adm_state_loss, agent.adm_reward_loss, agent.bisim_loss) if m is not None]
+    for module in modules:
+        assert not [k for k in module.in_keys if keys.is_clean_key(k)], module
+
+
+def test_losses_leave_the_batch_unchanged(tmp_path):
+    agent, batch = _agent_and_batch("cadiff", tmp_path)
+    before = batch.clone()
+    agent.losses(batch)
+    assert (batch == before).all()
+    assert set(batch.keys(True, True)) == set(before.keys(True, True))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("preset", ["pendulum", "default"])
+def test_every_variant_trains_logs_and_evaluates(tmp_path, variant, preset):
+    summary = main(tiny(tmp_path, variant, preset=preset))
+    assert summary["frames"] == 400
+    losses = {k: v for k, v in summary.items() if k.startswith("train/loss")}
+    assert losses and all(math.isfinite(v) for v in losses.values())
+    assert math.isfinite(summary["eval/return_clean"])
+    assert math.isfinite(summary["eval/return_perturbed"])
+    csvs = list(tmp_path.rglob("*.csv"))
+    assert any("return_clean" in p.name for p in csvs), csvs
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("variant", ["sac", "cadiff"])
+def test_same_seed_twice_gives_identical_losses(tmp_path, variant):
+    a = main(tiny(tmp_path / "a", variant))
+    b = main(tiny(tmp_path / "b", variant))
+    assert {k: v for k, v in a.items() if k != "fps"} == {k: v for k, v in b.items() if k != "fps"}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("variant", ["sac", "cadiff"])
+def test_resumed_run_matches_uninterrupted_run(tmp_path, variant):
+    straight = Trainer(tiny(tmp_path / "a", variant))
+    straight.run()
+    first = Trainer(tiny(tmp_path / "b", variant, "stop_after_frames=200"))
+    first.run()
+    assert first.frames == 200
+    ckpt = next((tmp_path / "b").rglob("checkpoint.pt"))
+    resumed = Trainer(tiny(tmp_path / "b", variant, f"resume={ckpt}"))
+    resumed.run()
+    assert resumed.frames == straight.frames
+    sa, sb = straight.agent.state_dict(), resumed.agent.state_dict()
+    for key in sa:
+        assert torch.equal(sa[key], sb[key]), key
+
+
+def test_checkpoint_from_another_variant_is_refused(tmp_path):
+    first = Trainer(tiny(tmp_path, "sac", "stop_after_frames=200"))
+    first.run()
+    ckpt = next(tmp_path.rglob("checkpoint.pt"))
+    with pytest.raises(ValueError, match="variant: checkpoint 'sac' vs run 'dbc'"):
+        Trainer(tiny(tmp_path, "dbc", f"resume={ckpt}"))
