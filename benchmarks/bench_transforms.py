@@ -51,8 +51,10 @@ def main() -> None:
     for _ in range(args.repeats):
         for name, env in envs.items():
             best[name] = max(best[name], steps_per_second(env, args.steps))
-    print(f"# {ENV_ID}, {args.steps} random steps, best of {args.repeats}; "
-          f"torch {torch.__version__}, torchrl {torchrl.__version__}, {platform.processor() or platform.machine()}")
+    print(
+        f"# {ENV_ID}, {args.steps} random steps, best of {args.repeats}; "
+        f"torch {torch.__version__}, torchrl {torchrl.__version__}, {platform.machine()}"
+    )
     base = best["GymEnv alone"]
     for name, sps in best.items():
         print(f"{name:>18}: {sps:8.0f} steps/s  ({base / sps - 1:+.1%} time per step vs bare)")

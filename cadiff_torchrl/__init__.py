@@ -21,6 +21,7 @@ from cadiff_torchrl.envs.transforms import (
 # --- diffusion (issue 3) ---
 from cadiff_torchrl.diffusion.denoiser import AsyncDiffusionDenoiser
 from cadiff_torchrl.diffusion.networks import ResidualMLPScoreNet, UNet1DScoreNet
+from cadiff_torchrl.diffusion.samplers import ddim_sample, ddpm_sample, diffuse_forward
 from cadiff_torchrl.diffusion.schedule import NoiseSchedule
 from cadiff_torchrl.objectives.adm import ADMLoss
 # --- bisimulation (issue 4) ---

@@ -19,16 +19,19 @@ REWARD_CLEAN = REWARD + CLEAN_SUFFIX
 STATE_NOISY = "state_noisy"
 STATE = "state_denoised"
 REWARD_DENOISED = "reward_denoised"
-PREV_ACTION = "prev_action"
-
-
-def is_clean_key(key: str | tuple[str, ...]) -> bool:
-    """Whether ``key`` names a clean copy, which no policy or loss may read."""
-    leaf = key if isinstance(key, str) else key[-1]
-    return leaf.endswith(CLEAN_SUFFIX)
 
 #: Guidance of the ADM at step t: the previous denoised causal state and action.
 PREV_STATE = "prev_state_denoised"
+PREV_ACTION = "prev_action"
 
 #: Window of the last H (observation, previous action) rows read by the encoder zeta.
 HISTORY = "observation_history"
+
+
+def is_clean_key(key: str | tuple[str, ...]) -> bool:
+    """Whether ``key`` (a str or a nested tuple key) names a clean copy.
+
+    No policy, encoder, denoiser or loss may read a clean key (SPEC §1).
+    """
+    leaf = key if isinstance(key, str) else key[-1]
+    return leaf.endswith(CLEAN_SUFFIX)

@@ -65,10 +65,16 @@ class Agent(nn.Module):
         self.theta = self._make_state_denoiser(cfg)
         self.phi = self._make_reward_denoiser(cfg)
         self.policy_key = self._policy_key()
-        self.actor = _make_actor(self.policy_key, self.state_dim, action_dim, action_spec, net.hidden)
+        self.actor = _make_actor(
+            self.policy_key, self.state_dim, action_dim, action_spec, net.hidden
+        )
         qvalue = ValueOperator(
-            MLP(in_features=self.state_dim + action_dim, num_cells=[net.hidden, net.hidden],
-                out_features=1, activation_class=nn.ReLU),
+            MLP(
+                in_features=self.state_dim + action_dim,
+                num_cells=[net.hidden, net.hidden],
+                out_features=1,
+                activation_class=nn.ReLU,
+            ),
             in_keys=[self.policy_key, keys.ACTION],
         )
         self.sac_loss = SACLoss(
@@ -101,7 +107,9 @@ class Agent(nn.Module):
         if adm.network == "unet":
             network: nn.Module = UNet1DScoreNet(x_dim=x_dim, guidance_dim=guidance_dim)
         else:
-            network = ResidualMLPScoreNet(x_dim=x_dim, guidance_dim=guidance_dim, hidden_dim=adm.hidden)
+            network = ResidualMLPScoreNet(
+                x_dim=x_dim, guidance_dim=guidance_dim, hidden_dim=adm.hidden
+            )
         delta = adm.delta if train else 0
         noise_std = None
         if delta == "auto":
@@ -123,7 +131,10 @@ class Agent(nn.Module):
             return None
         in_key = keys.STATE_NOISY if kind == "latent" else keys.OBSERVATION
         return self._denoiser(
-            cfg, x_dim=self.state_dim, in_key=in_key, out_key=keys.STATE,
+            cfg,
+            x_dim=self.state_dim,
+            in_key=in_key,
+            out_key=keys.STATE,
             train=self.spec.train_state_denoiser,
         )
 
@@ -131,7 +142,10 @@ class Agent(nn.Module):
         if not self.spec.reward_denoiser:
             return None
         return self._denoiser(
-            cfg, x_dim=1, in_key=keys.REWARD, out_key=keys.REWARD_DENOISED,
+            cfg,
+            x_dim=1,
+            in_key=keys.REWARD,
+            out_key=keys.REWARD_DENOISED,
             train=self.spec.train_reward_denoiser,
         )
 
@@ -156,8 +170,12 @@ class Agent(nn.Module):
     def _make_bisim_loss(self, cfg) -> nn.Module | None:
         if self._cadiff_bisim_terms():
             return BisimulationLoss(
-                self.encoder, self.theta, self.phi,
-                c_r=cfg.bisim.c_r, c_s=cfg.bisim.c_s, num_samples=cfg.bisim.num_samples,
+                self.encoder,
+                self.theta,
+                self.phi,
+                c_r=cfg.bisim.c_r,
+                c_s=cfg.bisim.c_s,
+                num_samples=cfg.bisim.num_samples,
             )
         if self.spec.bisim == "dbc":
             return DBCBisimulationLoss(
@@ -214,7 +232,9 @@ class Agent(nn.Module):
             td_next = self.encoder(batch.get(keys.NEXT).select(*self.encoder.in_keys))
         return td_t.get(keys.STATE_NOISY), td_next.get(keys.STATE_NOISY)
 
-    def _guided(self, denoiser, x: torch.Tensor, prev_state: torch.Tensor, prev_action: torch.Tensor) -> TensorDict:
+    def _guided(
+        self, denoiser, x: torch.Tensor, prev_state: torch.Tensor, prev_action: torch.Tensor
+    ) -> TensorDict:
         td = TensorDict(
             {denoiser.in_keys[0]: x, keys.PREV_STATE: prev_state, keys.PREV_ACTION: prev_action},
             batch_size=x.shape[:-1],
@@ -233,7 +253,9 @@ class Agent(nn.Module):
         reward = nxt.get(keys.REWARD)
         if self.theta is not None:
             with frozen(self.theta.network):
-                td_t = self._guided(self.theta, s_t, batch.get(keys.PREV_STATE), batch.get(keys.PREV_ACTION))
+                td_t = self._guided(
+                    self.theta, s_t, batch.get(keys.PREV_STATE), batch.get(keys.PREV_ACTION)
+                )
                 s_hat_t = self.theta(td_t).get(keys.STATE)
             guidance_next = self._guided(self.theta, s_next.detach(), s_hat_t.detach(), action)
             with torch.no_grad():
@@ -281,10 +303,16 @@ class Agent(nn.Module):
         return {k: res.get(k) for k in ("loss_bisim", "loss_transition", "loss_reward")}
 
 
-def _make_actor(in_key: str, state_dim: int, action_dim: int, action_spec, hidden: int) -> ProbabilisticActor:
+def _make_actor(
+    in_key: str, state_dim: int, action_dim: int, action_spec, hidden: int
+) -> ProbabilisticActor:
     net = nn.Sequential(
-        MLP(in_features=state_dim, num_cells=[hidden, hidden], out_features=2 * action_dim,
-            activation_class=nn.ReLU),
+        MLP(
+            in_features=state_dim,
+            num_cells=[hidden, hidden],
+            out_features=2 * action_dim,
+            activation_class=nn.ReLU,
+        ),
         NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=0.1),
     )
     module = TensorDictModule(net, in_keys=[in_key], out_keys=["loc", "scale"])

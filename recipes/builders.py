@@ -34,8 +34,12 @@ class Normalisation:
 def fit_normalisation(cfg, seed: int) -> Normalisation:
     """Observation mean/std and reward std of ``cfg.env.norm_frames`` random (perturbed) frames."""
     env = make_env(
-        cfg.env.name, pomdp=cfg.env.pomdp, obs_noise=cfg.env.obs_noise,
-        reward_noise=cfg.env.reward_noise, seed=seed, clean_copies=False,
+        cfg.env.name,
+        pomdp=cfg.env.pomdp,
+        obs_noise=cfg.env.obs_noise,
+        reward_noise=cfg.env.reward_noise,
+        seed=seed,
+        clean_copies=False,
     )
     td = env.rollout(cfg.env.norm_frames, break_when_any_done=False)
     env.close()
@@ -55,8 +59,12 @@ def build_env(cfg, norm: Normalisation, *, seed: int, state_dim: int, action_dim
     """
     spec = VARIANT_SPECS[cfg.variant]
     env = make_env(
-        cfg.env.name, pomdp=cfg.env.pomdp, obs_noise=cfg.env.obs_noise,
-        reward_noise=cfg.env.reward_noise, seed=seed, device=cfg.device,
+        cfg.env.name,
+        pomdp=cfg.env.pomdp,
+        obs_noise=cfg.env.obs_noise,
+        reward_noise=cfg.env.reward_noise,
+        seed=seed,
+        device=cfg.device,
     )
     assert isinstance(env, TransformedEnv)
     env.append_transform(
@@ -78,11 +86,15 @@ def build_env(cfg, norm: Normalisation, *, seed: int, state_dim: int, action_dim
 
 def env_factory(cfg, norm: Normalisation, *, seed: int, state_dim: int, action_dim: int):
     """A picklable zero-argument factory (collector workers build their own env)."""
-    return functools.partial(build_env, cfg, norm, seed=seed, state_dim=state_dim, action_dim=action_dim)
+    return functools.partial(
+        build_env, cfg, norm, seed=seed, state_dim=state_dim, action_dim=action_dim
+    )
 
 
-def build_collector(cfg, factory, policy, *, frames: int, init_random_frames: int, worker_seed: int):
-    """Collector (or MultiSyncCollector with ``collector.num_workers > 1``) for ``frames`` frames."""
+def build_collector(
+    cfg, factory, policy, *, frames: int, init_random_frames: int, worker_seed: int
+):
+    """Collector (MultiSyncCollector with ``collector.num_workers > 1``) for ``frames`` frames."""
     common = dict(
         policy=policy,
         frames_per_batch=cfg.collector.frames_per_batch,
@@ -101,8 +113,10 @@ def build_collector(cfg, factory, policy, *, frames: int, init_random_frames: in
         )
     if cfg.collector.num_workers > 1:
         seeds = [worker_seed + 7919 * i for i in range(cfg.collector.num_workers)]
-        factories = [functools.partial(factory.func, *factory.args, **{**factory.keywords, "seed": s})
-                     for s in seeds]
+        factories = [
+            functools.partial(factory.func, *factory.args, **{**factory.keywords, "seed": s})
+            for s in seeds
+        ]
         return MultiSyncCollector(factories, **common)
     return Collector(factory(), auto_register_policy_transforms=False, **common)
 

@@ -52,10 +52,15 @@ def load(path: str | os.PathLike, identity: dict[str, Any], buffer=None) -> dict
         raise FileNotFoundError(f"resume: no checkpoint at {str(path)!r}")
     state = torch.load(path, weights_only=True, map_location="cpu")
     saved = state.get("identity", {})
-    diffs = [f"{k}: checkpoint {saved.get(k)!r} vs run {identity[k]!r}"
-             for k in IDENTITY_FIELDS if saved.get(k) != identity[k]]
+    diffs = [
+        f"{k}: checkpoint {saved.get(k)!r} vs run {identity[k]!r}"
+        for k in IDENTITY_FIELDS
+        if saved.get(k) != identity[k]
+    ]
     if diffs:
-        raise CheckpointMismatch(f"resume: checkpoint {str(path)!r} is from another run ({'; '.join(diffs)})")
+        raise CheckpointMismatch(
+            f"resume: checkpoint {str(path)!r} is from another run ({'; '.join(diffs)})"
+        )
     if buffer is not None and state.get("has_buffer", False):
         buffer.loads(path.with_name(path.name + ".buffer"))
     return state

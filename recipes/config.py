@@ -47,7 +47,7 @@ class NetworkConfig:
     hidden: int = 256  # width of the 2-layer actor and critic MLPs
     encoder_hidden: int = 64  # GRU width of the encoder zeta
     latent_dim: int = 16  # size of the causal state s_tilde / s_hat
-    history: int = 8  # window length of the encoder's observation history
+    history: int = 16  # encoder window H (docs/encoder.md: velocity R² 0.95 at noise 0.5)
 
 
 @dataclass
@@ -135,6 +135,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "env": {"name": "Pendulum-v1", "pomdp": "P", "obs_noise": 0.1, "reward_noise": 0.1},
         "collector": {"total_frames": 15_000, "init_random_frames": 1_000, "frames_per_batch": 200},
         "buffer": {"size": 100_000, "batch_size": 256},
+        "network": {"history": 8},  # velocity R² 0.99 at noise 0.1 (docs/encoder.md)
         "eval": {"every_frames": 3_000, "episodes": 5, "max_steps": 200},
         "checkpoint": {"every_frames": 5_000},
     },
@@ -142,7 +143,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 def register_configs() -> None:
-    """Registers ``Config`` as hydra's primary ``config`` and the presets as the ``preset`` group."""
+    """Registers ``Config`` as hydra's primary ``config`` and the ``preset`` group."""
     cs = ConfigStore.instance()
     cs.store(name="config", node=Config)
     for name, overrides in PRESETS.items():
@@ -163,40 +164,87 @@ def validate(cfg: Any) -> None:
     from cadiff_torchrl import POMDP_PRESETS
 
     _require(cfg.variant in VARIANTS, "variant", f"expected one of {VARIANTS}, got {cfg.variant!r}")
-    _require(cfg.device in ("cpu", "cuda") or str(cfg.device).startswith("cuda:"), "device",
-             f"expected 'cpu' or 'cuda', got {cfg.device!r}")
-    _require(cfg.env.pomdp in (None, "P", "V"), "env.pomdp", f"expected null, 'P' or 'V', got {cfg.env.pomdp!r}")
+    _require(
+        cfg.device in ("cpu", "cuda") or str(cfg.device).startswith("cuda:"),
+        "device",
+        f"expected 'cpu' or 'cuda', got {cfg.device!r}",
+    )
+    _require(
+        cfg.env.pomdp in (None, "P", "V"),
+        "env.pomdp",
+        f"expected null, 'P' or 'V', got {cfg.env.pomdp!r}",
+    )
     if cfg.env.pomdp is not None:
-        _require(cfg.env.name in POMDP_PRESETS, "env.name",
-                 f"{cfg.env.name!r} has no POMDP preset; supported: {sorted(POMDP_PRESETS)}")
+        _require(
+            cfg.env.name in POMDP_PRESETS,
+            "env.name",
+            f"{cfg.env.name!r} has no POMDP preset; supported: {sorted(POMDP_PRESETS)}",
+        )
     for name in ("obs_noise", "reward_noise"):
         _require(float(cfg.env[name]) >= 0, f"env.{name}", f"must be >= 0, got {cfg.env[name]}")
     col = cfg.collector
     for name in ("total_frames", "frames_per_batch", "num_workers"):
         _require(int(col[name]) > 0, f"collector.{name}", f"must be > 0, got {col[name]}")
-    _require(int(col.init_random_frames) >= 0, "collector.init_random_frames",
-             f"must be >= 0, got {col.init_random_frames}")
-    _require(col.distributed_launcher in ("mp", "submitit"), "collector.distributed_launcher",
-             f"expected 'mp' or 'submitit', got {col.distributed_launcher!r}")
-    _require(int(cfg.buffer.batch_size) > 0, "buffer.batch_size", f"must be > 0, got {cfg.buffer.batch_size}")
-    _require(int(cfg.buffer.batch_size) <= int(cfg.buffer.size), "buffer.batch_size",
-             f"{cfg.buffer.batch_size} is larger than buffer.size={cfg.buffer.size}")
-    _require(int(cfg.buffer.batch_size) <= max(int(col.init_random_frames), int(col.frames_per_batch)),
-             "buffer.batch_size",
-             f"{cfg.buffer.batch_size} exceeds the frames available at the first update "
-             f"(max(init_random_frames, frames_per_batch)={max(col.init_random_frames, col.frames_per_batch)})")
+    _require(
+        int(col.init_random_frames) >= 0,
+        "collector.init_random_frames",
+        f"must be >= 0, got {col.init_random_frames}",
+    )
+    _require(
+        col.distributed_launcher in ("mp", "submitit"),
+        "collector.distributed_launcher",
+        f"expected 'mp' or 'submitit', got {col.distributed_launcher!r}",
+    )
+    _require(
+        int(cfg.buffer.batch_size) > 0,
+        "buffer.batch_size",
+        f"must be > 0, got {cfg.buffer.batch_size}",
+    )
+    _require(
+        int(cfg.buffer.batch_size) <= int(cfg.buffer.size),
+        "buffer.batch_size",
+        f"{cfg.buffer.batch_size} is larger than buffer.size={cfg.buffer.size}",
+    )
+    _require(
+        int(cfg.buffer.batch_size) <= max(int(col.init_random_frames), int(col.frames_per_batch)),
+        "buffer.batch_size",
+        f"{cfg.buffer.batch_size} exceeds the frames available at the first update "
+        f"(max(init_random_frames, frames_per_batch)="
+        f"{max(col.init_random_frames, col.frames_per_batch)})",
+    )
     delta = cfg.adm.delta
-    _require(delta == "auto" or (isinstance(delta, int) and 0 <= delta <= cfg.adm.num_steps), "adm.delta",
-             f"expected 'auto' or an int in [0, adm.num_steps={cfg.adm.num_steps}], got {delta!r}")
-    _require(cfg.adm.network in ("mlp", "unet"), "adm.network", f"expected 'mlp' or 'unet', got {cfg.adm.network!r}")
-    _require(0 < cfg.bisim.c_r < 1 and 0 < cfg.bisim.c_s < 1 and cfg.bisim.c_r + cfg.bisim.c_s < 1,
-             "bisim.c_r/c_s", f"need c_r, c_s in (0, 1) with c_r + c_s < 1, got {cfg.bisim.c_r}, {cfg.bisim.c_s}")
+    _require(
+        delta == "auto" or (isinstance(delta, int) and 0 <= delta <= cfg.adm.num_steps),
+        "adm.delta",
+        f"expected 'auto' or an int in [0, adm.num_steps={cfg.adm.num_steps}], got {delta!r}",
+    )
+    _require(
+        cfg.adm.network in ("mlp", "unet"),
+        "adm.network",
+        f"expected 'mlp' or 'unet', got {cfg.adm.network!r}",
+    )
+    _require(
+        0 < cfg.bisim.c_r < 1 and 0 < cfg.bisim.c_s < 1 and cfg.bisim.c_r + cfg.bisim.c_s < 1,
+        "bisim.c_r/c_s",
+        f"need c_r, c_s in (0, 1) with c_r + c_s < 1, got {cfg.bisim.c_r}, {cfg.bisim.c_s}",
+    )
     _require(int(cfg.threads) >= 1, "threads", f"must be >= 1, got {cfg.threads}")
     every, fpb = int(cfg.checkpoint.every_frames), int(col.frames_per_batch)
-    _require(every >= 0 and every % fpb == 0, "checkpoint.every_frames",
-             f"must be 0 or a multiple of collector.frames_per_batch={fpb}, got {every}")
-    _require(float(cfg.optim.utd_ratio) > 0, "optim.utd_ratio", f"must be > 0, got {cfg.optim.utd_ratio}")
-    _require(int(cfg.eval.every_frames) > 0 and int(cfg.eval.episodes) > 0, "eval.every_frames/episodes",
-             "must be > 0")
-    _require(cfg.logger.backend in ("csv", "tensorboard", "wandb"), "logger.backend",
-             f"expected 'csv', 'tensorboard' or 'wandb', got {cfg.logger.backend!r}")
+    _require(
+        every >= 0 and every % fpb == 0,
+        "checkpoint.every_frames",
+        f"must be 0 or a multiple of collector.frames_per_batch={fpb}, got {every}",
+    )
+    _require(
+        float(cfg.optim.utd_ratio) > 0, "optim.utd_ratio", f"must be > 0, got {cfg.optim.utd_ratio}"
+    )
+    _require(
+        int(cfg.eval.every_frames) > 0 and int(cfg.eval.episodes) > 0,
+        "eval.every_frames/episodes",
+        "must be > 0",
+    )
+    _require(
+        cfg.logger.backend in ("csv", "tensorboard", "wandb"),
+        "logger.backend",
+        f"expected 'csv', 'tensorboard' or 'wandb', got {cfg.logger.backend!r}",
+    )

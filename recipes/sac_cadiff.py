@@ -66,7 +66,9 @@ class Trainer:
         self.cfg = cfg
         seed_everything(cfg.seed)
         torch.set_num_threads(cfg.threads)
-        exp_name = cfg.logger.exp_name or f"{cfg.variant}_{cfg.env.name}_{cfg.env.pomdp}_s{cfg.seed}"
+        exp_name = (
+            cfg.logger.exp_name or f"{cfg.variant}_{cfg.env.name}_{cfg.env.pomdp}_s{cfg.seed}"
+        )
         self.exp_dir = Path(cfg.logger.log_dir) / exp_name
         self.ckpt_path = self.exp_dir / "checkpoint.pt"
         resume_state = torch.load(cfg.resume, weights_only=True) if cfg.resume else None
@@ -78,23 +80,30 @@ class Trainer:
         obs_dim = probe.observation_spec[keys.OBSERVATION].shape[-1]
         action_spec = probe.action_spec
         probe.close()
-        self.agent = Agent(cfg, obs_dim=obs_dim, action_dim=action_spec.shape[-1], action_spec=action_spec)
+        self.agent = Agent(
+            cfg, obs_dim=obs_dim, action_dim=action_spec.shape[-1], action_spec=action_spec
+        )
         self.agent.to(cfg.device)
         self.optimizer = build_optimizer(self.agent, cfg.optim.lr)
         self.target_updater = SoftUpdate(self.agent.sac_loss, tau=cfg.optim.tau)
         self.buffer = build_replay_buffer(cfg)
         self.loss_fn = torch.compile(self.agent.losses) if cfg.compile else self.agent.losses
         self.identity = {
-            "variant": cfg.variant, "env": cfg.env.name, "pomdp": cfg.env.pomdp,
-            "obs_dim": obs_dim, "action_dim": action_spec.shape[-1], "state_dim": self.agent.state_dim,
+            "variant": cfg.variant,
+            "env": cfg.env.name,
+            "pomdp": cfg.env.pomdp,
+            "obs_dim": obs_dim,
+            "action_dim": action_spec.shape[-1],
+            "state_dim": self.agent.state_dim,
         }
         self.frames = self.updates = self.segment = 0
         self.update_credit = 0.0
         self.last_eval_frame = 0
-        self.history: list[dict[str, float]] = []
         if cfg.resume:
             self._restore(checkpoint.load(cfg.resume, self.identity, self.buffer))
         self.logger = build_logger(cfg, exp_name, str(Path(cfg.logger.log_dir)))
+        self.exp_dir.mkdir(parents=True, exist_ok=True)
+        OmegaConf.save(cfg, self.exp_dir / "config.yaml")  # read by recipes/tables.py
 
     # ------------------------------------------------------------------ state
     def state(self) -> dict[str, Any]:
@@ -102,8 +111,12 @@ class Trainer:
             "identity": self.identity,
             "agent": self.agent.state_dict(),
             "optimizer": self.optimizer.state_dict(),
-            "counters": {"frames": self.frames, "updates": self.updates, "segment": self.segment,
-                         "last_eval_frame": self.last_eval_frame},
+            "counters": {
+                "frames": self.frames,
+                "updates": self.updates,
+                "segment": self.segment,
+                "last_eval_frame": self.last_eval_frame,
+            },
             "update_credit": self.update_credit,
             "rng_torch": torch.get_rng_state(),
             "norm": asdict(self.norm),
@@ -130,7 +143,9 @@ class Trainer:
         total = torch.zeros((), device=batch.device)
         for name, value in losses.items():
             if not torch.isfinite(value):
-                raise FloatingPointError(f"{name} is {value.item()} at frame {self.frames}: stopping")
+                raise FloatingPointError(
+                    f"{name} is {value.item()} at frame {self.frames}: stopping"
+                )
             weight = self.cfg.bisim.weight if name.startswith("loss_bisim") else 1.0
             total = total + weight * value
         self.optimizer.zero_grad(set_to_none=True)
@@ -146,8 +161,13 @@ class Trainer:
     def evaluate(self) -> dict[str, float]:
         """Deterministic episodes on an env with its own seed: clean and perturbed returns."""
         cfg = self.cfg
-        env = build_env(cfg, self.norm, seed=cfg.seed + cfg.eval.seed_offset + self.frames,
-                        state_dim=self.agent.state_dim, action_dim=self.identity["action_dim"])
+        env = build_env(
+            cfg,
+            self.norm,
+            seed=cfg.seed + cfg.eval.seed_offset + self.frames,
+            state_dim=self.agent.state_dim,
+            action_dim=self.identity["action_dim"],
+        )
         policy = self.agent.policy()
         clean, perturbed = [], []
         with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
@@ -156,8 +176,10 @@ class Trainer:
                 clean.append(float(td[keys.NEXT, "episode_reward_clean"][-1].sum()))
                 perturbed.append(float(td[keys.NEXT, "episode_reward"][-1].sum()))
         env.close()
-        return {"eval/return_clean": sum(clean) / len(clean),
-                "eval/return_perturbed": sum(perturbed) / len(perturbed)}
+        return {
+            "eval/return_clean": sum(clean) / len(clean),
+            "eval/return_perturbed": sum(perturbed) / len(perturbed),
+        }
 
     # ------------------------------------------------------------------ loop
     def segment_frames(self) -> int:
@@ -166,8 +188,13 @@ class Trainer:
 
     def run(self) -> dict[str, float]:
         cfg = self.cfg
-        pbar = tqdm(total=cfg.collector.total_frames, initial=self.frames, disable=not cfg.logger.progress_bar,
-                    desc=f"{cfg.variant} {cfg.env.name}", dynamic_ncols=True)
+        pbar = tqdm(
+            total=cfg.collector.total_frames,
+            initial=self.frames,
+            disable=not cfg.logger.progress_bar,
+            desc=f"{cfg.variant} {cfg.env.name}",
+            dynamic_ncols=True,
+        )
         start, start_frames = time.perf_counter(), self.frames
         metrics: dict[str, float] = {}
         try:
@@ -184,27 +211,47 @@ class Trainer:
         finally:
             pbar.close()
         elapsed = time.perf_counter() - start
-        summary = {"frames": self.frames, "updates": self.updates,
-                   "fps": (self.frames - start_frames) / max(elapsed, 1e-9), **metrics}
-        print("summary: " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
-                                      for k, v in summary.items()))
+        summary = {
+            "frames": self.frames,
+            "updates": self.updates,
+            "fps": (self.frames - start_frames) / max(elapsed, 1e-9),
+            **metrics,
+        }
+        print(
+            "summary: "
+            + ", ".join(
+                f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items()
+            )
+        )
         return summary
 
     def _run_segment(self, pbar, metrics: dict[str, float]) -> bool:
         cfg = self.cfg
         seed = cfg.seed + _SEGMENT_SEED_STRIDE * (self.segment + 1)
-        factory = env_factory(cfg, self.norm, seed=seed, state_dim=self.agent.state_dim,
-                              action_dim=self.identity["action_dim"])
+        factory = env_factory(
+            cfg,
+            self.norm,
+            seed=seed,
+            state_dim=self.agent.state_dim,
+            action_dim=self.identity["action_dim"],
+        )
         collector = build_collector(
-            cfg, factory, self.agent.policy(), frames=self.segment_frames(),
-            init_random_frames=max(0, cfg.collector.init_random_frames - self.frames), worker_seed=seed,
+            cfg,
+            factory,
+            self.agent.policy(),
+            frames=self.segment_frames(),
+            init_random_frames=max(0, cfg.collector.init_random_frames - self.frames),
+            worker_seed=seed,
         )
         stopped = False
         try:
             for data in collector:
                 self._after_batch(data, metrics)
+                collector.update_policy_weights_()  # workers act with the new parameters
                 pbar.update(data.numel())
-                pbar.set_postfix({k.split("/")[-1]: f"{v:.3g}" for k, v in metrics.items()}, refresh=False)
+                pbar.set_postfix(
+                    {k.split("/")[-1]: f"{v:.3g}" for k, v in metrics.items()}, refresh=False
+                )
                 if cfg.stop_after_frames and self.frames >= cfg.stop_after_frames:
                     stopped = True
                     break
@@ -217,6 +264,7 @@ class Trainer:
         cfg = self.cfg
         self.buffer.extend(storable(data))
         self.frames += data.numel()
+        logged: dict[str, float] = {}
         if self.frames >= cfg.collector.init_random_frames:
             self.update_credit += data.numel() * cfg.optim.utd_ratio
             n = math.floor(self.update_credit)
@@ -225,14 +273,16 @@ class Trainer:
             for _ in range(n):
                 for k, v in self.update().items():
                     sums[k] = sums.get(k, 0.0) + v
-            for k, v in sums.items():
-                metrics[f"train/{k}"] = v / max(n, 1)
-        if self.frames - self.last_eval_frame >= cfg.eval.every_frames or self.frames >= cfg.collector.total_frames:
+            logged.update({f"train/{k}": v / n for k, v in sums.items()})
+        if (
+            self.frames - self.last_eval_frame >= cfg.eval.every_frames
+            or self.frames >= cfg.collector.total_frames
+        ):
             self.last_eval_frame = self.frames
-            metrics.update(self.evaluate())
-        for name, value in metrics.items():
+            logged.update(self.evaluate())
+        for name, value in logged.items():
             self.logger.log_scalar(name, value, step=self.frames)
-        self.history.append({"frames": self.frames, **metrics})
+        metrics.update(logged)
 
 
 def main(cfg: DictConfig) -> dict[str, float]:

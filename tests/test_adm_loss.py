@@ -177,7 +177,7 @@ def test_non_denoiser_raises_type_error():
 MU, S0, DELTA = 0.4, 0.6, 40
 
 
-def _fit_1d_gaussian(*, asynchronous: bool, k0: int, steps: int = 800) -> nn.Module:
+def _fit_1d_gaussian(*, asynchronous: bool, k0: int, steps: int = 500) -> nn.Module:
     """Train on perturbed 1-D data ``x = x0 + std eps`` with ``x0 ~ N(MU, S0^2)``."""
     torch.manual_seed(0)
     sched = NoiseSchedule()

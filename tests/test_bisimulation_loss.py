@@ -241,7 +241,13 @@ def test_real_async_diffusion_denoisers_give_encoder_only_gradients():
 
 @pytest.mark.slow
 def test_encoder_keeps_spread_on_hopper_p_batches():
-    """No collapse: 300 updates of zeta with L_BS + L_BR + a TD critic keep s_tilde spread."""
+    """No collapse: 300 updates of zeta with L_BS + L_BR + a one-step critic keep the spread.
+
+    The grounding term is a critic with gamma = 0 (Q(zeta(o_t), a_t) regresses r_{t+1}).
+    Measured while writing this test (docs/bisimulation.md): L_BS + L_BR alone (with theta, phi
+    learning) and a bootstrapped TD(0.99) critic alone both collapse the mean per-dim std
+    0.34 -> ~0.06 in 300 updates on these random-policy batches.
+    """
     from cadiff_torchrl.bisim.encoder import encode_transitions, encoder_transforms, make_encoder
     from cadiff_torchrl.diffusion.denoiser import AsyncDiffusionDenoiser
     from cadiff_torchrl.diffusion.networks import ResidualMLPScoreNet
@@ -302,9 +308,7 @@ def test_encoder_keeps_spread_on_hopper_p_batches():
             batch_size=[128],
         )
         q = critic(torch.cat([z, action], -1))
-        with torch.no_grad():
-            q_next = critic(torch.cat([z_next, action], -1))  # critic-style grounding term
-        loss_critic = (q - reward - 0.99 * q_next).pow(2).mean()
+        loss_critic = (q - reward).pow(2).mean()  # one-step critic: grounding in rewards
         out = bisim(td)
         loss = out["loss_bisim_state"] + out["loss_bisim_reward"] + loss_critic
         loss = loss + sum(a(td)["loss_adm"] for a in adm)

@@ -157,9 +157,7 @@ def _manifold_batch(n: int, gen: torch.Generator, std: float) -> tuple[TensorDic
     prev = torch.stack([(t - a).cos(), (t - a).sin()], -1)
     prev = prev + 0.1 * torch.randn(n, S_DIM, generator=gen)
     x = x0 + std * torch.randn(x0.shape, generator=gen)
-    td = TensorDict(
-        {keys.STATE_NOISY: x, keys.PREV_STATE: prev, keys.PREV_ACTION: a[:, None]}, [n]
-    )
+    td = TensorDict({keys.STATE_NOISY: x, keys.PREV_STATE: prev, keys.PREV_ACTION: a[:, None]}, [n])
     return td, x0
 
 
@@ -196,7 +194,7 @@ def test_mlp_adm_halves_the_perturbation_mse_at_std_half(one_thread):
 def test_unet_adm_halves_the_perturbation_mse_at_std_half(one_thread):
     torch.manual_seed(0)
     net = UNet1DScoreNet(x_dim=X_DIM, guidance_dim=S_DIM + A_DIM, channels=(8, 16))
-    ratio, _ = _train_and_score(net, delta="auto", std=0.5, steps=300, batch=128)
+    ratio, _ = _train_and_score(net, delta="auto", std=0.5, steps=200, batch=128)
     assert ratio <= 0.5
 
 

@@ -12,7 +12,9 @@ HOPPER, PENDULUM = "HopperBulletEnv-v0", "Pendulum-v1"
 
 
 def _noise(td):
-    return td["observation"] - td["observation_clean"], td["next", "reward"] - td["next", "reward_clean"]
+    return td["observation"] - td["observation_clean"], td["next", "reward"] - td[
+        "next", "reward_clean"
+    ]
 
 
 def _rollout(env, steps=8, seed=0):
@@ -87,7 +89,14 @@ def test_unknown_env_for_preset_lists_supported():
         make_env("CartPole-v1", pomdp="P")
 
 
-@pytest.mark.parametrize(("name", "kwargs"), [("obs_noise", {"obs_noise": -1.0}), ("reward_noise", {"reward_noise": float("nan")}), ("num_envs", {"num_envs": 0})])
+@pytest.mark.parametrize(
+    ("name", "kwargs"),
+    [
+        ("obs_noise", {"obs_noise": -1.0}),
+        ("reward_noise", {"reward_noise": float("nan")}),
+        ("num_envs", {"num_envs": 0}),
+    ],
+)
 def test_bad_numbers_raise_naming_parameter(name, kwargs):
     with pytest.raises(ValueError, match=name):
         make_env(PENDULUM, **kwargs)

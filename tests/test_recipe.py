@@ -19,13 +19,26 @@ PENDULUM_NORM = Normalisation(obs_loc=(0.0, 0.0), obs_scale=(0.7, 0.7), reward_s
 
 
 def tiny(tmp_path: Path, variant: str, *extra: str, preset: str = "pendulum"):
-    return make_config(preset, [
-        f"variant={variant}", "collector.total_frames=400", "collector.init_random_frames=200",
-        "collector.frames_per_batch=100", "buffer.batch_size=32", "eval.every_frames=200",
-        "eval.episodes=1", "eval.max_steps=30", "checkpoint.every_frames=200", "env.norm_frames=100",
-        "logger.progress_bar=false", f"logger.log_dir={tmp_path}", "network.hidden=32", "adm.hidden=32",
-        *extra,
-    ])
+    return make_config(
+        preset,
+        [
+            f"variant={variant}",
+            "collector.total_frames=400",
+            "collector.init_random_frames=200",
+            "collector.frames_per_batch=100",
+            "buffer.batch_size=32",
+            "eval.every_frames=200",
+            "eval.episodes=1",
+            "eval.max_steps=30",
+            "checkpoint.every_frames=200",
+            "env.norm_frames=100",
+            "logger.progress_bar=false",
+            f"logger.log_dir={tmp_path}",
+            "network.hidden=32",
+            "adm.hidden=32",
+            *extra,
+        ],
+    )
 
 
 @pytest.mark.parametrize(
@@ -78,7 +91,8 @@ def test_each_loss_reaches_exactly_its_table_parameters(variant, tmp_path):
         grads = torch.autograd.grad(value, params, retain_graph=True, allow_unused=True)
         by_param = {id(p): g for p, g in zip(params, grads, strict=True)}
         reached = {
-            group for group, ps in groups.items()
+            group
+            for group, ps in groups.items()
             if any(by_param[id(p)] is not None and by_param[id(p)].abs().sum() > 0 for p in ps)
         }
         assert reached == GRADIENT_TABLE[name] & set(groups), (variant, name, reached)
@@ -88,7 +102,9 @@ def test_each_loss_reaches_exactly_its_table_parameters(variant, tmp_path):
 def test_policy_and_losses_never_read_clean_keys(variant, tmp_path):
     agent, _ = _agent_and_batch(variant, tmp_path)
     modules = [agent.policy(), agent.sac_loss]
-    modules += [m for m in (agent.adm_state_loss, agent.adm_reward_loss, agent.bisim_loss) if m is not None]
+    modules += [
+        m for m in (agent.adm_state_loss, agent.adm_reward_loss, agent.bisim_loss) if m is not None
+    ]
     for module in modules:
         assert not [k for k in module.in_keys if keys.is_clean_key(k)], module
 

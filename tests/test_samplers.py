@@ -74,8 +74,14 @@ def test_ddim_is_deterministic(sched):
 def test_ddpm_with_oracle_score_recovers_data_mean_and_std(sched):
     gen = torch.Generator().manual_seed(0)
     n, k_star = 10_000, 200
-    out = ddpm_sample(GaussianOracle(sched), sched, _marginal_samples(sched, k_star, n, gen),
-                      None, start_step=k_star, generator=gen)
+    out = ddpm_sample(
+        GaussianOracle(sched),
+        sched,
+        _marginal_samples(sched, k_star, n, gen),
+        None,
+        start_step=k_star,
+        generator=gen,
+    )
     # full chain: Monte-Carlo error (sigma/sqrt(N); sqrt(2) sigma^2/sqrt(N) on the variance)
     assert abs(out.mean().item() - MU) < 5 * SIGMA / math.sqrt(n)
     assert abs(out.var().item() - SIGMA**2) < 5 * math.sqrt(2) * SIGMA**2 / math.sqrt(n)
@@ -88,8 +94,15 @@ def test_respaced_ddpm_recovers_mean_and_shrinks_std_less_with_more_steps(sched)
     n, k_star = 10_000, 150
     stds = []
     for steps in (10, 50):
-        out = ddpm_sample(GaussianOracle(sched), sched, _marginal_samples(sched, k_star, n, gen),
-                          None, start_step=k_star, num_steps=steps, generator=gen)
+        out = ddpm_sample(
+            GaussianOracle(sched),
+            sched,
+            _marginal_samples(sched, k_star, n, gen),
+            None,
+            start_step=k_star,
+            num_steps=steps,
+            generator=gen,
+        )
         assert abs(out.mean().item() - MU) < 5 * SIGMA / math.sqrt(n)
         stds.append(out.std().item())
     assert 0.75 * SIGMA < stds[0] < stds[1] < SIGMA + 5 * SIGMA / math.sqrt(2 * n)
@@ -98,8 +111,14 @@ def test_respaced_ddpm_recovers_mean_and_shrinks_std_less_with_more_steps(sched)
 def test_ddim_with_oracle_score_recovers_data_mean_and_std(sched):
     gen = torch.Generator().manual_seed(2)
     n, k_star = 20_000, 300
-    out = ddim_sample(GaussianOracle(sched), sched, _marginal_samples(sched, k_star, n, gen),
-                      None, start_step=k_star, num_steps=50)
+    out = ddim_sample(
+        GaussianOracle(sched),
+        sched,
+        _marginal_samples(sched, k_star, n, gen),
+        None,
+        start_step=k_star,
+        num_steps=50,
+    )
     # Monte-Carlo error plus a stated ODE-discretisation allowance of 0.01 (50 steps)
     assert abs(out.mean().item() - MU) < 5 * SIGMA / math.sqrt(n) + 0.01
     assert abs(out.std().item() - SIGMA) < 5 * SIGMA / math.sqrt(2 * n) + 0.01

@@ -50,7 +50,9 @@ def test_alphas_cumprod_strictly_decreasing_in_open_unit_interval(kind):
 def test_posterior_coefficients_match_closed_form(sched):
     k = 100
     ab, ab_prev, beta = sched.abar64[k], sched.abar64[k - 1], sched.betas[k].item()
-    assert sched.posterior_variance[k].item() == pytest.approx(beta * (1 - ab_prev) / (1 - ab), 1e-5)
+    assert sched.posterior_variance[k].item() == pytest.approx(
+        beta * (1 - ab_prev) / (1 - ab), 1e-5
+    )
     assert sched.posterior_mean_coef1[k].item() == pytest.approx(
         beta * math.sqrt(ab_prev) / (1 - ab), 1e-5
     )
@@ -72,10 +74,12 @@ def test_add_noise_matches_closed_form_with_injected_noise(sched):
 def test_predict_x0_inverts_add_noise(sched):
     x0, noise = torch.randn(5, 4), torch.randn(5, 4)
     k = torch.tensor([1, 10, 100, 300, 450])
-    torch.testing.assert_close(sched.predict_x0(sched.add_noise(x0, noise, k), noise, k), x0,
-                               rtol=1e-3, atol=1e-3)
-    torch.testing.assert_close(sched.predict_x0(sched.add_noise(x0, noise, 37), noise, 37), x0,
-                               rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(
+        sched.predict_x0(sched.add_noise(x0, noise, k), noise, k), x0, rtol=1e-3, atol=1e-3
+    )
+    torch.testing.assert_close(
+        sched.predict_x0(sched.add_noise(x0, noise, 37), noise, 37), x0, rtol=1e-4, atol=1e-4
+    )
 
 
 def test_add_noise_from_composes_to_marginal_moments(sched):

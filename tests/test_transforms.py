@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 import math
 
 import pybullet_envs_gymnasium  # noqa: F401  (registers the Bullet ids)
@@ -74,9 +73,15 @@ def test_serial_env_of_two_passes_check_env_specs():
     env.close()
 
 
-def test_parallel_env_of_two_passes_check_env_specs():
+def test_parallel_env_of_two_passes_check_env_specs_and_workers_draw_different_noise():
+    # Noise without a private generator uses the worker's global RNG, which
+    # ParallelEnv.set_seed seeds differently in each worker.
     env = ParallelEnv(2, _pendulum_composed)
     check_env_specs(env, seed=0)
+    env.set_seed(0)
+    td = env.rollout(5)
+    noise = td["observation"] - td["observation_clean"]
+    assert not torch.allclose(noise[0], noise[1])
     env.close()
 
 
@@ -105,7 +110,9 @@ def test_reset_observation_is_perturbed():
 
 
 def test_zero_std_is_identity():
-    env = _env(PENDULUM, Compose(CleanCopy(), GaussianNoise(0.0), GaussianNoise(0.0, in_keys=("reward",))))
+    env = _env(
+        PENDULUM, Compose(CleanCopy(), GaussianNoise(0.0), GaussianNoise(0.0, in_keys=("reward",)))
+    )
     td = env.rollout(5)
     assert torch.equal(td["observation"], td["observation_clean"])
     assert torch.equal(td["next", "reward"], td["next", "reward_clean"])
@@ -131,19 +138,26 @@ def test_noise_statistics_per_dim(cls):
 
 def test_clean_copy_plus_injected_noise_equals_perturbed_exactly():
     std = torch.tensor([0.3, 0.7, 1.1])
-    env = _env(PENDULUM, Compose(CleanCopy(), GaussianNoise(std, generator=torch.Generator().manual_seed(7))))
+    env = _env(
+        PENDULUM,
+        Compose(CleanCopy(), GaussianNoise(std, generator=torch.Generator().manual_seed(7))),
+    )
     td = env.rollout(6)
     replay = torch.Generator().manual_seed(7)
     eps = [torch.randn(3, generator=replay) for _ in range(7)]  # reset + 6 steps
     expected = torch.stack([td["observation_clean"][t] + std * eps[t] for t in range(6)])
     assert torch.equal(td["observation"], expected)
-    next_expected = torch.stack([td["next", "observation_clean"][t] + std * eps[t + 1] for t in range(6)])
+    next_expected = torch.stack(
+        [td["next", "observation_clean"][t] + std * eps[t + 1] for t in range(6)]
+    )
     assert torch.equal(td["next", "observation"], next_expected)
 
 
 def test_reward_noise_is_applied_to_next_reward():
     gen = torch.Generator().manual_seed(3)
-    env = _env(PENDULUM, Compose(CleanCopy(), GaussianNoise(0.5, in_keys=("reward",), generator=gen)))
+    env = _env(
+        PENDULUM, Compose(CleanCopy(), GaussianNoise(0.5, in_keys=("reward",), generator=gen))
+    )
     td = env.rollout(4)
     replay = torch.Generator().manual_seed(3)
     eps = torch.stack([torch.randn(1, generator=replay) for _ in range(4)])
@@ -185,7 +199,9 @@ def test_pomdp_presets_are_disjoint_cover_and_keep_base_values(env_id):
         full = td["observation_clean"]
         assert full.shape[-1] == obs_dim
         assert torch.equal(td["observation"], full[..., list(mask.keep)])
-        assert torch.equal(td["next", "observation"], td["next", "observation_clean"][..., list(mask.keep)])
+        assert torch.equal(
+            td["next", "observation"], td["next", "observation_clean"][..., list(mask.keep)]
+        )
         env.close()
 
 
@@ -214,7 +230,7 @@ def test_std_type_error():
 
 def test_std_length_mismatch_raises_with_observed_dim():
     with pytest.raises(ValueError, match=r"std has 2 entries .* last dimension 3"):
-        _env(PENDULUM, GaussianNoise([0.1, 0.2])).observation_spec
+        _ = _env(PENDULUM, GaussianNoise([0.1, 0.2])).observation_spec
 
 
 @pytest.mark.parametrize(
@@ -227,7 +243,7 @@ def test_bad_keep_raises_at_construction(keep, match):
 
 def test_out_of_range_keep_raises_with_observed_dim():
     with pytest.raises(ValueError, match=r"keep=\[0, 5\].*dimension 3"):
-        _env(PENDULUM, ObservationMask((0, 5))).observation_spec
+        _ = _env(PENDULUM, ObservationMask((0, 5))).observation_spec
 
 
 def test_unknown_env_preset_lists_supported():
@@ -253,13 +269,3 @@ def test_dropout_rate_and_mask():
     # Bernoulli(0.75) mean, standard error sqrt(p(1-p)/N)
     assert (kept.mean(0) - 0.75).abs().max() <= K * math.sqrt(0.25 * 0.75 / N)
     assert torch.equal(td["observation"], kept)
-
-
-def test_parallel_workers_draw_different_noise_with_global_rng():
-    make = functools.partial(_env, PENDULUM, Compose(CleanCopy(), GaussianNoise(0.1)))
-    env = ParallelEnv(2, make)
-    env.set_seed(0)
-    td = env.rollout(5)
-    noise = td["observation"] - td["observation_clean"]
-    assert not torch.allclose(noise[0], noise[1])
-    env.close()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Literal
+from typing import Any, Literal, cast
 
 import torch
 from tensordict import TensorDictBase
@@ -91,8 +91,9 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         if not math.isfinite(float(data_std)) or float(data_std) <= 0:
             raise ValueError(f"data_std must be a finite float > 0, got {data_std!r}.")
         guidance_keys = list(guidance_keys)
-        for key in [in_key, *guidance_keys]:
-            if keys.is_clean_key(key):
+        all_keys: list[Any] = [in_key, *guidance_keys]
+        for key in all_keys:
+            if keys.is_clean_key(cast("str | tuple[str, ...]", key)):
                 raise ValueError(f"denoiser in_keys may not read a clean key, got {key!r}.")
         if (network.guidance_dim == 0) != (len(guidance_keys) == 0):
             raise ValueError(
@@ -103,8 +104,8 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
             raise ValueError(f"sampler must be 'ddim' or 'ddpm', got {sampler!r}.")
         self.network = network
         self.schedule = schedule
-        self.in_keys = [in_key, *guidance_keys]
-        self.out_keys = [out_key]
+        self.in_keys = all_keys
+        self.out_keys = cast("list[Any]", [out_key])
         self.data_std = float(data_std)
         self.delta = self._resolve_delta(delta, noise_std)
         self.start_step = self._resolve_start(start_step)
@@ -147,7 +148,9 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         """Shape and finiteness checks at the boundary (names the offending input)."""
         x_dim, g_dim = self.network.x_dim, self.network.guidance_dim
         if x.shape[-1:] != (x_dim,):
-            raise ValueError(f"{self.in_keys[0]!r} must have last dim {x_dim}, got {tuple(x.shape)}.")
+            raise ValueError(
+                f"{self.in_keys[0]!r} must have last dim {x_dim}, got {tuple(x.shape)}."
+            )
         check_finite(str(self.in_keys[0]), x)
         if g_dim == 0:
             return
@@ -193,16 +196,29 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         g = None if guidance is None else guidance.reshape(n, guidance.shape[-1])
         with torch.set_grad_enabled(requires_grad):
             x_start = diffuse_forward(self.schedule, xd, self.delta, self.start_step, generator=gen)
-        common = {
-            "start_step": self.start_step,
-            "num_steps": self.num_sampling_steps,
-            "guidance_weight": self.guidance_weight,
-            "requires_grad": requires_grad,
-        }
         if self.sampler == "ddim":
-            x0 = ddim_sample(self.network, self.schedule, x_start, g, **common)
+            x0 = ddim_sample(
+                self.network,
+                self.schedule,
+                x_start,
+                g,
+                start_step=self.start_step,
+                num_steps=self.num_sampling_steps,
+                guidance_weight=self.guidance_weight,
+                requires_grad=requires_grad,
+            )
         else:
-            x0 = ddpm_sample(self.network, self.schedule, x_start, g, generator=gen, **common)
+            x0 = ddpm_sample(
+                self.network,
+                self.schedule,
+                x_start,
+                g,
+                start_step=self.start_step,
+                num_steps=self.num_sampling_steps,
+                guidance_weight=self.guidance_weight,
+                generator=gen,
+                requires_grad=requires_grad,
+            )
         return self.from_diffusion(x0).reshape(*batch, x.shape[-1])
 
     def read_inputs(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor | None]:

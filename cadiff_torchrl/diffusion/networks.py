@@ -229,7 +229,8 @@ class UNet1DScoreNet(nn.Module):
         self.out_norm = nn.GroupNorm(math.gcd(4, c0), c0)
         self.conv_out = nn.Conv1d(c0, 1, 3, padding=1)
         nn.init.zeros_(self.conv_out.weight)
-        nn.init.zeros_(self.conv_out.bias)
+        if self.conv_out.bias is not None:
+            nn.init.zeros_(self.conv_out.bias)
 
     def forward(
         self, x: Tensor, k: Tensor, guidance: Tensor | None = None, drop: Tensor | None = None

@@ -10,6 +10,7 @@ possibly respaced step sequence). Both run under ``no_grad`` unless
 from __future__ import annotations
 
 import math
+from itertools import pairwise
 from typing import Protocol
 
 import torch
@@ -133,7 +134,7 @@ def ddim_sample(
     abar = schedule.abar64
     x = x_start
     with torch.set_grad_enabled(requires_grad):
-        for k, k_prev in zip(ts[:-1], ts[1:], strict=True):
+        for k, k_prev in pairwise(ts):
             eps = guided_eps(network, x, k, guidance, guidance_weight)
             x0 = (x - math.sqrt(1.0 - abar[k]) * eps) / math.sqrt(abar[k])  # eq. 9
             x = math.sqrt(abar[k_prev]) * x0 + math.sqrt(1.0 - abar[k_prev]) * eps
@@ -186,7 +187,7 @@ def ddpm_sample(
     abar = schedule.abar64
     x = x_start
     with torch.set_grad_enabled(requires_grad):
-        for i, (k, k_prev) in enumerate(zip(ts[:-1], ts[1:], strict=True)):
+        for i, (k, k_prev) in enumerate(pairwise(ts)):
             eps = guided_eps(network, x, k, guidance, guidance_weight)
             x0 = (x - math.sqrt(1.0 - abar[k]) * eps) / math.sqrt(abar[k])  # eq. 9
             ratio = abar[k] / abar[k_prev]  # alpha of the (respaced) transition

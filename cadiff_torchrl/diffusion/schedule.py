@@ -56,6 +56,15 @@ class NoiseSchedule(nn.Module):
         73
     """
 
+    betas: Tensor
+    alphas: Tensor
+    alphas_cumprod: Tensor
+    sqrt_alphas_cumprod: Tensor
+    sqrt_one_minus_alphas_cumprod: Tensor
+    posterior_variance: Tensor
+    posterior_mean_coef1: Tensor
+    posterior_mean_coef2: Tensor
+
     def __init__(
         self,
         *,
@@ -118,7 +127,7 @@ class NoiseSchedule(nn.Module):
         return k
 
     def _gather(self, buf: Tensor, k: Tensor | int, like: Tensor) -> Tensor:
-        """``buf[k]`` broadcast against ``like`` of shape ``(*batch, dim)``; ``k`` is ``(*batch,)``."""
+        """``buf[k]`` broadcast against ``like`` ``(*batch, dim)``; ``k`` int or ``(*batch,)``."""
         if isinstance(k, int):
             return buf[self.check_step(k)].to(like.dtype)
         return buf[k.long()].to(like.dtype).unsqueeze(-1)
@@ -142,7 +151,7 @@ class NoiseSchedule(nn.Module):
         return a * x0 + s * noise
 
     def transition_coefficients(self, j: Tensor | int, k: Tensor | int) -> tuple[Tensor, Tensor]:
-        """Mean scale and std of ``q(x^k | x^j) = N(sqrt(abar_k/abar_j) x^j, (1 - abar_k/abar_j) I)``.
+        """Scale and std of ``q(x^k | x^j) = N(sqrt(abar_k/abar_j) x^j, (1 - abar_k/abar_j) I)``.
 
         Args:
             j: source steps (int or ``(*batch,)``), ``j <= k``.
@@ -155,7 +164,9 @@ class NoiseSchedule(nn.Module):
         ratio = abar[k] / abar[j]  # SPEC §2, q(x^k | x^j)
         return ratio.sqrt().float(), (1.0 - ratio).clamp(min=0.0).sqrt().float()
 
-    def add_noise_from(self, x_j: Tensor, j: Tensor | int, noise: Tensor, k: Tensor | int) -> Tensor:
+    def add_noise_from(
+        self, x_j: Tensor, j: Tensor | int, noise: Tensor, k: Tensor | int
+    ) -> Tensor:
         """Sample ``q(x^k | x^j)`` for ``k >= j`` with injected noise (SPEC §2).
 
         Args:
@@ -223,5 +234,5 @@ class NoiseSchedule(nn.Module):
                 return k
         raise ValueError(
             f"std/data_std={target:.4g} exceeds the schedule's largest noise-to-signal "
-            f"ratio {self.noise_to_signal(self.num_steps):.4g}; use more steps or a larger beta_end."
+            f"ratio {self.noise_to_signal(self.num_steps):.4g}; use more steps or larger beta_end."
         )

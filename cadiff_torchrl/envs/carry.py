@@ -33,7 +33,8 @@ class CarryForward(Transform):
 
     Examples:
         >>> from torchrl.envs import GymEnv, TransformedEnv
-        >>> env = TransformedEnv(GymEnv("Pendulum-v1"), CarryForward("action", "prev_action", shape=(1,)))
+        >>> carry = CarryForward("action", "prev_action", shape=(1,))
+        >>> env = TransformedEnv(GymEnv("Pendulum-v1"), carry)
         >>> td = env.rollout(3)
         >>> bool((td["next", "prev_action"] == td["action"]).all())
         True
@@ -54,7 +55,9 @@ class CarryForward(Transform):
     def _zeros(self, td: TensorDictBase) -> torch.Tensor:
         return torch.zeros(*td.batch_size, *self.event_shape, dtype=self.dtype, device=td.device)
 
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
         tensordict_reset.set(self.out_keys[0], self._zeros(tensordict_reset))
         return tensordict_reset
 

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, unravel_key, unravel_key_to_tuple
 from torch import Tensor
 from torchrl.data import Binary, Bounded, Composite, TensorSpec, Unbounded
 from torchrl.envs.transforms import ObservationTransform, Transform
@@ -25,7 +25,9 @@ __all__ = ["CleanCopy", "GaussianNoise", "ObservationDropout", "ObservationMask"
 
 def _as_scale(value: float | Sequence[float] | Tensor, name: str) -> Tensor:
     """Validated non-negative, finite noise scale as a float32 tensor (scalar or 1-D)."""
-    if isinstance(value, (bool, str, bytes)) or not isinstance(value, (int, float, Sequence, Tensor)):
+    if isinstance(value, (bool, str, bytes)) or not isinstance(
+        value, (int, float, Sequence, Tensor)
+    ):
         raise TypeError(f"{name} must be a float or a 1-D tensor, got {type(value).__name__}")
     scale = torch.as_tensor(value, dtype=torch.float32).detach().clone()
     if scale.ndim > 1:
@@ -275,7 +277,7 @@ class ObservationMask(ObservationTransform):
 
 
 class CleanCopy(Transform):
-    """Keeps unperturbed copies for evaluation: ``"observation_clean"``, ``("next", "reward_clean")``.
+    """Keeps unperturbed copies: ``"observation_clean"`` and ``("next", "reward_clean")``.
 
     Place it after the mask and before the noise. The reward copy is registered as a
     second reward entry (so ``RewardSum`` can report the clean episode return); the
@@ -322,9 +324,9 @@ class CleanCopy(Transform):
 
 
 def _clean_key(key: NestedKey) -> NestedKey:
-    if isinstance(key, str):
-        return key + keys.CLEAN_SUFFIX
-    return (*key[:-1], key[-1] + keys.CLEAN_SUFFIX)
+    """``"reward"`` -> ``"reward_clean"``; nested keys get the suffix on their leaf."""
+    path = unravel_key_to_tuple(key)
+    return unravel_key((*path[:-1], f"{path[-1]}{keys.CLEAN_SUFFIX}"))
 
 
 class ObservationDropout(Transform):
@@ -340,7 +342,8 @@ class ObservationDropout(Transform):
 
     Examples:
         >>> from torchrl.envs import GymEnv, TransformedEnv
-        >>> env = TransformedEnv(GymEnv("Pendulum-v1"), ObservationDropout(0.2, mask_key="obs_mask"))
+        >>> dropout = ObservationDropout(0.2, mask_key="obs_mask")
+        >>> env = TransformedEnv(GymEnv("Pendulum-v1"), dropout)
     """
 
     def __init__(

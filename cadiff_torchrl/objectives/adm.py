@@ -138,7 +138,9 @@ class ADMLoss(LossModule):
         return torch.randint(low, high + 1, (n,), generator=self.generator, device=device)
 
     def _randn(self, like: Tensor) -> Tensor:
-        return torch.randn(like.shape, generator=self.generator, device=like.device, dtype=like.dtype)
+        return torch.randn(
+            like.shape, generator=self.generator, device=like.device, dtype=like.dtype
+        )
 
     def _read(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor | None]:
         x = tensordict.get(self.tensor_keys.x).detach()
@@ -199,7 +201,9 @@ class ADMLoss(LossModule):
             xb, kb, cb, eps_b = self._term_b_inputs(x_delta, den.delta)
             # one batched network call for both terms
             g2 = None if g is None else torch.cat([g, g])
-            pred = den.network(torch.cat([xa, xb]), torch.cat([ka, kb]), g2, torch.cat([drop, drop]))
+            pred = den.network(
+                torch.cat([xa, xb]), torch.cat([ka, kb]), g2, torch.cat([drop, drop])
+            )
             term_a = (pred[:n] - eps_a).pow(2).mean()  # eq. 8, from x_hat^0
             term_b = (cb * pred[n:] - eps_b).pow(2).mean()  # eq. 10, sigma_{k|delta}^2-weighted
         loss = term_a + term_b
