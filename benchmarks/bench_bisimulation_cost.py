@@ -1,7 +1,7 @@
 """Forward+backward time and FLOPs of the bisimulation losses beside TorchRL's SACLoss.
 
 Run: ``python benchmarks/bench_bisimulation_cost.py [--batch 256] [--repeats 20]``.
-Prints measured numbers only (median wall time over ``repeats`` after warm-up, FLOPs of one
+Prints measured numbers only (median and min wall time over ``repeats`` after warm-up, FLOPs of one
 forward+backward from ``torch.utils.flop_counter``). Shapes follow Hopper-P (obs 9, action 3)
 with a 16-d latent and an 8-step history window.
 """
@@ -156,7 +156,7 @@ def _flop_counter() -> FlopCounterMode:
     return counter
 
 
-def _measure(fn: Callable[[], None], repeats: int) -> tuple[float, float, float]:
+def _measure(fn: Callable[[], None], repeats: int) -> tuple[float, float, float, float]:
     for _ in range(3):
         fn()
     times = []
@@ -168,7 +168,8 @@ def _measure(fn: Callable[[], None], repeats: int) -> tuple[float, float, float]
     with counter:
         fn()
     q = statistics.quantiles(times, n=4)
-    return 1e3 * statistics.median(times), 1e3 * (q[2] - q[0]), counter.get_total_flops() / 1e9
+    gflop = counter.get_total_flops() / 1e9
+    return 1e3 * statistics.median(times), 1e3 * min(times), 1e3 * (q[2] - q[0]), gflop
 
 
 def main() -> None:
@@ -192,10 +193,11 @@ def main() -> None:
     )
     cases.append(("DBCBisimulationLoss (transition MLP 200)", dbc))
     cases.append(("TorchRL SACLoss (actor/2 Q MLP 256x2, on the 16-d latent)", _sac_loss()))
-    print(f"{'loss':<100} {'ms fwd+bwd (median)':>20} {'IQR ms':>8} {'GFLOP':>8}")
+    print("fwd+bwd wall ms: median, min (robust to CPU contention), IQR; GFLOP of one fwd+bwd")
+    print(f"{'loss':<100} {'median':>8} {'min':>8} {'IQR':>8} {'GFLOP':>8}")
     for name, loss in cases:
-        ms, iqr, gflop = _measure(_step(loss, td), args.repeats)
-        print(f"{name:<100} {ms:>20.2f} {iqr:>8.2f} {gflop:>8.3f}")
+        ms, best, iqr, gflop = _measure(_step(loss, td), args.repeats)
+        print(f"{name:<100} {ms:>8.2f} {best:>8.2f} {iqr:>8.2f} {gflop:>8.3f}")
 
 
 if __name__ == "__main__":

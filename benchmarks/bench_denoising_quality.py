@@ -127,7 +127,7 @@ def quality_table(steps: int) -> None:
                 lambda: ResidualMLPScoreNet(x_dim=X_DIM, guidance_dim=G_DIM),
                 True,
             ),
-            ("ADM U-Net (16, 32)", lambda: UNet1DScoreNet(x_dim=X_DIM, guidance_dim=G_DIM), True),
+            ("ADM U-Net (8, 16)", lambda: UNet1DScoreNet(x_dim=X_DIM, guidance_dim=G_DIM), True),
         ):
             torch.manual_seed(0)
             den, secs = train(make(), std=std, asynchronous=asyn, steps=steps)
@@ -157,10 +157,17 @@ def size_sweep(steps: int) -> None:
             "MLP hidden 64",
             lambda: ResidualMLPScoreNet(x_dim=X_DIM, guidance_dim=G_DIM, hidden_dim=64),
         ),
-        ("MLP hidden 128", lambda: ResidualMLPScoreNet(x_dim=X_DIM, guidance_dim=G_DIM)),
+        (
+            "MLP hidden 128",
+            lambda: ResidualMLPScoreNet(x_dim=X_DIM, guidance_dim=G_DIM, hidden_dim=128),
+        ),
         (
             "U-Net (8, 16)",
             lambda: UNet1DScoreNet(x_dim=X_DIM, guidance_dim=G_DIM, channels=(8, 16)),
+        ),
+        (
+            "U-Net (16, 32)",
+            lambda: UNet1DScoreNet(x_dim=X_DIM, guidance_dim=G_DIM, channels=(16, 32)),
         ),
     ]
     for name, make in configs:

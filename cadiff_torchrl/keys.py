@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from tensordict.utils import NestedKey, unravel_key_to_tuple
+
 OBSERVATION = "observation"
 ACTION = "action"
 REWARD = "reward"
@@ -28,10 +30,10 @@ PREV_ACTION = "prev_action"
 HISTORY = "observation_history"
 
 
-def is_clean_key(key: str | tuple[str, ...]) -> bool:
-    """Whether ``key`` (a str or a nested tuple key) names a clean copy.
+def is_clean_key(key: NestedKey) -> bool:
+    """Whether ``key`` (a str or any nested tuple key) names a clean copy.
 
     No policy, encoder, denoiser or loss may read a clean key (SPEC §1).
     """
-    leaf = key if isinstance(key, str) else key[-1]
+    leaf = unravel_key_to_tuple(key)[-1]
     return leaf.endswith(CLEAN_SUFFIX)

@@ -56,7 +56,7 @@ class ADMConfig:
     delta: Any = 2  # noise intensity (int) or "auto" (paper: 2)
     sampling_steps: int = 2  # DDIM steps on the acting/update path
     network: str = "mlp"  # "mlp" or "unet" score network
-    hidden: int = 128  # score network width
+    hidden: int = 64  # score network width (docs/diffusion.md: best quality per FLOP)
 
 
 @dataclass

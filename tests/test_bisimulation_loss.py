@@ -246,7 +246,7 @@ def test_encoder_keeps_spread_on_hopper_p_batches():
     The grounding term is a critic with gamma = 0 (Q(zeta(o_t), a_t) regresses r_{t+1}).
     Measured while writing this test (docs/bisimulation.md): L_BS + L_BR alone (with theta, phi
     learning) and a bootstrapped TD(0.99) critic alone both collapse the mean per-dim std
-    0.34 -> ~0.06 in 300 updates on these random-policy batches.
+    0.34 -> ~0.05 in 300 updates on these random-policy batches.
     """
     from cadiff_torchrl.bisim.encoder import encode_transitions, encoder_transforms, make_encoder
     from cadiff_torchrl.diffusion.denoiser import AsyncDiffusionDenoiser

@@ -198,11 +198,11 @@ def test_unet_adm_halves_the_perturbation_mse_at_std_half(one_thread):
     assert ratio <= 0.5
 
 
-@pytest.mark.slow
 def test_auto_delta_lies_in_best_range_of_a_sweep(one_thread):
+    # measured (300 steps): 15: 0.90, 35: 0.62, 55: 0.24, auto=73: 0.19, 95: 0.39, 120: 0.83
     ratios = {}
     auto = NoiseSchedule().delta_for_std(0.5)
-    for delta in (15, 35, auto, 120, 200):
+    for delta in (15, 35, 55, auto, 95, 120):
         torch.manual_seed(0)
         net = ResidualMLPScoreNet(x_dim=X_DIM, guidance_dim=S_DIM + A_DIM, hidden_dim=64)
         ratios[delta], _ = _train_and_score(net, delta=delta, std=0.5, steps=300, batch=256)

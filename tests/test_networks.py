@@ -96,3 +96,10 @@ def test_bad_dimensions_raise(net_cls):
 def test_unet_rejects_empty_channels():
     with pytest.raises(ValueError, match="channels"):
         UNet1DScoreNet(x_dim=4, channels=())
+
+
+def test_network_step_embedding_matches_sinusoidal_embedding():
+    net = ResidualMLPScoreNet(x_dim=2, guidance_dim=0, embed_dim=16)
+    k = torch.tensor([0, 3, 250, 500])
+    args = k.float().unsqueeze(-1) * net.cond.freqs
+    torch.testing.assert_close(torch.cat([args.cos(), args.sin()], -1), sinusoidal_embedding(k, 16))

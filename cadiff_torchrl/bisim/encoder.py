@@ -20,7 +20,7 @@ from torch import nn
 from torchrl.envs import EnvBase, TransformedEnv
 
 from cadiff_torchrl import keys
-from cadiff_torchrl.bisim.history import HistoryWindow, history_row_dim, is_clean
+from cadiff_torchrl.bisim.history import HistoryWindow, history_row_dim
 
 __all__ = [
     "DEFAULT_HISTORY",
@@ -161,7 +161,7 @@ def make_encoder(
         >>> zeta(td)[keys.STATE_NOISY].shape
         torch.Size([3, 8])
     """
-    if is_clean(in_key):
+    if keys.is_clean_key(in_key):
         raise ValueError(f"in_key must not be a clean key, got {in_key!r}")
     net = WindowGRUEncoder(
         obs_dim=obs_dim,

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.utils import NestedKey, unravel_key
+from tensordict.utils import NestedKey
 from torchrl.data import Composite, TensorSpec, Unbounded
 from torchrl.envs.transforms import Transform
 
@@ -27,15 +27,8 @@ __all__ = [
     "HistoryWindow",
     "history_from_trajectory",
     "history_row_dim",
-    "is_clean",
     "next_history",
 ]
-
-
-def is_clean(key: NestedKey) -> bool:
-    """``keys.is_clean_key`` for any nested key (leaf name ends with ``_clean``)."""
-    leaf = unravel_key(key)
-    return keys.is_clean_key(str(leaf if isinstance(leaf, str) else leaf[-1]))
 
 
 def history_row_dim(obs_dim: int, action_dim: int) -> int:
@@ -86,7 +79,7 @@ class HistoryWindow(Transform):
         out_key: NestedKey = keys.HISTORY,
     ) -> None:
         _check_history(history)
-        if is_clean(observation_key):
+        if keys.is_clean_key(observation_key):
             raise ValueError(f"observation_key must not be a clean key, got {observation_key!r}")
         super().__init__(in_keys=[observation_key, action_key], out_keys=[out_key])
         self.history = history

@@ -130,6 +130,8 @@ def _wasserstein_ground(
     if p == 1 and is_metric:
         net = a - b
         src, snk = net > _MASS_TOL, net < -_MASS_TOL
+        if not (src.any() and snk.any()):
+            return 0.0  # the surplus is round-off
         a, b, cost = net[src], -net[snk], ground[np.ix_(src, snk)]
         b = b * (a.sum() / b.sum())  # round-off only: both are the total surplus
     else:

@@ -46,10 +46,15 @@ def _check_dim(name: str, value: int, minimum: int) -> int:
 class _Conditioning(nn.Module):
     """Step embedding plus (null-token-substituted) guidance embedding -> ``(n, cond_dim)``."""
 
+    freqs: Tensor
+
     def __init__(self, *, guidance_dim: int, embed_dim: int, cond_dim: int) -> None:
         super().__init__()
         self.guidance_dim = guidance_dim
         self.embed_dim = embed_dim
+        half = embed_dim // 2
+        freqs = torch.exp(-math.log(10000.0) * torch.arange(half, dtype=torch.float64) / half)
+        self.register_buffer("freqs", freqs.float(), persistent=False)
         self.time_mlp = nn.Sequential(
             nn.Linear(embed_dim, cond_dim), nn.SiLU(), nn.Linear(cond_dim, cond_dim)
         )
@@ -67,24 +72,23 @@ class _Conditioning(nn.Module):
         return torch.where(drop.reshape(n, 1), null, guidance)
 
     def forward(self, k: Tensor, g: Tensor | None) -> Tensor:
-        c = self.time_mlp(sinusoidal_embedding(k, self.embed_dim))
+        args = k.float().unsqueeze(-1) * self.freqs  # = sinusoidal_embedding(k, embed_dim)
+        c = self.time_mlp(torch.cat([torch.cos(args), torch.sin(args)], dim=-1))
         if g is not None:
             c = c + self.guidance_proj(g)
         return c
 
 
 class _FiLMBlock(nn.Module):
-    """Pre-norm residual MLP block with FiLM conditioning (scale, shift)."""
+    """Pre-norm residual MLP block with FiLM conditioning (scale, shift given)."""
 
-    def __init__(self, hidden_dim: int, cond_dim: int) -> None:
+    def __init__(self, hidden_dim: int) -> None:
         super().__init__()
         self.norm = nn.LayerNorm(hidden_dim)
         self.fc1 = nn.Linear(hidden_dim, hidden_dim)
-        self.film = nn.Linear(cond_dim, 2 * hidden_dim)
         self.fc2 = nn.Linear(hidden_dim, hidden_dim)
 
-    def forward(self, h: Tensor, c: Tensor) -> Tensor:
-        scale, shift = self.film(F.silu(c)).chunk(2, dim=-1)
+    def forward(self, h: Tensor, scale: Tensor, shift: Tensor) -> Tensor:
         z = self.fc1(F.silu(self.norm(h))) * (1 + scale) + shift
         return h + self.fc2(F.silu(z))
 
@@ -113,7 +117,7 @@ class ResidualMLPScoreNet(nn.Module):
         *,
         x_dim: int,
         guidance_dim: int = 0,
-        hidden_dim: int = 128,
+        hidden_dim: int = 64,
         num_blocks: int = 2,
         embed_dim: int = 32,
     ) -> None:
@@ -127,7 +131,9 @@ class ResidualMLPScoreNet(nn.Module):
             guidance_dim=guidance_dim, embed_dim=embed_dim, cond_dim=hidden_dim
         )
         self.in_proj = nn.Linear(x_dim + guidance_dim, hidden_dim)
-        self.blocks = nn.ModuleList(_FiLMBlock(hidden_dim, hidden_dim) for _ in range(num_blocks))
+        self.blocks = nn.ModuleList(_FiLMBlock(hidden_dim) for _ in range(num_blocks))
+        # FiLM parameters of all blocks from one matmul (fewer kernel launches per call)
+        self.film = nn.Linear(hidden_dim, 2 * hidden_dim * num_blocks)
         self.out_norm = nn.LayerNorm(hidden_dim)
         self.out = nn.Linear(hidden_dim, x_dim)
         nn.init.zeros_(self.out.weight)  # start at eps = 0: a calm first update
@@ -146,8 +152,9 @@ class ResidualMLPScoreNet(nn.Module):
             g = self.cond.guidance_or_null(g_in, drop, n)
         c = self.cond(k1, g)
         h = self.in_proj(x2 if g is None else torch.cat([x2, g], dim=-1))
-        for block in self.blocks:
-            h = block(h, c)
+        film = self.film(F.silu(c)).chunk(2 * len(self.blocks), dim=-1)
+        for i, block in enumerate(self.blocks):
+            h = block(h, film[2 * i], film[2 * i + 1])
         return self.out(F.silu(self.out_norm(h))).reshape(*batch, self.x_dim)
 
 
@@ -181,7 +188,7 @@ class UNet1DScoreNet(nn.Module):
     Args:
         x_dim: size of the denoised vector (1 for the reward).
         guidance_dim: size of the guidance ``y``; 0 for unconditional.
-        channels: channels per resolution level, e.g. ``(16, 32)``.
+        channels: channels per resolution level (default ``(8, 16)``).
         embed_dim: sinusoidal step-embedding size.
         cond_dim: conditioning vector size (step + guidance).
 
@@ -198,7 +205,7 @@ class UNet1DScoreNet(nn.Module):
         *,
         x_dim: int,
         guidance_dim: int = 0,
-        channels: tuple[int, ...] = (16, 32),
+        channels: tuple[int, ...] = (8, 16),
         embed_dim: int = 32,
         cond_dim: int = 64,
     ) -> None:

@@ -142,7 +142,7 @@ class BisimulationLoss(LossModule):
                 f"encoder out_keys {self.encoder.out_keys} must contain the encoded key "
                 f"{self.tensor_keys.encoded!r} (set_keys(encoded=...))"
             )
-        bad = [k for k in self.in_keys if keys.is_clean_key(k)]  # type: ignore[arg-type]
+        bad = [k for k in self.in_keys if keys.is_clean_key(k)]
         if bad:
             raise ValueError(f"BisimulationLoss may not read clean keys, got {bad}")
 

@@ -150,7 +150,7 @@ class DBCBisimulationLoss(LossModule):
                 f"encoder out_keys {self.encoder.out_keys} must contain "
                 f"{self.tensor_keys.encoded!r}"
             )
-        bad = [k for k in self.in_keys if keys.is_clean_key(k)]  # type: ignore[arg-type]
+        bad = [k for k in self.in_keys if keys.is_clean_key(k)]
         if bad:
             raise ValueError(f"DBCBisimulationLoss may not read clean keys, got {bad}")
 
