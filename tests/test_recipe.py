@@ -162,3 +162,13 @@ def test_checkpoint_from_another_variant_is_refused(tmp_path):
     ckpt = next(tmp_path.rglob("checkpoint.pt"))
     with pytest.raises(ValueError, match="variant: checkpoint 'sac' vs run 'dbc'"):
         Trainer(tiny(tmp_path, "dbc", f"resume={ckpt}"))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "switch", [["collector.num_workers=2"], ["collector.distributed=true", "collector.num_workers=2"]]
+)
+def test_multi_process_and_distributed_collection_with_two_workers(tmp_path, switch):
+    summary = main(tiny(tmp_path, "cadiff", *switch))
+    assert summary["frames"] == 400
+    assert math.isfinite(summary["eval/return_clean"])
