@@ -31,16 +31,23 @@ class Normalisation:
     reward_scale: float
 
 
-def fit_normalisation(cfg, seed: int) -> Normalisation:
-    """Observation mean/std and reward std of ``cfg.env.norm_frames`` random (perturbed) frames."""
+def _perturbed_env(cfg, seed: int, **kwargs) -> TransformedEnv:
+    """``make_env`` with the task and perturbation of ``cfg.env``."""
     env = make_env(
         cfg.env.name,
         pomdp=cfg.env.pomdp,
         obs_noise=cfg.env.obs_noise,
         reward_noise=cfg.env.reward_noise,
         seed=seed,
-        clean_copies=False,
+        **kwargs,
     )
+    assert isinstance(env, TransformedEnv)
+    return env
+
+
+def fit_normalisation(cfg, seed: int) -> Normalisation:
+    """Observation mean/std and reward std of ``cfg.env.norm_frames`` random (perturbed) frames."""
+    env = _perturbed_env(cfg, seed, clean_copies=False)
     td = env.rollout(cfg.env.norm_frames, break_when_any_done=False)
     env.close()
     obs = td.get(keys.OBSERVATION).double()
@@ -58,15 +65,7 @@ def build_env(cfg, norm: Normalisation, *, seed: int, state_dim: int, action_dim
     make_env -> observation/reward normalisation -> [history window] -> [carried guidance].
     """
     spec = VARIANT_SPECS[cfg.variant]
-    env = make_env(
-        cfg.env.name,
-        pomdp=cfg.env.pomdp,
-        obs_noise=cfg.env.obs_noise,
-        reward_noise=cfg.env.reward_noise,
-        seed=seed,
-        device=cfg.device,
-    )
-    assert isinstance(env, TransformedEnv)
+    env = _perturbed_env(cfg, seed, device=cfg.device)
     env.append_transform(
         ObservationNorm(
             loc=torch.tensor(norm.obs_loc, dtype=torch.float32),

@@ -38,6 +38,19 @@ def check_bisimulation_weights(c_r: float, c_s: float, gamma: float | None = Non
         raise ValueError(f"c_s must be >= gamma for the value bound, got c_s={c_s} < gamma={gamma}")
 
 
+def check_encoder_keys(loss: LossModule) -> None:
+    """A bisimulation loss's encoder writes ``tensor_keys.encoded``; no in_key is a clean key."""
+    encoded = loss.tensor_keys.encoded
+    if encoded not in loss.encoder.out_keys:
+        raise ValueError(
+            f"encoder out_keys {loss.encoder.out_keys} must contain the encoded key "
+            f"{encoded!r} (set_keys(encoded=...))"
+        )
+    bad = [k for k in loss.in_keys if keys.is_clean_key(k)]
+    if bad:
+        raise ValueError(f"{type(loss).__name__} may not read clean keys, got {bad}")
+
+
 class BisimulationLoss(LossModule):
     """CaDiff bisimulation losses ``loss_bisim_state`` and ``loss_bisim_reward``.
 
@@ -137,14 +150,7 @@ class BisimulationLoss(LossModule):
         self._check_keys()
 
     def _check_keys(self) -> None:
-        if self.tensor_keys.encoded not in self.encoder.out_keys:
-            raise ValueError(
-                f"encoder out_keys {self.encoder.out_keys} must contain the encoded key "
-                f"{self.tensor_keys.encoded!r} (set_keys(encoded=...))"
-            )
-        bad = [k for k in self.in_keys if keys.is_clean_key(k)]
-        if bad:
-            raise ValueError(f"BisimulationLoss may not read clean keys, got {bad}")
+        check_encoder_keys(self)
 
     @property
     def in_keys(self) -> list[NestedKey]:

@@ -28,6 +28,7 @@ from torchrl.objectives import LossModule
 
 from cadiff_torchrl import keys
 from cadiff_torchrl.bisim.wasserstein import diagonal_gaussian_w2
+from cadiff_torchrl.objectives.bisimulation import check_encoder_keys
 
 __all__ = ["DBCBisimulationLoss", "GaussianTransitionModel"]
 
@@ -145,14 +146,7 @@ class DBCBisimulationLoss(LossModule):
         self._check_keys()
 
     def _check_keys(self) -> None:
-        if self.tensor_keys.encoded not in self.encoder.out_keys:
-            raise ValueError(
-                f"encoder out_keys {self.encoder.out_keys} must contain "
-                f"{self.tensor_keys.encoded!r}"
-            )
-        bad = [k for k in self.in_keys if keys.is_clean_key(k)]
-        if bad:
-            raise ValueError(f"DBCBisimulationLoss may not read clean keys, got {bad}")
+        check_encoder_keys(self)
 
     @property
     def in_keys(self) -> list[NestedKey]:
