@@ -212,7 +212,8 @@ class Agent(nn.Module):
 
     # ------------------------------------------------------------------ update
     def losses(self, batch: TensorDictBase) -> TensorDict:
-        """All loss entries of one update; each reaches only its GRADIENT_TABLE modules."""
+        """All ``loss_*`` entries of one update (each reaches only its GRADIENT_TABLE modules),
+        plus detached diagnostics (``encoded_std``)."""
         out: dict[str, torch.Tensor] = {}
         sac_td = self._sac_inputs(batch, out)
         loss_q, _ = self.sac_loss.qvalue_v2_loss(sac_td)
@@ -247,6 +248,8 @@ class Agent(nn.Module):
         action = batch.get(keys.ACTION)
         if self.encoder is not None:
             s_t, s_next = self._encode(batch)
+            # Collapse monitor (docs/bisimulation.md): mean per-dimension spread over the batch.
+            out["encoded_std"] = s_t.detach().reshape(-1, s_t.shape[-1]).std(0).mean()
         else:
             s_t, s_next = batch.get(keys.OBSERVATION), nxt.get(keys.OBSERVATION)
         reward_key = keys.REWARD

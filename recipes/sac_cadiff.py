@@ -146,8 +146,9 @@ class Trainer:
                 raise FloatingPointError(
                     f"{name} is {value.item()} at frame {self.frames}: stopping"
                 )
-            weight = self.cfg.bisim.weight if name.startswith("loss_bisim") else 1.0
-            total = total + weight * value
+            if name.startswith("loss_"):
+                weight = self.cfg.bisim.weight if name.startswith("loss_bisim") else 1.0
+                total = total + weight * value
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         params = [p for g in self.optimizer.param_groups for p in g["params"]]

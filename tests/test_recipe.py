@@ -87,6 +87,9 @@ def test_each_loss_reaches_exactly_its_table_parameters(variant, tmp_path):
     assert losses.keys(), "no loss computed"
     for name, value in losses.items():
         assert torch.isfinite(value), name
+        if not name.startswith("loss_"):
+            assert not value.requires_grad, name  # diagnostics are detached
+            continue
         params = [p for ps in groups.values() for p in ps]
         grads = torch.autograd.grad(value, params, retain_graph=True, allow_unused=True)
         by_param = {id(p): g for p, g in zip(params, grads, strict=True)}
@@ -166,7 +169,8 @@ def test_checkpoint_from_another_variant_is_refused(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    "switch", [["collector.num_workers=2"], ["collector.distributed=true", "collector.num_workers=2"]]
+    "switch",
+    [["collector.num_workers=2"], ["collector.distributed=true", "collector.num_workers=2"]],
 )
 def test_multi_process_and_distributed_collection_with_two_workers(tmp_path, switch):
     summary = main(tiny(tmp_path, "cadiff", *switch))
