@@ -49,10 +49,13 @@ class Agent(nn.Module):
         obs_dim: observation width seen by the agent (after masking).
         action_dim: action width.
         action_spec: the env's action spec (bounds of the tanh-normal policy).
+        norm: the run's ``Normalisation`` (``adm.delta="auto"`` needs the noise std in
+            normalised units).
     """
 
-    def __init__(self, cfg, *, obs_dim: int, action_dim: int, action_spec) -> None:
+    def __init__(self, cfg, *, obs_dim: int, action_dim: int, action_spec, norm) -> None:
         super().__init__()
+        self.norm = norm
         self.spec: VariantSpec = VARIANT_SPECS[cfg.variant]
         net = cfg.network
         self.obs_dim, self.action_dim = obs_dim, action_dim
@@ -101,7 +104,9 @@ class Agent(nn.Module):
             return keys.STATE
         return keys.STATE_NOISY if self.spec.encoder else keys.OBSERVATION
 
-    def _denoiser(self, cfg, *, x_dim: int, in_key, out_key, train: bool) -> AsyncDiffusionDenoiser:
+    def _denoiser(
+        self, cfg, *, x_dim: int, in_key, out_key, train: bool, noise_std: float | None
+    ) -> AsyncDiffusionDenoiser:
         adm = cfg.adm
         guidance_dim = self.state_dim + self.action_dim
         if adm.network == "unet":
@@ -111,9 +116,8 @@ class Agent(nn.Module):
                 x_dim=x_dim, guidance_dim=guidance_dim, hidden_dim=adm.hidden
             )
         delta = adm.delta if train else 0
-        noise_std = None
-        if delta == "auto":
-            noise_std = cfg.env.reward_noise if x_dim == 1 else cfg.env.obs_noise
+        if delta != "auto":
+            noise_std = None
         return AsyncDiffusionDenoiser(
             network=network,
             schedule=NoiseSchedule(num_steps=adm.num_steps),
@@ -130,12 +134,17 @@ class Agent(nn.Module):
         if kind is None:
             return None
         in_key = keys.STATE_NOISY if kind == "latent" else keys.OBSERVATION
+        # "auto" needs the perturbation std in the denoised units: known for normalised
+        # raw observations (mean over dims), unknown for a latent (config.validate refuses).
+        scales = torch.tensor(self.norm.obs_scale)
+        noise_std = float((cfg.env.obs_noise / scales).mean()) if kind == "raw" else None
         return self._denoiser(
             cfg,
             x_dim=self.state_dim,
             in_key=in_key,
             out_key=keys.STATE,
             train=self.spec.train_state_denoiser,
+            noise_std=noise_std,
         )
 
     def _make_reward_denoiser(self, cfg) -> AsyncDiffusionDenoiser | None:
@@ -147,6 +156,7 @@ class Agent(nn.Module):
             in_key=keys.REWARD,
             out_key=keys.REWARD_DENOISED,
             train=self.spec.train_reward_denoiser,
+            noise_std=cfg.env.reward_noise / self.norm.reward_scale,
         )
 
     def _adm_loss(self, denoiser, train: bool) -> ADMLoss | None:

@@ -83,6 +83,31 @@ def build_env(cfg, norm: Normalisation, *, seed: int, state_dim: int, action_dim
     return env
 
 
+_SEED_PURPOSES = {"normalisation": 1, "segment": 2, "eval": 3, "worker": 4}
+
+
+def derive_seed(seed: int, purpose: str, index: int = 0) -> int:
+    """An independent 31-bit seed for one ``purpose`` and ``index`` of run ``seed``.
+
+    ``SeedSequence`` mixing: no two (seed, purpose, index) collide the way offsets do
+    (e.g. an evaluation never reuses a training segment's env seed).
+    """
+    mixed = np.random.SeedSequence([seed, _SEED_PURPOSES[purpose], index]).generate_state(1)
+    return int(mixed[0]) & 0x7FFFFFFF
+
+
+def default_exp_name(cfg) -> str:
+    """``<variant>_<env>_<pomdp>_n<noise>_r<reward noise>_d<delta>_s<seed>``.
+
+    Noise and delta are in the name so that sweeps over them don't collide.
+    """
+    env = cfg.env
+    return (
+        f"{cfg.variant}_{env.name}_{env.pomdp}_n{env.obs_noise}_r{env.reward_noise}"
+        f"_d{cfg.adm.delta}_s{cfg.seed}"
+    )
+
+
 def env_factory(cfg, norm: Normalisation, *, seed: int, state_dim: int, action_dim: int):
     """A picklable zero-argument factory (collector workers build their own env)."""
     return functools.partial(
@@ -90,10 +115,26 @@ def env_factory(cfg, norm: Normalisation, *, seed: int, state_dim: int, action_d
     )
 
 
-def build_collector(
-    cfg, factory, policy, *, frames: int, init_random_frames: int, worker_seed: int
-):
-    """Collector (MultiSyncCollector with ``collector.num_workers > 1``) for ``frames`` frames."""
+def build_collector(cfg, make_factory, policy, *, seed: int, frames: int, init_random_frames: int):
+    """Collector for ``frames`` frames; ``make_factory(seed)`` gives one env factory.
+
+    ``collector.num_workers > 1``: a ``MultiSyncCollector`` (or TorchRL's
+    ``DistributedCollector`` with ``collector.distributed``) whose workers get
+    independent env seeds (``derive_seed(seed, "worker", i)``), hence independent noise.
+    """
+    if cfg.collector.num_workers == 1 and not cfg.collector.distributed:
+        return Collector(
+            make_factory(seed),
+            policy=policy,
+            frames_per_batch=cfg.collector.frames_per_batch,
+            total_frames=frames,
+            init_random_frames=init_random_frames,
+            device=cfg.device,
+            auto_register_policy_transforms=False,
+        )
+    factories = [
+        make_factory(derive_seed(seed, "worker", i)) for i in range(cfg.collector.num_workers)
+    ]
     common = dict(
         policy=policy,
         frames_per_batch=cfg.collector.frames_per_batch,
@@ -105,19 +146,11 @@ def build_collector(
         from torchrl.collectors.distributed import DistributedCollector
 
         return DistributedCollector(
-            [factory] * cfg.collector.num_workers,
-            launcher=cfg.collector.distributed_launcher,
-            sync=True,
-            **common,
+            factories, launcher=cfg.collector.distributed_launcher, sync=True, **common
         )
-    if cfg.collector.num_workers > 1:
-        seeds = [worker_seed + 7919 * i for i in range(cfg.collector.num_workers)]
-        factories = [
-            functools.partial(factory.func, *factory.args, **{**factory.keywords, "seed": s})
-            for s in seeds
-        ]
-        return MultiSyncCollector(factories, **common)
-    return Collector(factory(), auto_register_policy_transforms=False, **common)
+    collector = MultiSyncCollector(factories, **common)
+    collector.set_seed(seed)  # the workers' own torch RNGs (warm-up and exploration)
+    return collector
 
 
 def build_replay_buffer(cfg) -> TensorDictReplayBuffer:
@@ -135,9 +168,11 @@ EPHEMERAL_KEYS = (keys.STATE, keys.STATE_NOISY, "loc", "scale", "collector")
 
 
 def storable(data: TensorDictBase) -> TensorDictBase:
-    """Flatten a collector batch to transitions and drop what the update recomputes."""
+    """Flatten a collector batch to transitions; drop what the update recomputes and the
+    clean copies (evaluation only: no training code may read them, SPEC §1)."""
     data = data.reshape(-1)
-    return data.exclude(*EPHEMERAL_KEYS, *[(keys.NEXT, k) for k in EPHEMERAL_KEYS])
+    clean = [k for k in data.keys(True, True) if keys.is_clean_key(k)]
+    return data.exclude(*EPHEMERAL_KEYS, *[(keys.NEXT, k) for k in EPHEMERAL_KEYS], *clean)
 
 
 def build_optimizer(agent, lr: float) -> torch.optim.Optimizer:

@@ -16,7 +16,18 @@ from typing import Any
 import torch
 
 #: Fields that must match between a checkpoint and the run that loads it.
-IDENTITY_FIELDS = ("variant", "env", "pomdp", "obs_dim", "action_dim", "state_dim")
+IDENTITY_FIELDS = (
+    "variant",
+    "env",
+    "pomdp",
+    "obs_noise",
+    "reward_noise",
+    "delta",
+    "history",
+    "obs_dim",
+    "action_dim",
+    "state_dim",
+)
 
 
 class CheckpointMismatch(ValueError):
@@ -24,9 +35,14 @@ class CheckpointMismatch(ValueError):
 
 
 def save(path: str | os.PathLike, state: dict[str, Any], buffer=None) -> None:
-    """Write ``state`` (and the replay ``buffer``) atomically to ``path``."""
+    """Write ``state`` (and the replay ``buffer``) atomically to ``path``.
+
+    The buffer folder is replaced first; ``state["buffer_len"]`` records its length so
+    that a crash between the two renames is detected at load time.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    state = {**state, "buffer_len": -1 if buffer is None else len(buffer)}
     if buffer is not None:
         _replace_dir(path.with_name(path.name + ".buffer"), buffer.dumps)
     tmp = path.with_name(path.name + ".tmp")
@@ -45,12 +61,16 @@ def _replace_dir(final: Path, write) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
-def load(path: str | os.PathLike, identity: dict[str, Any], buffer=None) -> dict[str, Any]:
-    """Load a checkpoint safely and refuse one whose identity differs from ``identity``."""
+def read(path: str | os.PathLike) -> dict[str, Any]:
+    """Load a checkpoint file safely (``weights_only=True``, onto the CPU)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"resume: no checkpoint at {str(path)!r}")
-    state = torch.load(path, weights_only=True, map_location="cpu")
+    return torch.load(path, weights_only=True, map_location="cpu")
+
+
+def verify(path: str | os.PathLike, state: dict[str, Any], identity: dict[str, Any]) -> None:
+    """Refuse a checkpoint whose identity differs from the run's ``identity``."""
     saved = state.get("identity", {})
     diffs = [
         f"{k}: checkpoint {saved.get(k)!r} vs run {identity[k]!r}"
@@ -61,6 +81,16 @@ def load(path: str | os.PathLike, identity: dict[str, Any], buffer=None) -> dict
         raise CheckpointMismatch(
             f"resume: checkpoint {str(path)!r} is from another run ({'; '.join(diffs)})"
         )
-    if buffer is not None and state.get("has_buffer", False):
-        buffer.loads(path.with_name(path.name + ".buffer"))
-    return state
+
+
+def load_buffer(path: str | os.PathLike, state: dict[str, Any], buffer) -> None:
+    """Fill ``buffer`` from the checkpoint's buffer folder, checking it belongs to ``state``."""
+    if state.get("buffer_len", -1) < 0:
+        return
+    path = Path(path)
+    buffer.loads(path.with_name(path.name + ".buffer"))
+    if len(buffer) != state["buffer_len"]:
+        raise CheckpointMismatch(
+            f"resume: buffer of {str(path)!r} holds {len(buffer)} transitions, the checkpoint "
+            f"expects {state['buffer_len']} (interrupted while saving?)"
+        )

@@ -7,12 +7,13 @@ noise 0.5, on a frame budget that finishes on a laptop CPU. Presets (``preset=..
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
+import torch
 from hydra.core.config_store import ConfigStore
-
-VARIANTS = ("cadiff", "sac", "dmbp", "dbc", "no_bisim", "no_obs_denoise", "no_reward_denoise")
+from omegaconf import OmegaConf
 
 
 @dataclass
@@ -82,7 +83,6 @@ class EvalConfig:
     every_frames: int = 5_000  # evaluate every N frames
     episodes: int = 5  # episodes averaged per evaluation
     max_steps: int = 1_000  # step cap of an evaluation episode
-    seed_offset: int = 10_000  # eval env seed = seed + offset (its own noise)
 
 
 @dataclass
@@ -101,7 +101,7 @@ class CheckpointConfig:
 
 @dataclass
 class Config:
-    variant: str = "cadiff"  # one of VARIANTS
+    variant: str = "cadiff"  # one of recipes.variants.VARIANT_SPECS
     seed: int = 0
     device: str = "cpu"  # "cpu" or "cuda"
     compile: bool = False  # torch.compile the update
@@ -126,6 +126,7 @@ class Config:
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     "paper": {
+        "adm": {"network": "unet"},  # Table II: U-Net score network
         "collector": {"total_frames": 600_000, "init_random_frames": 10_000},
         "buffer": {"size": 1_000_000, "memmap": True},
         "eval": {"every_frames": 20_000, "episodes": 10},
@@ -159,20 +160,84 @@ def _require(ok: bool, field_name: str, message: str) -> None:
         raise ConfigError(f"{field_name}: {message}")
 
 
+#: Integer fields that must be >= the given minimum.
+_MIN_INT = {
+    "collector.total_frames": 1,
+    "collector.frames_per_batch": 1,
+    "collector.num_workers": 1,
+    "collector.init_random_frames": 0,
+    "buffer.batch_size": 1,
+    "buffer.size": 1,
+    "env.norm_frames": 2,
+    "network.hidden": 1,
+    "network.encoder_hidden": 1,
+    "network.latent_dim": 2,
+    "network.history": 1,
+    "adm.num_steps": 1,
+    "adm.sampling_steps": 1,
+    "adm.hidden": 1,
+    "bisim.num_samples": 1,
+    "eval.every_frames": 1,
+    "eval.episodes": 1,
+    "eval.max_steps": 1,
+    "checkpoint.every_frames": 0,
+    "threads": 1,
+}
+#: Float fields: (low, high, low_closed, high_closed).
+_FLOAT_RANGE = {
+    "env.obs_noise": (0.0, math.inf, True, False),
+    "env.reward_noise": (0.0, math.inf, True, False),
+    "optim.lr": (0.0, math.inf, False, False),
+    "optim.gamma": (0.0, 1.0, False, False),
+    "optim.tau": (0.0, 1.0, False, True),
+    "optim.utd_ratio": (0.0, math.inf, False, False),
+    "optim.max_grad_norm": (0.0, math.inf, False, False),
+    "bisim.weight": (0.0, math.inf, False, False),
+}
+_CHOICES = {
+    "env.pomdp": (None, "P", "V"),
+    "adm.network": ("mlp", "unet"),
+    "collector.distributed_launcher": ("mp", "submitit"),
+    "logger.backend": ("csv", "tensorboard", "wandb"),
+}
+
+
 def validate(cfg: Any) -> None:
     """Fails before training starts, naming the offending field."""
     from cadiff_torchrl import POMDP_PRESETS
+    from cadiff_torchrl.objectives.bisimulation import check_bisimulation_weights
+    from recipes.variants import VARIANT_SPECS
 
-    _require(cfg.variant in VARIANTS, "variant", f"expected one of {VARIANTS}, got {cfg.variant!r}")
+    get = lambda name: OmegaConf.select(cfg, name)  # noqa: E731
     _require(
-        cfg.device in ("cpu", "cuda") or str(cfg.device).startswith("cuda:"),
+        cfg.variant in VARIANT_SPECS,
+        "variant",
+        f"expected one of {tuple(VARIANT_SPECS)}, got {cfg.variant!r}",
+    )
+    for name, choices in _CHOICES.items():
+        _require(get(name) in choices, name, f"expected one of {choices}, got {get(name)!r}")
+    for name, low in _MIN_INT.items():
+        value = get(name)
+        _require(
+            isinstance(value, int) and value >= low, name, f"must be an int >= {low}, got {value!r}"
+        )
+    for name, (low, high, low_closed, high_closed) in _FLOAT_RANGE.items():
+        value = float(get(name))
+        ok = (low <= value if low_closed else low < value) and (
+            value <= high if high_closed else value < high
+        )
+        interval = f"{'[' if low_closed else '('}{low}, {high}{']' if high_closed else ')'}"
+        _require(ok, name, f"must be in {interval}, got {value}")
+    device = str(cfg.device)
+    _require(
+        device == "cpu" or device.startswith("cuda"),
         "device",
-        f"expected 'cpu' or 'cuda', got {cfg.device!r}",
+        f"expected 'cpu' or 'cuda', got {device!r}",
     )
     _require(
-        cfg.env.pomdp in (None, "P", "V"),
-        "env.pomdp",
-        f"expected null, 'P' or 'V', got {cfg.env.pomdp!r}",
+        not device.startswith("cuda") or torch.cuda.is_available(),
+        "device",
+        f"{device!r} requested but CUDA is not available",
     )
     if cfg.env.pomdp is not None:
         _require(
@@ -180,37 +245,31 @@ def validate(cfg: Any) -> None:
             "env.name",
             f"{cfg.env.name!r} has no POMDP preset; supported: {sorted(POMDP_PRESETS)}",
         )
-    for name in ("obs_noise", "reward_noise"):
-        _require(float(cfg.env[name]) >= 0, f"env.{name}", f"must be >= 0, got {cfg.env[name]}")
-    col = cfg.collector
-    for name in ("total_frames", "frames_per_batch", "num_workers"):
-        _require(int(col[name]) > 0, f"collector.{name}", f"must be > 0, got {col[name]}")
+    col, buf = cfg.collector, cfg.buffer
     _require(
-        int(col.init_random_frames) >= 0,
-        "collector.init_random_frames",
-        f"must be >= 0, got {col.init_random_frames}",
-    )
-    _require(
-        col.distributed_launcher in ("mp", "submitit"),
-        "collector.distributed_launcher",
-        f"expected 'mp' or 'submitit', got {col.distributed_launcher!r}",
-    )
-    _require(
-        int(cfg.buffer.batch_size) > 0,
+        buf.batch_size <= buf.size,
         "buffer.batch_size",
-        f"must be > 0, got {cfg.buffer.batch_size}",
+        f"{buf.batch_size} is larger than buffer.size={buf.size}",
     )
+    first = max(col.init_random_frames, col.frames_per_batch)
     _require(
-        int(cfg.buffer.batch_size) <= int(cfg.buffer.size),
+        buf.batch_size <= first,
         "buffer.batch_size",
-        f"{cfg.buffer.batch_size} is larger than buffer.size={cfg.buffer.size}",
+        f"{buf.batch_size} exceeds the frames available at the first update "
+        f"(max(init_random_frames, frames_per_batch)={first})",
     )
+    every, fpb = cfg.checkpoint.every_frames, col.frames_per_batch
     _require(
-        int(cfg.buffer.batch_size) <= max(int(col.init_random_frames), int(col.frames_per_batch)),
-        "buffer.batch_size",
-        f"{cfg.buffer.batch_size} exceeds the frames available at the first update "
-        f"(max(init_random_frames, frames_per_batch)="
-        f"{max(col.init_random_frames, col.frames_per_batch)})",
+        every % fpb == 0,
+        "checkpoint.every_frames",
+        f"must be 0 or a multiple of collector.frames_per_batch={fpb}, got {every}",
+    )
+    stop = cfg.stop_after_frames
+    _require(
+        stop is None or (stop > 0 and stop % (every or col.frames_per_batch) == 0),
+        "stop_after_frames",
+        f"must be a positive multiple of checkpoint.every_frames "
+        f"(or of frames_per_batch when it is 0), got {stop}",
     )
     delta = cfg.adm.delta
     _require(
@@ -218,33 +277,20 @@ def validate(cfg: Any) -> None:
         "adm.delta",
         f"expected 'auto' or an int in [0, adm.num_steps={cfg.adm.num_steps}], got {delta!r}",
     )
+    spec = VARIANT_SPECS[cfg.variant]
     _require(
-        cfg.adm.network in ("mlp", "unet"),
-        "adm.network",
-        f"expected 'mlp' or 'unet', got {cfg.adm.network!r}",
+        delta != "auto" or spec.state_denoiser != "latent",
+        "adm.delta",
+        f"'auto' needs the perturbation std in the denoised units, unknown for the latent "
+        f"state of variant={cfg.variant!r}; give an int",
     )
+    try:
+        check_bisimulation_weights(cfg.bisim.c_r, cfg.bisim.c_s)
+    except ValueError as err:
+        raise ConfigError(f"bisim.c_r/c_s: {err}") from None
+    target = cfg.optim.target_entropy
     _require(
-        0 < cfg.bisim.c_r < 1 and 0 < cfg.bisim.c_s < 1 and cfg.bisim.c_r + cfg.bisim.c_s < 1,
-        "bisim.c_r/c_s",
-        f"need c_r, c_s in (0, 1) with c_r + c_s < 1, got {cfg.bisim.c_r}, {cfg.bisim.c_s}",
-    )
-    _require(int(cfg.threads) >= 1, "threads", f"must be >= 1, got {cfg.threads}")
-    every, fpb = int(cfg.checkpoint.every_frames), int(col.frames_per_batch)
-    _require(
-        every >= 0 and every % fpb == 0,
-        "checkpoint.every_frames",
-        f"must be 0 or a multiple of collector.frames_per_batch={fpb}, got {every}",
-    )
-    _require(
-        float(cfg.optim.utd_ratio) > 0, "optim.utd_ratio", f"must be > 0, got {cfg.optim.utd_ratio}"
-    )
-    _require(
-        int(cfg.eval.every_frames) > 0 and int(cfg.eval.episodes) > 0,
-        "eval.every_frames/episodes",
-        "must be > 0",
-    )
-    _require(
-        cfg.logger.backend in ("csv", "tensorboard", "wandb"),
-        "logger.backend",
-        f"expected 'csv', 'tensorboard' or 'wandb', got {cfg.logger.backend!r}",
+        target == "auto" or isinstance(target, int | float),
+        "optim.target_entropy",
+        f"expected 'auto' or a number, got {target!r}",
     )

@@ -12,6 +12,7 @@ periodic checkpoint replays exactly what an uninterrupted run does (docs/recipe.
 
 from __future__ import annotations
 
+import functools
 import math
 import sys
 import time
@@ -40,15 +41,14 @@ from recipes.builders import (
     build_logger,
     build_optimizer,
     build_replay_buffer,
+    default_exp_name,
+    derive_seed,
     env_factory,
     fit_normalisation,
     seed_everything,
     storable,
 )
 from recipes.config import PRESETS, Config, register_configs, validate
-
-#: Seed offsets: normalisation frames and each collection segment get their own streams.
-_NORM_SEED_OFFSET, _SEGMENT_SEED_STRIDE = 20_000, 1_000
 
 
 def make_config(preset: str = "default", overrides: list[str] | None = None) -> DictConfig:
@@ -66,22 +66,24 @@ class Trainer:
         self.cfg = cfg
         seed_everything(cfg.seed)
         torch.set_num_threads(cfg.threads)
-        exp_name = (
-            cfg.logger.exp_name or f"{cfg.variant}_{cfg.env.name}_{cfg.env.pomdp}_s{cfg.seed}"
-        )
+        exp_name = cfg.logger.exp_name or default_exp_name(cfg)
         self.exp_dir = Path(cfg.logger.log_dir) / exp_name
         self.ckpt_path = self.exp_dir / "checkpoint.pt"
-        resume_state = torch.load(cfg.resume, weights_only=True) if cfg.resume else None
+        resume_state = checkpoint.read(cfg.resume) if cfg.resume else None
         if resume_state is not None:
             self.norm = Normalisation(**resume_state["norm"])
         else:
-            self.norm = fit_normalisation(cfg, cfg.seed + _NORM_SEED_OFFSET)
+            self.norm = fit_normalisation(cfg, derive_seed(cfg.seed, "normalisation"))
         probe = build_env(cfg, self.norm, seed=cfg.seed, state_dim=1, action_dim=1)
         obs_dim = probe.observation_spec[keys.OBSERVATION].shape[-1]
         action_spec = probe.action_spec
         probe.close()
         self.agent = Agent(
-            cfg, obs_dim=obs_dim, action_dim=action_spec.shape[-1], action_spec=action_spec
+            cfg,
+            obs_dim=obs_dim,
+            action_dim=action_spec.shape[-1],
+            action_spec=action_spec,
+            norm=self.norm,
         )
         self.agent.to(cfg.device)
         self.optimizer = build_optimizer(self.agent, cfg.optim.lr)
@@ -95,12 +97,18 @@ class Trainer:
             "obs_dim": obs_dim,
             "action_dim": action_spec.shape[-1],
             "state_dim": self.agent.state_dim,
+            "obs_noise": float(cfg.env.obs_noise),
+            "reward_noise": float(cfg.env.reward_noise),
+            "delta": str(cfg.adm.delta),
+            "history": int(cfg.network.history),
         }
         self.frames = self.updates = self.segment = 0
         self.update_credit = 0.0
         self.last_eval_frame = 0
-        if cfg.resume:
-            self._restore(checkpoint.load(cfg.resume, self.identity, self.buffer))
+        if resume_state is not None:
+            checkpoint.verify(cfg.resume, resume_state, self.identity)
+            checkpoint.load_buffer(cfg.resume, resume_state, self.buffer)
+            self._restore(resume_state)
         self.logger = build_logger(cfg, exp_name, str(Path(cfg.logger.log_dir)))
         self.exp_dir.mkdir(parents=True, exist_ok=True)
         OmegaConf.save(cfg, self.exp_dir / "config.yaml")  # read by recipes/tables.py
@@ -119,6 +127,7 @@ class Trainer:
             },
             "update_credit": self.update_credit,
             "rng_torch": torch.get_rng_state(),
+            "rng_cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
             "norm": asdict(self.norm),
             "has_buffer": bool(self.cfg.checkpoint.save_buffer),
         }
@@ -131,10 +140,12 @@ class Trainer:
         self.segment, self.last_eval_frame = counters["segment"], counters["last_eval_frame"]
         self.update_credit = float(state["update_credit"])
         torch.set_rng_state(state["rng_torch"])
+        if state["rng_cuda"]:
+            torch.cuda.set_rng_state_all(state["rng_cuda"])
 
-    def save_checkpoint(self) -> None:
+    def save_checkpoint(self, path: Path | None = None) -> None:
         buffer = self.buffer if self.cfg.checkpoint.save_buffer else None
-        checkpoint.save(self.ckpt_path, self.state(), buffer)
+        checkpoint.save(path or self.ckpt_path, self.state(), buffer)
 
     # ------------------------------------------------------------------ update
     def update(self) -> dict[str, float]:
@@ -151,8 +162,9 @@ class Trainer:
                 total = total + weight * value
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
-        params = [p for g in self.optimizer.param_groups for p in g["params"]]
-        torch.nn.utils.clip_grad_norm_(params, self.cfg.optim.max_grad_norm)
+        for group in self.optimizer.param_groups:  # per module group: a large critic
+            # gradient must not shrink the actor's, the ADM's or the encoder's steps
+            torch.nn.utils.clip_grad_norm_(group["params"], self.cfg.optim.max_grad_norm)
         self.optimizer.step()
         self.target_updater.step()
         self.updates += 1
@@ -165,7 +177,7 @@ class Trainer:
         env = build_env(
             cfg,
             self.norm,
-            seed=cfg.seed + cfg.eval.seed_offset + self.frames,
+            seed=derive_seed(cfg.seed, "eval", self.frames),
             state_dim=self.agent.state_dim,
             action_dim=self.identity["action_dim"],
         )
@@ -184,8 +196,10 @@ class Trainer:
 
     # ------------------------------------------------------------------ loop
     def segment_frames(self) -> int:
-        every = self.cfg.checkpoint.every_frames or self.cfg.collector.total_frames
-        return min(every, self.cfg.collector.total_frames - self.frames)
+        """Frames to the next segment boundary (a multiple of checkpoint.every_frames)."""
+        total = self.cfg.collector.total_frames
+        every = self.cfg.checkpoint.every_frames or total
+        return min(every - self.frames % every, total - self.frames)
 
     def run(self) -> dict[str, float]:
         cfg = self.cfg
@@ -201,13 +215,15 @@ class Trainer:
         try:
             while self.frames < cfg.collector.total_frames:
                 stopped = self._run_segment(pbar, metrics)
-                if cfg.checkpoint.every_frames:
+                if cfg.checkpoint.every_frames or stopped:
                     self.save_checkpoint()
                 if stopped:
                     break
         except KeyboardInterrupt:
-            self.save_checkpoint()
-            pbar.write(f"interrupted at frame {self.frames}: checkpoint {self.ckpt_path}")
+            # A separate file: the last periodic checkpoint is the one that resumes exactly.
+            path = self.exp_dir / "interrupted.pt"
+            self.save_checkpoint(path)
+            pbar.write(f"interrupted at frame {self.frames}: checkpoint {path}")
             raise
         finally:
             pbar.close()
@@ -228,21 +244,21 @@ class Trainer:
 
     def _run_segment(self, pbar, metrics: dict[str, float]) -> bool:
         cfg = self.cfg
-        seed = cfg.seed + _SEGMENT_SEED_STRIDE * (self.segment + 1)
-        factory = env_factory(
+        seed = derive_seed(cfg.seed, "segment", self.segment)
+        make_factory = functools.partial(
+            env_factory,
             cfg,
             self.norm,
-            seed=seed,
             state_dim=self.agent.state_dim,
             action_dim=self.identity["action_dim"],
         )
         collector = build_collector(
             cfg,
-            factory,
+            lambda s: make_factory(seed=s),
             self.agent.policy(),
+            seed=seed,
             frames=self.segment_frames(),
             init_random_frames=max(0, cfg.collector.init_random_frames - self.frames),
-            worker_seed=seed,
         )
         stopped = False
         try:

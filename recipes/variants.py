@@ -10,25 +10,38 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class VariantSpec:
-    encoder: bool  # recurrent encoder zeta over the observation history
-    state_denoiser: str | None  # "latent" (ADM on zeta's output), "raw" (on observations), None
-    train_state_denoiser: bool  # L_State is optimised (False: theta is the identity, delta=0)
-    reward_denoiser: bool  # phi is built (False: the critic sees the perturbed reward)
-    train_reward_denoiser: bool
-    bisim: str | None  # "cadiff", "dbc" or None
+    """What a variant switches on; the defaults are the full CaDiff agent."""
+
+    encoder: bool = True  # recurrent encoder zeta over the observation history
+    state_denoiser: str | None = "latent"  # "latent" (ADM on zeta's output), "raw" (on obs), None
+    train_state_denoiser: bool = True  # L_State is optimised (False: theta is the identity)
+    reward_denoiser: bool = True  # phi is built (False: the critic sees the perturbed reward)
+    train_reward_denoiser: bool = True  # L_Rew is optimised (False: phi is the identity)
+    bisim: str | None = "cadiff"  # "cadiff", "dbc" or None
     asynchronous: bool = True  # ADM objective; False: plain (DMBP-style) diffusion from delta
 
 
+_NOTHING = dict(
+    encoder=False,
+    state_denoiser=None,
+    train_state_denoiser=False,
+    reward_denoiser=False,
+    train_reward_denoiser=False,
+    bisim=None,
+)
+
 VARIANT_SPECS: dict[str, VariantSpec] = {
-    "cadiff": VariantSpec(True, "latent", True, True, True, "cadiff"),
-    "sac": VariantSpec(False, None, False, False, False, None),
-    "dmbp": VariantSpec(False, "raw", True, False, False, None, asynchronous=False),
-    "dbc": VariantSpec(True, None, False, False, False, "dbc"),
-    "no_bisim": VariantSpec(True, "latent", True, True, True, None),
+    "cadiff": VariantSpec(),
+    "sac": VariantSpec(**_NOTHING),
+    "dmbp": VariantSpec(
+        **{**_NOTHING, "state_denoiser": "raw", "train_state_denoiser": True}, asynchronous=False
+    ),
+    "dbc": VariantSpec(**{**_NOTHING, "encoder": True, "bisim": "dbc"}),
+    "no_bisim": VariantSpec(bisim=None),
     # theta / phi as the identity (delta = 0). The bisimulation terms that then vanish
     # identically are not computed (Agent._cadiff_bisim_terms; docs/recipe.md).
-    "no_obs_denoise": VariantSpec(True, "latent", False, True, True, "cadiff"),
-    "no_reward_denoise": VariantSpec(True, "latent", True, True, False, "cadiff"),
+    "no_obs_denoise": VariantSpec(train_state_denoiser=False),
+    "no_reward_denoise": VariantSpec(train_reward_denoiser=False),
 }
 
 #: SPEC §4 gradient table: loss entry -> the module groups it may reach.

@@ -100,3 +100,20 @@ def test_unknown_env_for_preset_lists_supported():
 def test_bad_numbers_raise_naming_parameter(name, kwargs):
     with pytest.raises(ValueError, match=name):
         make_env(PENDULUM, **kwargs)
+
+
+def test_per_dimension_obs_noise_is_respected():
+    td = _rollout(make_env(PENDULUM, pomdp="P", obs_noise=[0.2, 0.0], seed=0), steps=20)
+    noise = _noise(td)[0]
+    assert (noise[:, 0] != 0).all()
+    assert (noise[:, 1] == 0).all()
+
+
+def test_per_dimension_obs_noise_of_wrong_length_raises():
+    with pytest.raises(ValueError, match=r"std has 3 entries .* last dimension 2"):
+        make_env(PENDULUM, pomdp="P", obs_noise=[0.1, 0.1, 0.1], seed=0)
+
+
+def test_vector_reward_noise_raises():
+    with pytest.raises(ValueError, match="reward_noise must be a scalar"):
+        make_env(PENDULUM, reward_noise=[0.1, 0.2])

@@ -11,9 +11,11 @@ import torch
 from cadiff_torchrl import keys
 from recipes.agent import Agent
 from recipes.builders import Normalisation, build_env, storable
-from recipes.config import VARIANTS, ConfigError
+from recipes.config import ConfigError
 from recipes.sac_cadiff import Trainer, main, make_config
-from recipes.variants import GRADIENT_TABLE
+from recipes.variants import GRADIENT_TABLE, VARIANT_SPECS
+
+VARIANTS = tuple(VARIANT_SPECS)
 
 PENDULUM_NORM = Normalisation(obs_loc=(0.0, 0.0), obs_scale=(0.7, 0.7), reward_scale=3.0)
 
@@ -54,6 +56,12 @@ def tiny(tmp_path: Path, variant: str, *extra: str, preset: str = "pendulum"):
         ("env.obs_noise=-0.1", "env.obs_noise"),
         ("bisim.c_r=0.9", "bisim.c_r/c_s"),
         ("checkpoint.every_frames=150", "checkpoint.every_frames"),
+        ("stop_after_frames=300", "stop_after_frames"),
+        ("env.norm_frames=1", "env.norm_frames"),
+        ("optim.gamma=1.0", "optim.gamma"),
+        ("adm.sampling_steps=0", "adm.sampling_steps"),
+        ("device=cuda", "device"),
+        ("adm.delta=auto", "adm.delta"),
     ],
 )
 def test_bad_config_fails_before_training_naming_the_field(tmp_path, override, field):
@@ -66,7 +74,7 @@ def test_bad_config_fails_before_training_naming_the_field(tmp_path, override, f
 def _agent_and_batch(variant: str, tmp_path: Path):
     cfg = tiny(tmp_path, variant)
     probe = build_env(cfg, PENDULUM_NORM, seed=0, state_dim=1, action_dim=1)
-    agent = Agent(cfg, obs_dim=2, action_dim=1, action_spec=probe.action_spec)
+    agent = Agent(cfg, obs_dim=2, action_dim=1, action_spec=probe.action_spec, norm=PENDULUM_NORM)
     # Score networks start with a zero output layer (eps = 0, independent of the guidance),
     # which would hide every gradient path through them; give them a trained-like start.
     for net in (d.network for d in (agent.theta, agent.phi) if d is not None):
@@ -176,3 +184,14 @@ def test_multi_process_and_distributed_collection_with_two_workers(tmp_path, swi
     summary = main(tiny(tmp_path, "cadiff", *switch))
     assert summary["frames"] == 400
     assert math.isfinite(summary["eval/return_clean"])
+
+
+def test_auto_delta_uses_the_noise_std_in_normalised_units(tmp_path):
+    from cadiff_torchrl import NoiseSchedule
+
+    cfg = tiny(tmp_path, "dmbp", "adm.delta=auto", "env.obs_noise=0.5")
+    probe = build_env(cfg, PENDULUM_NORM, seed=0, state_dim=1, action_dim=1)
+    agent = Agent(cfg, obs_dim=2, action_dim=1, action_spec=probe.action_spec, norm=PENDULUM_NORM)
+    # raw observations are divided by obs_scale=0.7: the noise std is 0.5 / 0.7 there
+    assert agent.theta.delta == NoiseSchedule().delta_for_std(0.5 / 0.7)
+    assert agent.theta.delta != NoiseSchedule().delta_for_std(0.5)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -18,7 +19,12 @@ from torchrl.envs import (
 )
 
 from cadiff_torchrl import keys
-from cadiff_torchrl.envs.transforms import CleanCopy, GaussianNoise, ObservationMask
+from cadiff_torchrl.envs.transforms import (
+    CleanCopy,
+    GaussianNoise,
+    ObservationMask,
+    as_noise_scale,
+)
 
 _POMDP_KINDS = (None, "P", "V")
 #: Offsets that give the observation and reward noise independent random streams.
@@ -41,14 +47,11 @@ def noise_generator(seed: int | None, worker: int, stream: int) -> torch.Generat
     return gen
 
 
-def _check_args(pomdp: str | None, obs_noise: float, reward_noise: float, num_envs: int) -> None:
+def _check_args(pomdp: str | None, reward_noise: torch.Tensor, num_envs: int) -> None:
     if pomdp not in _POMDP_KINDS:
         raise ValueError(f"pomdp must be one of {_POMDP_KINDS}, got {pomdp!r}")
-    for name, value in (("obs_noise", obs_noise), ("reward_noise", reward_noise)):
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise TypeError(f"{name} must be a float, got {type(value).__name__}")
-        if not np.isfinite(value) or value < 0:
-            raise ValueError(f"{name} must be a finite float >= 0, got {value}")
+    if reward_noise.numel() != 1:
+        raise ValueError(f"reward_noise must be a scalar, got {reward_noise.tolist()}")
     if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
         raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
 
@@ -57,8 +60,8 @@ def _make_single_env(
     env_id: str,
     *,
     pomdp: str | None,
-    obs_noise: float,
-    reward_noise: float,
+    obs_noise: torch.Tensor,
+    reward_noise: torch.Tensor,
     seed: int | None,
     worker: int,
     clean_copies: bool,
@@ -73,15 +76,16 @@ def _make_single_env(
         transforms.append(ObservationMask.pomdp(env_id, pomdp))
     if clean_copies:
         transforms.append(CleanCopy())
-    if obs_noise > 0:
+    if obs_noise.any():
         gen = noise_generator(seed, worker, _OBS_STREAM)
         transforms.append(GaussianNoise(obs_noise, generator=gen))
-    if reward_noise > 0:
+    if reward_noise.any():
         gen = noise_generator(seed, worker, _REWARD_STREAM)
         transforms.append(GaussianNoise(reward_noise, in_keys=(keys.REWARD,), generator=gen))
     reward_keys = [keys.REWARD, keys.REWARD_CLEAN] if clean_copies else [keys.REWARD]
     transforms += [RewardSum(in_keys=reward_keys), StepCounter()]
     env = TransformedEnv(base, Compose(*transforms))
+    _ = env.observation_spec  # checks noise vectors / masks against the env now, not mid-run
     if seed is not None:
         env.set_seed(seed + worker)
     return env
@@ -91,7 +95,7 @@ def make_env(
     env_id: str,
     *,
     pomdp: str | None = None,
-    obs_noise: float = 0.0,
+    obs_noise: float | Sequence[float] | torch.Tensor = 0.0,
     reward_noise: float = 0.0,
     seed: int | None = None,
     num_envs: int = 1,
@@ -106,7 +110,8 @@ def make_env(
     Args:
         env_id: a Gymnasium id (PyBullet ids such as ``"HopperBulletEnv-v0"`` included).
         pomdp: ``None`` (full observation), ``"P"`` (positions) or ``"V"`` (velocities).
-        obs_noise: std of the Gaussian observation noise (normalised by nothing: raw units).
+        obs_noise: std of the Gaussian observation noise in raw units, a scalar or one value
+            per kept observation dimension.
         reward_noise: std of the Gaussian reward noise.
         seed: seeds the base env and the noise streams; ``None`` draws fresh randomness.
         num_envs: ``> 1`` gives a ``ParallelEnv`` whose workers draw independent noise.
@@ -118,15 +123,17 @@ def make_env(
         >>> env.observation_spec["observation"].shape
         torch.Size([2])
     """
-    _check_args(pomdp, obs_noise, reward_noise, num_envs)
+    obs_scale = as_noise_scale(obs_noise, "obs_noise")
+    reward_scale = as_noise_scale(reward_noise, "reward_noise")
+    _check_args(pomdp, reward_scale, num_envs)
     if pomdp is not None:
         ObservationMask.pomdp(env_id, pomdp)  # fail fast on an env without a preset
     factory = functools.partial(
         _make_single_env,
         env_id,
         pomdp=pomdp,
-        obs_noise=float(obs_noise),
-        reward_noise=float(reward_noise),
+        obs_noise=obs_scale,
+        reward_noise=reward_scale,
         seed=seed,
         clean_copies=clean_copies,
         device=device,

@@ -23,7 +23,7 @@ from cadiff_torchrl.envs.pomdp import pomdp_indices
 __all__ = ["CleanCopy", "GaussianNoise", "ObservationDropout", "ObservationMask", "UniformNoise"]
 
 
-def _as_scale(value: float | Sequence[float] | Tensor, name: str) -> Tensor:
+def as_noise_scale(value: float | Sequence[float] | Tensor, name: str) -> Tensor:
     """Validated non-negative, finite noise scale as a float32 tensor (scalar or 1-D)."""
     if isinstance(value, (bool, str, bytes)) or not isinstance(
         value, (int, float, Sequence, Tensor)
@@ -75,7 +75,7 @@ class _AdditiveNoise(Transform):
         if not in_keys:
             raise ValueError("in_keys must name at least one entry")
         super().__init__(in_keys=in_keys, out_keys=list(in_keys))
-        self.register_buffer("scale", _as_scale(scale, self._scale_name))
+        self.register_buffer("scale", as_noise_scale(scale, self._scale_name))
         self._identity = not bool(self.scale.any())
         self.generator = generator
 
