@@ -129,7 +129,6 @@ class Trainer:
             "rng_torch": torch.get_rng_state(),
             "rng_cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
             "norm": asdict(self.norm),
-            "has_buffer": bool(self.cfg.checkpoint.save_buffer),
         }
 
     def _restore(self, state: dict[str, Any]) -> None:

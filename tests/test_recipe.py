@@ -195,3 +195,12 @@ def test_auto_delta_uses_the_noise_std_in_normalised_units(tmp_path):
     # raw observations are divided by obs_scale=0.7: the noise std is 0.5 / 0.7 there
     assert agent.theta.delta == NoiseSchedule().delta_for_std(0.5 / 0.7)
     assert agent.theta.delta != NoiseSchedule().delta_for_std(0.5)
+
+
+def test_training_stops_on_a_non_finite_loss(tmp_path):
+    trainer = Trainer(tiny(tmp_path, "sac"))
+    _, batch = _agent_and_batch("sac", tmp_path)
+    batch.set(("next", "reward"), torch.full_like(batch.get(("next", "reward")), float("nan")))
+    trainer.buffer.extend(batch)
+    with pytest.raises(FloatingPointError, match="loss_qvalue is nan"):
+        trainer.update()
