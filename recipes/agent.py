@@ -305,6 +305,7 @@ class Agent(nn.Module):
         td = batch.select(*self.encoder.in_keys, keys.ACTION)
         if self.spec.bisim == "cadiff":
             td.set(keys.STATE, s_hat_t.detach())
+            td.set(keys.STATE_NOISY, s_t)  # zeta(o_t) with its graph: not encoded twice
             td.set((keys.NEXT, keys.STATE_NOISY), s_next.detach())
             td.set((keys.NEXT, keys.REWARD), batch.get((keys.NEXT, keys.REWARD)))
             res = self.bisim_loss(td)

@@ -320,3 +320,21 @@ def test_encoder_keeps_spread_on_hopper_p_batches():
     # Floor: every latent dim keeps a batch std >= 0.1 (the LayerNorm head has RMS 1 per
     # sample, so a collapsed encoder would give ~0 across the batch).
     assert (final > 0.1).all(), final
+
+
+def test_precomputed_encoding_is_reused_and_gives_the_same_losses() -> None:
+    loss, td = _loss(), _batch()
+    fresh = loss(td)
+    with_encoding = td.clone()
+    encoded = loss.encoder(td.select(keys.OBSERVATION))[keys.STATE_NOISY]
+    with_encoding.set(keys.STATE_NOISY, encoded)
+    reused = loss(with_encoding)
+    for name in ("loss_bisim_state", "loss_bisim_reward"):
+        assert torch.allclose(fresh[name], reused[name])
+    reused["loss_bisim_state"].backward()
+    assert all(p.grad is not None for p in loss.encoder.parameters())
+    # an encoding with a graph is the one used; a stored one (no graph) is recomputed
+    with_encoding.set(keys.STATE_NOISY, torch.zeros_like(encoded).requires_grad_())
+    assert not torch.allclose(loss(with_encoding)["loss_bisim_state"], fresh["loss_bisim_state"])
+    with_encoding.set(keys.STATE_NOISY, torch.zeros_like(encoded))
+    assert torch.allclose(loss(with_encoding)["loss_bisim_state"], fresh["loss_bisim_state"])

@@ -69,7 +69,10 @@ class BisimulationLoss(LossModule):
 
     Input keys (``set_keys``): ``state`` (s_hat_t, ``(*batch, d)``), ``action`` (``(*batch,
     d_a)``), ``next_state_noisy`` (``("next", STATE_NOISY)``, s_tilde_{t+1}), ``next_reward``
-    (``("next", REWARD)``, ``(*batch, 1)``) and the encoder's in_keys.
+    (``("next", REWARD)``, ``(*batch, 1)``) and the encoder's in_keys. If the batch already
+    holds ``encoded`` with an autograd graph (zeta(o_t) computed for the critic), it is
+    reused instead of running the encoder a second time; a stored encoding without a graph
+    (e.g. written at acting time) is ignored and recomputed.
 
     Example:
         >>> from tensordict.nn import TensorDictModule as Mod
@@ -180,7 +183,10 @@ class BisimulationLoss(LossModule):
         """
         k = self.tensor_keys
         self._check_input(tensordict)
-        encoded = self.encoder(tensordict.select(*self.encoder.in_keys).copy()).get(k.encoded)
+        encoded = tensordict.get(k.encoded, None)
+        if encoded is None or not encoded.requires_grad:  # stored data has no graph to zeta
+            td = tensordict.select(*self.encoder.in_keys).copy()
+            encoded = self.encoder(td).get(k.encoded)
         state = tensordict.get(k.state).detach()
         action = tensordict.get(k.action).detach()
         w_state = self._distribution_distance(
