@@ -338,3 +338,11 @@ def test_precomputed_encoding_is_reused_and_gives_the_same_losses() -> None:
     assert not torch.allclose(loss(with_encoding)["loss_bisim_state"], fresh["loss_bisim_state"])
     with_encoding.set(keys.STATE_NOISY, torch.zeros_like(encoded))
     assert torch.allclose(loss(with_encoding)["loss_bisim_state"], fresh["loss_bisim_state"])
+
+
+def test_time_batch_gives_the_flat_batch_losses() -> None:
+    loss, td = _loss(), _batch()
+    flat = loss(td)
+    timed = loss(td.reshape(2, -1))  # a [B, T] batch of the same transitions
+    for name in ("loss_bisim_state", "loss_bisim_reward"):
+        assert torch.allclose(flat[name], timed[name])

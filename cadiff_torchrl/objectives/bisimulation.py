@@ -24,6 +24,11 @@ from cadiff_torchrl.bisim.wasserstein import diagonal_gaussian_w2, sample_mean_s
 __all__ = ["BisimulationLoss", "check_bisimulation_weights"]
 
 
+def _rows(t: Tensor) -> Tensor:
+    """``(*batch, d) -> (N, d)``."""
+    return t.reshape(-1, t.shape[-1])
+
+
 def check_bisimulation_weights(c_r: float, c_s: float, gamma: float | None = None) -> None:
     """Validate ``C_r, C_s in (0, 1)``, ``C_r + C_s < 1`` and, with ``gamma``, ``C_s >= gamma``.
 
@@ -219,11 +224,23 @@ class BisimulationLoss(LossModule):
         encoded: Tensor,
         action: Tensor,
     ) -> Tensor:
-        """W2 between the diagonal-Gaussian summaries of target and prediction, ``(*batch,)``."""
-        x = x.detach()
-        with torch.no_grad():
-            target = self._sample(denoiser, x, target_state, action)
-        prediction = self._sample(denoiser, x, encoded, action)
+        """W2 between the diagonal-Gaussian summaries of target and prediction, ``(*batch,)``.
+
+        Target and prediction go through the denoiser in one call on the stacked batch
+        (half the sampler's network calls); the target half has no path to ``zeta``
+        (``s_hat_t`` is detached, the denoiser's parameters too) and is detached.
+        """
+        batch, d_x = x.shape[:-1], x.shape[-1]
+        x, action = _rows(x.detach()), _rows(action)
+        n = x.shape[0]
+        both = self._sample(
+            denoiser,
+            torch.cat([x, x]),
+            torch.cat([_rows(target_state.detach()), _rows(encoded)]),
+            torch.cat([action, action]),
+        )  # (M, 2n, d_x)
+        target = both[:, :n].detach().reshape(-1, *batch, d_x)
+        prediction = both[:, n:].reshape(-1, *batch, d_x)
         mean_t, std_t = sample_mean_std(target)
         mean_p, std_p = sample_mean_std(prediction)
         return diagonal_gaussian_w2(mean_t, std_t, mean_p, std_p)  # SPEC §3 closed form
