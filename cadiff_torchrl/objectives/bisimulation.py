@@ -152,13 +152,10 @@ class BisimulationLoss(LossModule):
         self.c_r = float(c_r)
         self.c_s = float(c_s)
         self.num_samples = num_samples
-        self._check_keys()
+        check_encoder_keys(self)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
-        self._check_keys()
-
-    def _check_keys(self) -> None:
-        check_encoder_keys(self)
+        check_encoder_keys(self)  # set_keys re-checks
 
     @property
     def in_keys(self) -> list[NestedKey]:

@@ -140,13 +140,10 @@ class DBCBisimulationLoss(LossModule):
         self.reward_model = reward_model
         self.gamma = float(gamma)
         self.generator = generator
-        self._check_keys()
+        check_encoder_keys(self)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
-        self._check_keys()
-
-    def _check_keys(self) -> None:
-        check_encoder_keys(self)
+        check_encoder_keys(self)  # set_keys re-checks
 
     @property
     def in_keys(self) -> list[NestedKey]:
