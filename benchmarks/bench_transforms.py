@@ -1,5 +1,8 @@
 """Steps/s of a random HopperBulletEnv-v0 rollout: bare GymEnv vs mask + clean copies + noise.
 
+Also prints TorchRL's ``TransformedEnv`` with an empty ``Compose``: its cost is paid by
+any transform, ours included; the issue's <= 10 % target is relative to the bare env.
+
 Usage: python benchmarks/bench_transforms.py [--steps 5000] [--repeats 3]
 Both variants are measured in the same run, interleaved, best of ``repeats``.
 """
@@ -46,7 +49,12 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    envs = {"GymEnv alone": GymEnv(ENV_ID), "mask+clean+noise": perturbed_env()}
+    envs = {
+        "GymEnv alone": GymEnv(ENV_ID),
+        # TorchRL's wrapper with no transform: the floor any transform pays
+        "empty TransformedEnv": TransformedEnv(GymEnv(ENV_ID), Compose()),
+        "mask+clean+noise": perturbed_env(),
+    }
     best = dict.fromkeys(envs, 0.0)
     for _ in range(args.repeats):
         for name, env in envs.items():
@@ -57,7 +65,7 @@ def main() -> None:
     )
     base = best["GymEnv alone"]
     for name, sps in best.items():
-        print(f"{name:>18}: {sps:8.0f} steps/s  ({base / sps - 1:+.1%} time per step vs bare)")
+        print(f"{name:>20}: {sps:8.0f} steps/s  ({base / sps - 1:+.1%} time per step vs bare)")
 
 
 if __name__ == "__main__":
