@@ -1,0 +1,133 @@
+"""pytest-benchmark unit benchmarks of every loss module (TorchRL ``benchmarks/`` style).
+
+    python -m pytest benchmarks/test_bench_losses.py --benchmark-only
+
+Not collected by the default test run (``testpaths = ["tests"]``). One benchmark per
+loss, forward-only and forward+backward, parametrised by batch size and compile on/off;
+shapes are Hopper-P's (obs 9, action 3, latent 16, window 16), networks the defaults.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.modules.distributions import NormalParamExtractor
+from torchrl.objectives import SACLoss
+
+from cadiff_torchrl import (
+    ADMLoss,
+    AsyncDiffusionDenoiser,
+    BisimulationLoss,
+    DBCBisimulationLoss,
+    GaussianTransitionModel,
+    NoiseSchedule,
+    ResidualMLPScoreNet,
+    keys,
+    make_encoder,
+)
+
+OBS, ACT, LATENT, H = 9, 3, 16, 16
+BATCHES = [64, 256]
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+
+
+def _denoiser(x_dim: int, in_key, out_key) -> AsyncDiffusionDenoiser:
+    net = ResidualMLPScoreNet(x_dim=x_dim, guidance_dim=LATENT + ACT, hidden_dim=64)
+    return AsyncDiffusionDenoiser(
+        network=net, schedule=NoiseSchedule(), in_key=in_key, out_key=out_key, delta=2
+    )
+
+
+def _batch(n: int) -> TensorDict:
+    row = OBS + ACT + 1
+    window = torch.cat([torch.randn(n, H, row - 1), torch.ones(n, H, 1)], -1)
+    return TensorDict(
+        {
+            keys.HISTORY: window,
+            keys.OBSERVATION: torch.randn(n, LATENT),
+            keys.STATE_NOISY: torch.randn(n, LATENT),
+            keys.STATE: torch.randn(n, LATENT),
+            keys.PREV_STATE: torch.randn(n, LATENT),
+            keys.PREV_ACTION: torch.rand(n, ACT) * 2 - 1,
+            keys.ACTION: torch.rand(n, ACT) * 2 - 1,
+            keys.REWARD: torch.randn(n, 1),
+            keys.NEXT: {
+                keys.HISTORY: window,
+                keys.OBSERVATION: torch.randn(n, LATENT),
+                keys.STATE_NOISY: torch.randn(n, LATENT),
+                keys.REWARD: torch.randn(n, 1),
+                keys.DONE: torch.zeros(n, 1, dtype=torch.bool),
+                keys.TERMINATED: torch.zeros(n, 1, dtype=torch.bool),
+            },
+        },
+        [n],
+    )
+
+
+def _sac() -> SACLoss:
+    actor_net = nn.Sequential(
+        MLP(in_features=LATENT, num_cells=[256, 256], out_features=2 * ACT),
+        NormalParamExtractor(),
+    )
+    actor = ProbabilisticActor(
+        TensorDictModule(actor_net, in_keys=[keys.OBSERVATION], out_keys=["loc", "scale"]),
+        in_keys=["loc", "scale"],
+        distribution_class=TanhNormal,
+    )
+    qvalue = ValueOperator(
+        MLP(in_features=LATENT + ACT, num_cells=[256, 256], out_features=1),
+        in_keys=[keys.OBSERVATION, keys.ACTION],
+    )
+    loss = SACLoss(actor, qvalue, num_qvalue_nets=2, action_spec=None, target_entropy=-ACT)
+    loss.make_value_estimator(gamma=0.99)
+    return loss
+
+
+def _losses():
+    encoder = make_encoder(OBS, ACT, latent_dim=LATENT)
+    theta = _denoiser(LATENT, keys.STATE_NOISY, keys.STATE)
+    phi = _denoiser(1, keys.REWARD, keys.REWARD_DENOISED)
+    return {
+        "sac": _sac(),
+        "adm": ADMLoss(theta),
+        "bisim_m1": BisimulationLoss(encoder, theta, phi, c_r=0.5, c_s=0.495),
+        "dbc": DBCBisimulationLoss(
+            encoder,
+            GaussianTransitionModel(latent_dim=LATENT, action_dim=ACT),
+            nn.Linear(LATENT, 1),
+            gamma=0.99,
+        ),
+    }
+
+
+def _total(out: TensorDict) -> torch.Tensor:
+    return sum(v for k, v in out.items() if k.startswith("loss_"))
+
+
+@pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compile"])
+@pytest.mark.parametrize("backward", [False, True], ids=["fwd", "fwd_bwd"])
+@pytest.mark.parametrize("batch", BATCHES)
+@pytest.mark.parametrize("name", ["sac", "adm", "bisim_m1", "dbc"])
+def test_loss(benchmark, name, batch, backward, compiled):
+    loss = _losses()[name]
+    td = _batch(batch)
+    fn = torch.compile(loss) if compiled else loss
+
+    def step():
+        out = fn(td.clone(False))
+        if backward:
+            _total(out).backward()
+        return out
+
+    for _ in range(3):  # warm-up (and compilation)
+        step()
+    benchmark(step)
