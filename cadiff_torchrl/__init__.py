@@ -43,7 +43,7 @@ from cadiff_torchrl.envs.transforms import (
     UniformNoise,
 )
 from cadiff_torchrl.objectives.adm import ADMLoss
-from cadiff_torchrl.objectives.bisimulation import BisimulationLoss
+from cadiff_torchrl.objectives.bisimulation import BisimulationLoss, frozen_parameters
 from cadiff_torchrl.objectives.dbc import DBCBisimulationLoss, GaussianTransitionModel
 
 __all__ = [
@@ -73,6 +73,7 @@ __all__ = [
     "empirical_w1_1d",
     "encode_transitions",
     "encoder_transforms",
+    "frozen_parameters",
     "gaussian_w2",
     "history_from_trajectory",
     "keys",

@@ -30,15 +30,11 @@ from cadiff_torchrl import (
     NoiseSchedule,
     ResidualMLPScoreNet,
     UNet1DScoreNet,
+    frozen_parameters,
     keys,
     make_encoder,
 )
 from recipes.variants import VARIANT_SPECS, VariantSpec
-
-
-def frozen(module: nn.Module):
-    """Context in which ``module`` runs with detached parameters (no gradient reaches them)."""
-    return TensorDict.from_module(module).detach().to_module(module)
 
 
 class Agent(nn.Module):
@@ -265,7 +261,7 @@ class Agent(nn.Module):
         reward_key = keys.REWARD
         reward = nxt.get(keys.REWARD)
         if self.theta is not None:
-            with frozen(self.theta.network):
+            with frozen_parameters(self.theta.network):
                 td_t = self._guided(
                     self.theta, s_t, batch.get(keys.PREV_STATE), batch.get(keys.PREV_ACTION)
                 )

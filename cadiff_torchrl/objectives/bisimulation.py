@@ -15,13 +15,28 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
-from torch import Tensor
+from torch import Tensor, nn
 from torchrl.objectives import LossModule
 
 from cadiff_torchrl import keys
 from cadiff_torchrl.bisim.wasserstein import diagonal_gaussian_w2, sample_mean_std
 
 __all__ = ["BisimulationLoss", "check_bisimulation_weights"]
+
+
+def frozen_parameters(module: nn.Module):
+    """Context in which ``module`` runs with detached parameters: gradients flow through
+    its inputs but never reach its weights (e.g. theta on the critic or bisimulation path).
+
+    Example:
+        >>> net = nn.Linear(2, 1)
+        >>> x = torch.ones(1, 2, requires_grad=True)
+        >>> with frozen_parameters(net):
+        ...     net(x).sum().backward()
+        >>> net.weight.grad is None and x.grad is not None
+        True
+    """
+    return TensorDict.from_module(module).detach().to_module(module)
 
 
 def _rows(t: Tensor) -> Tensor:
@@ -250,8 +265,7 @@ class BisimulationLoss(LossModule):
         batch = x.shape[:-1]
         td = TensorDict({x_key: x, state_key: guide_state, action_key: action}, batch_size=batch)
         td = td.expand(self.num_samples, *batch)
-        params = TensorDict.from_module(denoiser).detach()
-        with params.to_module(denoiser):
+        with frozen_parameters(denoiser):
             out = denoiser(td)
         return out.get(denoiser.out_keys[0])
 
