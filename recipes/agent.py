@@ -249,7 +249,11 @@ class Agent(nn.Module):
         return td
 
     def _sac_inputs(self, batch: TensorDictBase, out: dict[str, torch.Tensor]) -> TensorDict:
-        """The (state, action, next state, reward) tensordict SACLoss reads, per variant."""
+        """The (state, action, next state, reward) tensordict SACLoss reads, per variant.
+
+        With the CaDiff bisimulation loss, the critic's s_hat_{t+1} and denoised reward are
+        the loss's target means: the same denoiser calls, made once (docs/recipe.md).
+        """
         nxt = batch.get(keys.NEXT)
         action = batch.get(keys.ACTION)
         if self.encoder is not None:
@@ -258,8 +262,8 @@ class Agent(nn.Module):
             out["encoded_std"] = s_t.detach().reshape(-1, s_t.shape[-1]).std(0).mean()
         else:
             s_t, s_next = batch.get(keys.OBSERVATION), nxt.get(keys.OBSERVATION)
-        reward_key = keys.REWARD
         reward = nxt.get(keys.REWARD)
+        s_hat_t, guidance_next, guidance_reward = s_t, None, None
         if self.theta is not None:
             with frozen_parameters(self.theta.network):
                 td_t = self._guided(
@@ -267,21 +271,24 @@ class Agent(nn.Module):
                 )
                 s_hat_t = self.theta(td_t).get(keys.STATE)
             guidance_next = self._guided(self.theta, s_next.detach(), s_hat_t.detach(), action)
-            with torch.no_grad():
-                s_hat_next = self.theta(guidance_next.clone(False)).get(keys.STATE)
             if self.adm_state_loss is not None:
                 out["loss_adm_state"] = self.adm_state_loss(guidance_next).get("loss_adm")
-        else:
-            s_hat_t, s_hat_next = s_t, s_next
         if self.phi is not None:
-            td_r = self._guided(self.phi, reward, s_hat_t.detach(), action)
-            with torch.no_grad():
-                reward = self.phi(td_r.clone(False)).get(keys.REWARD_DENOISED)
-            reward_key = keys.REWARD_DENOISED
+            guidance_reward = self._guided(self.phi, reward, s_hat_t.detach(), action)
             if self.adm_reward_loss is not None:
-                out["loss_adm_reward"] = self.adm_reward_loss(td_r).get("loss_adm")
-        if self.bisim_loss is not None:
-            out.update(self._bisim(batch, s_hat_t, s_t, s_next))
+                out["loss_adm_reward"] = self.adm_reward_loss(guidance_reward).get("loss_adm")
+        targets = self._bisim(batch, s_hat_t, s_t, s_next, out) if self.bisim_loss else {}
+        s_hat_next = targets.get("target_state")
+        if s_hat_next is None:
+            s_hat_next = s_next
+            if guidance_next is not None:
+                s_hat_next = self._denoised(self.theta, guidance_next)
+        reward_key = keys.REWARD
+        if guidance_reward is not None:
+            reward_key = keys.REWARD_DENOISED
+            reward = targets.get("target_reward")
+            if reward is None:
+                reward = self._denoised(self.phi, guidance_reward)
         return TensorDict(
             {
                 self.policy_key: s_hat_t,
@@ -296,21 +303,28 @@ class Agent(nn.Module):
             batch_size=batch.batch_size,
         )
 
-    def _bisim(self, batch, s_hat_t, s_t, s_next) -> dict[str, torch.Tensor]:
+    @staticmethod
+    @torch.no_grad()
+    def _denoised(denoiser, guided: TensorDict) -> torch.Tensor:
+        return denoiser(guided.clone(False)).get(denoiser.out_keys[0])
+
+    def _bisim(self, batch, s_hat_t, s_t, s_next, out) -> dict[str, torch.Tensor]:
+        """Write the bisimulation losses into ``out``; return the CaDiff target means."""
         assert self.encoder is not None
         td = batch.select(*self.encoder.in_keys, keys.ACTION)
+        td.set((keys.NEXT, keys.REWARD), batch.get((keys.NEXT, keys.REWARD)))
         if self.spec.bisim == "cadiff":
             td.set(keys.STATE, s_hat_t.detach())
             td.set(keys.STATE_NOISY, s_t)  # zeta(o_t) with its graph: not encoded twice
             td.set((keys.NEXT, keys.STATE_NOISY), s_next.detach())
-            td.set((keys.NEXT, keys.REWARD), batch.get((keys.NEXT, keys.REWARD)))
             res = self.bisim_loss(td)
-            return {k: res.get(k) for k in self._cadiff_bisim_terms()}
-        td.set((keys.NEXT, keys.REWARD), batch.get((keys.NEXT, keys.REWARD)))
-        for key in self.encoder.in_keys:
-            td.set((keys.NEXT, key), batch.get((keys.NEXT, key)))
+            out.update({k: res.get(k) for k in self._cadiff_bisim_terms()})
+            return {k: res.get(k) for k in ("target_state", "target_reward")}
+        td.set(keys.STATE_NOISY, s_t)  # DBC reuses both encodings (not run again)
+        td.set((keys.NEXT, keys.STATE_NOISY), s_next.detach())
         res = self.bisim_loss(td)
-        return {k: res.get(k) for k in ("loss_bisim", "loss_transition", "loss_reward")}
+        out.update({k: res.get(k) for k in ("loss_bisim", "loss_transition", "loss_reward")})
+        return {}
 
 
 def _make_actor(

@@ -184,7 +184,7 @@ def build_optimizer(agent, lr: float) -> torch.optim.Optimizer:
         seen.update(id(p) for p in unique)
         if unique:
             groups.append({"params": unique, "lr": lr, "name": name})
-    return torch.optim.Adam(groups)
+    return torch.optim.Adam(groups, foreach=True)
 
 
 def build_logger(cfg, exp_name: str, log_dir: str) -> Logger:

@@ -346,3 +346,19 @@ def test_time_batch_gives_the_flat_batch_losses() -> None:
     timed = loss(td.reshape(2, -1))  # a [B, T] batch of the same transitions
     for name in ("loss_bisim_state", "loss_bisim_reward"):
         assert torch.allclose(flat[name], timed[name])
+
+
+def test_target_means_equal_the_denoisers_run_on_s_hat_t() -> None:
+    """``target_state`` / ``target_reward`` are what a critic would get by calling theta and
+    phi on (s_tilde_{t+1} | s_hat_t, a_t) itself: the recipe reuses them (no second call)."""
+    loss, td = _loss(), _batch()
+    out = loss(td)
+    guided = td.clone()
+    guided.set(keys.PREV_STATE, td[keys.STATE])
+    guided.set(keys.PREV_ACTION, td[keys.ACTION])
+    with torch.no_grad():
+        state = loss.state_denoiser(guided.clone())[keys.STATE]
+        reward = loss.reward_denoiser(guided.clone())[keys.REWARD_DENOISED]
+    torch.testing.assert_close(out["target_state"], state)
+    torch.testing.assert_close(out["target_reward"], reward)
+    assert not out["target_state"].requires_grad and not out["target_reward"].requires_grad

@@ -130,3 +130,26 @@ def test_set_keys_and_bad_inputs():
     with pytest.raises(ValueError, match="min_sigma"):
         GaussianTransitionModel(latent_dim=2, action_dim=1, min_sigma=1.0, max_sigma=0.5)
     assert not any(keys.is_clean_key(k) for k in loss_module.in_keys)
+
+
+def test_fresh_encodings_in_the_batch_are_reused_not_recomputed() -> None:
+    loss, td = _loss(), _batch()
+    calls = []
+    loss.encoder.register_forward_hook(lambda *args: calls.append(1))
+    with_enc = td.clone()
+    with_enc.set(keys.STATE_NOISY, loss.encoder(td.select(keys.OBSERVATION))[keys.STATE_NOISY])
+    with torch.no_grad():
+        z_next = loss.encoder(td[keys.NEXT].select(keys.OBSERVATION))[keys.STATE_NOISY]
+    with_enc.set((keys.NEXT, keys.STATE_NOISY), z_next)
+    calls.clear()
+    loss.generator.manual_seed(0)
+    reused = loss(with_enc)
+    assert not calls  # neither o_t nor o_{t+1} encoded again
+    loss.generator.manual_seed(0)
+    fresh = loss(td)
+    for name in ("loss_bisim", "loss_transition", "loss_reward"):
+        torch.testing.assert_close(reused[name], fresh[name])
+    # stored encodings (no graph) are ignored: the encoder runs on o_t and o_{t+1}
+    calls.clear()
+    loss(with_enc.apply(lambda t: t.detach()))
+    assert len(calls) == 2

@@ -103,3 +103,18 @@ def test_network_step_embedding_matches_sinusoidal_embedding():
     k = torch.tensor([0, 3, 250, 500])
     args = k.float().unsqueeze(-1) * net.cond.freqs
     torch.testing.assert_close(torch.cat([args.cos(), args.sin()], -1), sinusoidal_embedding(k, 16))
+
+
+@pytest.mark.parametrize("cls", [ResidualMLPScoreNet, UNet1DScoreNet])
+@pytest.mark.parametrize("guidance_dim", [0, 3])
+def test_scalar_step_equals_the_step_repeated_per_row(cls, guidance_dim):
+    torch.manual_seed(0)
+    net = cls(x_dim=4, guidance_dim=guidance_dim)
+    for p in net.parameters():  # the zero-initialised output layer would hide differences
+        torch.nn.init.normal_(p, std=0.3)
+    x = torch.randn(6, 4)
+    g = torch.randn(6, 3) if guidance_dim else None
+    drop = torch.tensor([True, False] * 3) if guidance_dim else None
+    per_row = net(x, torch.full((6,), 7), g, drop)
+    shared = net(x, torch.tensor(7), g, drop)
+    torch.testing.assert_close(shared, per_row)

@@ -21,6 +21,7 @@ from torchrl.envs import EnvBase, TransformedEnv
 
 from cadiff_torchrl import keys
 from cadiff_torchrl.bisim.history import HistoryWindow, history_row_dim
+from cadiff_torchrl.checks import check_finite
 
 __all__ = [
     "DEFAULT_HISTORY",
@@ -97,8 +98,7 @@ class WindowGRUEncoder(nn.Module):
             raise ValueError(
                 f"window must have shape (*batch, H, {self.row_dim}), got {tuple(window.shape)}"
             )
-        if not torch.isfinite(window).all():
-            raise ValueError("window contains NaN or inf")
+        check_finite("window", window)
 
     def forward(self, window: torch.Tensor) -> torch.Tensor:
         """Encode windows.
@@ -116,7 +116,8 @@ class WindowGRUEncoder(nn.Module):
         n_valid = valid.sum(-1)  # (N,)
         steps = torch.arange(h, device=window.device)
         n_pad = h - n_valid
-        if not torch.equal(valid, steps >= n_pad.unsqueeze(-1)):
+        suffix = steps >= n_pad.unsqueeze(-1)
+        if not torch.compiler.is_compiling() and not torch.equal(valid, suffix):
             raise ValueError("window's valid rows must be a contiguous suffix (left padding)")
         # Rotate valid rows to the front: row i of `rolled` is row (i + n_pad) % H.
         index = (steps + n_pad.unsqueeze(-1)) % h

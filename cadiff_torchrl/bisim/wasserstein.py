@@ -12,6 +12,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from cadiff_torchrl.checks import check_finite
+
 __all__ = [
     "diagonal_gaussian_w2",
     "diagonal_gaussian_w2_squared",
@@ -246,5 +248,4 @@ def _check_same_shape(**tensors: Tensor) -> None:
 
 def _check_finite(**tensors: Tensor) -> None:
     for name, t in tensors.items():
-        if not bool(torch.isfinite(t).all()):
-            raise ValueError(f"{name} contains NaN or inf; expected finite values")
+        check_finite(name, t)

@@ -13,18 +13,13 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 
 from cadiff_torchrl import keys
+from cadiff_torchrl.checks import check_finite
 from cadiff_torchrl.diffusion.samplers import ddim_sample, ddpm_sample, diffuse_forward
 from cadiff_torchrl.diffusion.schedule import NoiseSchedule
 
-__all__ = ["AsyncDiffusionDenoiser", "check_finite"]
+__all__ = ["AsyncDiffusionDenoiser"]
 
 SamplerName = Literal["ddim", "ddpm"]
-
-
-def check_finite(name: str, t: Tensor) -> None:
-    """Raise ``ValueError`` if ``t`` holds NaN or inf (they would spread silently)."""
-    if not bool(torch.isfinite(t).all()):
-        raise ValueError(f"{name} contains NaN or inf values; refusing to propagate them.")
 
 
 class AsyncDiffusionDenoiser(TensorDictModuleBase):

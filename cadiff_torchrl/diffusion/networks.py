@@ -71,12 +71,14 @@ class _Conditioning(nn.Module):
             return guidance
         return torch.where(drop.reshape(n, 1), null, guidance)
 
-    def forward(self, k: Tensor, g: Tensor | None) -> Tensor:
-        args = k.float().unsqueeze(-1) * self.freqs  # = sinusoidal_embedding(k, embed_dim)
+    def forward(self, k: Tensor, g: Tensor | None, n: int) -> Tensor:
+        """``(n, cond_dim)`` from steps ``k`` of shape ``(n,)`` or ``()`` (one step for all
+        rows, as in a sampler: the step MLP then runs on one row, not ``n``)."""
+        args = k.float().reshape(-1, 1) * self.freqs  # = sinusoidal_embedding(k, embed_dim)
         c = self.time_mlp(torch.cat([torch.cos(args), torch.sin(args)], dim=-1))
         if g is not None:
-            c = c + self.guidance_proj(g)
-        return c
+            return c + self.guidance_proj(g)
+        return c.expand(n, c.shape[-1])
 
 
 class _FiLMBlock(nn.Module):
@@ -103,8 +105,9 @@ class ResidualMLPScoreNet(nn.Module):
         num_blocks: number of residual FiLM blocks.
         embed_dim: sinusoidal step-embedding size.
 
-    Shapes: ``x`` ``(*batch, x_dim)``, ``k`` ``(*batch,)``, ``guidance``
-    ``(*batch, guidance_dim)``, ``drop`` ``(*batch,)`` bool; returns ``(*batch, x_dim)``.
+    Shapes: ``x`` ``(*batch, x_dim)``, ``k`` ``(*batch,)`` or ``()`` (one step for every
+    row), ``guidance`` ``(*batch, guidance_dim)``, ``drop`` ``(*batch,)`` bool; returns
+    ``(*batch, x_dim)``.
 
     Example:
         >>> net = ResidualMLPScoreNet(x_dim=4, guidance_dim=3)
@@ -145,12 +148,12 @@ class ResidualMLPScoreNet(nn.Module):
         batch = x.shape[:-1]
         n = batch.numel()
         x2 = x.reshape(n, self.x_dim)
-        k1 = k.reshape(n)
+        k1 = k if k.dim() == 0 else k.reshape(n)
         g = None
         if self.guidance_dim > 0:
             g_in = None if guidance is None else guidance.reshape(n, self.guidance_dim)
             g = self.cond.guidance_or_null(g_in, drop, n)
-        c = self.cond(k1, g)
+        c = self.cond(k1, g, n)
         h = self.in_proj(x2 if g is None else torch.cat([x2, g], dim=-1))
         film = self.film(F.silu(c)).chunk(2 * len(self.blocks), dim=-1)
         for i, block in enumerate(self.blocks):
@@ -244,12 +247,12 @@ class UNet1DScoreNet(nn.Module):
     ) -> Tensor:
         batch = x.shape[:-1]
         n = batch.numel()
-        k1 = k.reshape(n)
+        k1 = k if k.dim() == 0 else k.reshape(n)
         g = None
         if self.guidance_dim > 0:
             g_in = None if guidance is None else guidance.reshape(n, self.guidance_dim)
             g = self.cond.guidance_or_null(g_in, drop, n)
-        c = self.cond(k1, g)
+        c = self.cond(k1, g, n)
         h = self.conv_in(x.reshape(n, 1, self.x_dim)) + self.pos
         skips = []
         for block, down in zip(self.down, self.downsample, strict=True):

@@ -22,7 +22,8 @@ __all__ = ["ddim_sample", "ddpm_sample", "diffuse_forward", "guided_eps", "sampl
 
 
 class ScoreNetwork(Protocol):
-    """``net(x, k, guidance=None, drop=None) -> eps``, all ``(*batch, .)`` (see networks.py)."""
+    """``net(x, k, guidance=None, drop=None) -> eps``, all ``(*batch, .)``; ``k`` may be a
+    0-d tensor shared by all rows (see networks.py)."""
 
     def __call__(
         self, x: Tensor, k: Tensor, guidance: Tensor | None = None, drop: Tensor | None = None
@@ -63,12 +64,12 @@ def guided_eps(
         ``eps``, shape ``(n, dim)``.
     """
     n = x.shape[0]
+    step = torch.full((), k, device=x.device)  # one step for all rows: embedded once
     if guidance is None or guidance_weight == 0.0:
-        return network(x, torch.full((n,), k, device=x.device), guidance)
+        return network(x, step, guidance)
     # one batched call for the conditional and the unconditional branch
     drop = torch.cat([x.new_zeros(n, dtype=torch.bool), x.new_ones(n, dtype=torch.bool)])
-    kk = torch.full((2 * n,), k, device=x.device)
-    eps = network(torch.cat([x, x]), kk, torch.cat([guidance, guidance]), drop)
+    eps = network(torch.cat([x, x]), step, torch.cat([guidance, guidance]), drop)
     eps_c, eps_u = eps[:n], eps[n:]
     return (1.0 + guidance_weight) * eps_c - guidance_weight * eps_u
 

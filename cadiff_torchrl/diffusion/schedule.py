@@ -187,7 +187,7 @@ class NoiseSchedule(nn.Module):
             return scale.to(x_j.dtype) * x_j + std.to(x_j.dtype) * noise
         jt = torch.as_tensor(j, device=x_j.device).long().expand(x_j.shape[:-1])
         kt = torch.as_tensor(k, device=x_j.device).long().expand(x_j.shape[:-1])
-        if bool((kt < jt).any()):
+        if not torch.compiler.is_compiling() and bool((kt < jt).any()):  # a value read
             raise ValueError("add_noise_from needs k >= j element-wise.")
         scale, std = self.transition_coefficients(jt, kt)
         return scale.unsqueeze(-1).to(x_j.dtype) * x_j + std.unsqueeze(-1).to(x_j.dtype) * noise

@@ -166,7 +166,7 @@ class ADMLoss(LossModule):
         den, sched = self.denoiser, self.denoiser.schedule
         n, delta = x_delta.shape[0], den.delta
         with torch.no_grad():  # eps_hat is a stop-gradient estimate
-            eps_hat = den.network(x_delta, torch.full((n,), delta, device=x_delta.device), g)
+            eps_hat = den.network(x_delta, torch.full((), delta, device=x_delta.device), g)
             x0_hat = sched.predict_x0(x_delta, eps_hat, delta)
         k = self._randint(self.k0, sched.num_steps, n, x_delta.device)
         eps = self._randn(x0_hat)

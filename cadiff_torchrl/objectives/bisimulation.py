@@ -9,6 +9,8 @@ masses, W2 = Euclidean distance).
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
@@ -20,23 +22,36 @@ from torchrl.objectives import LossModule
 
 from cadiff_torchrl import keys
 from cadiff_torchrl.bisim.wasserstein import diagonal_gaussian_w2, sample_mean_std
+from cadiff_torchrl.checks import check_finite
 
 __all__ = ["BisimulationLoss", "check_bisimulation_weights"]
 
 
-def frozen_parameters(module: nn.Module):
-    """Context in which ``module`` runs with detached parameters: gradients flow through
+@contextmanager
+def frozen_parameters(module: nn.Module) -> Iterator[None]:
+    """Context in which ``module``'s parameters do not require grad: gradients flow through
     its inputs but never reach its weights (e.g. theta on the critic or bisimulation path).
+
+    The flags are restored on exit, even on error; parameters that did not require grad are
+    left alone. (Toggling the flags costs ~1 µs per parameter; swapping in detached copies
+    through ``TensorDict.to_module`` cost ~250 µs per call.)
 
     Example:
         >>> net = nn.Linear(2, 1)
         >>> x = torch.ones(1, 2, requires_grad=True)
         >>> with frozen_parameters(net):
         ...     net(x).sum().backward()
-        >>> net.weight.grad is None and x.grad is not None
+        >>> net.weight.grad is None and x.grad is not None and net.weight.requires_grad
         True
     """
-    return TensorDict.from_module(module).detach().to_module(module)
+    params = [p for p in module.parameters() if p.requires_grad]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p in params:
+            p.requires_grad_(True)
 
 
 def _rows(t: Tensor) -> Tensor:
@@ -93,6 +108,11 @@ class BisimulationLoss(LossModule):
     holds ``encoded`` with an autograd graph (zeta(o_t) computed for the critic), it is
     reused instead of running the encoder a second time; a stored encoding without a graph
     (e.g. written at acting time) is ignored and recomputed.
+
+    The target means are returned too (``target_state``: ``theta(s_tilde_{t+1} | s_hat_t,
+    a_t)``, ``target_reward``: ``phi(r_{t+1} | s_hat_t, a_t)``, detached, ``(*batch, d)``):
+    the denoised next state and reward a critic needs, so a caller does not run the two
+    denoisers again (with one deterministic DDIM sample they are exactly those values).
 
     Example:
         >>> from tensordict.nn import TensorDictModule as Mod
@@ -188,15 +208,18 @@ class BisimulationLoss(LossModule):
             "w2_reward",
             "bisim_distance",
             "encoded_std",
+            "target_state",
+            "target_reward",
         ]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """Compute the losses. The input tensordict is not modified.
 
         Returns:
-            TensorDict with ``loss_bisim_state``, ``loss_bisim_reward`` (scalars) and detached
-            diagnostics: ``w2_state``, ``w2_reward`` (unweighted mean W2), ``bisim_distance``
-            (mean ``C_r W_r + C_s W_s``) and ``encoded_std`` (mean per-dim batch std of zeta).
+            TensorDict with ``loss_bisim_state``, ``loss_bisim_reward`` (scalars), detached
+            diagnostics ``w2_state``, ``w2_reward`` (unweighted mean W2), ``bisim_distance``
+            (mean ``C_r W_r + C_s W_s``), ``encoded_std`` (mean per-dim batch std of zeta), and
+            the detached target means ``target_state`` / ``target_reward`` (``(*batch, d)``).
         """
         k = self.tensor_keys
         self._check_input(tensordict)
@@ -206,10 +229,10 @@ class BisimulationLoss(LossModule):
             encoded = self.encoder(td).get(k.encoded)
         state = tensordict.get(k.state).detach()
         action = tensordict.get(k.action).detach()
-        w_state = self._distribution_distance(
+        w_state, target_state = self._distribution_distance(
             self.state_denoiser, tensordict.get(k.next_state_noisy), state, encoded, action
         )
-        w_reward = self._distribution_distance(
+        w_reward, target_reward = self._distribution_distance(
             self.reward_denoiser, tensordict.get(k.next_reward), state, encoded, action
         )
         # L_BS = C_s/2 E[W], L_BR = C_r/2 E[W] (paper eq. (12), weighted as in Definition 3).
@@ -224,6 +247,8 @@ class BisimulationLoss(LossModule):
                 "w2_reward": w_reward.detach().mean(),
                 "bisim_distance": (self.c_r * w_reward + self.c_s * w_state).detach().mean(),
                 "encoded_std": flat.std(0).mean() if flat.shape[0] > 1 else flat.new_zeros(()),
+                "target_state": target_state,
+                "target_reward": target_reward,
             },
             batch_size=[],
         )
@@ -235,8 +260,9 @@ class BisimulationLoss(LossModule):
         target_state: Tensor,
         encoded: Tensor,
         action: Tensor,
-    ) -> Tensor:
-        """W2 between the diagonal-Gaussian summaries of target and prediction, ``(*batch,)``.
+    ) -> tuple[Tensor, Tensor]:
+        """W2 between the diagonal-Gaussian summaries of target and prediction, ``(*batch,)``,
+        and the target mean ``(*batch, d_x)``.
 
         Target and prediction go through the denoiser in one call on the stacked batch
         (half the sampler's network calls); the target half has no path to ``zeta``
@@ -255,7 +281,7 @@ class BisimulationLoss(LossModule):
         prediction = both[:, n:].reshape(-1, *batch, d_x)
         mean_t, std_t = sample_mean_std(target)
         mean_p, std_p = sample_mean_std(prediction)
-        return diagonal_gaussian_w2(mean_t, std_t, mean_p, std_p)  # SPEC §3 closed form
+        return diagonal_gaussian_w2(mean_t, std_t, mean_p, std_p), mean_t  # SPEC §3 closed form
 
     def _sample(
         self, denoiser: TensorDictModuleBase, x: Tensor, guide_state: Tensor, action: Tensor
@@ -275,8 +301,7 @@ class BisimulationLoss(LossModule):
             value = tensordict.get(key, None)
             if value is None:
                 raise KeyError(f"BisimulationLoss needs key {key!r} in the input tensordict")
-            if not bool(torch.isfinite(value).all()):
-                raise ValueError(f"input {key!r} contains NaN or inf; expected finite values")
+            check_finite(f"input {key!r}", value)
         batch = tensordict.get(k.state).shape[:-1]
         for key in (k.action, k.next_state_noisy, k.next_reward):
             if tensordict.get(key).shape[:-1] != batch:

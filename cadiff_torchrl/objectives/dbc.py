@@ -28,6 +28,7 @@ from torchrl.objectives import LossModule
 
 from cadiff_torchrl import keys
 from cadiff_torchrl.bisim.wasserstein import diagonal_gaussian_w2
+from cadiff_torchrl.checks import check_finite
 from cadiff_torchrl.objectives.bisimulation import check_encoder_keys
 
 __all__ = ["DBCBisimulationLoss", "GaussianTransitionModel"]
@@ -91,7 +92,10 @@ class DBCBisimulationLoss(LossModule):
         gamma: discount in the bisimulation target, in ``[0, 1)``.
         generator: RNG for the pair permutation and the reparameterised sample (None: global).
 
-    The batch is flattened to ``N`` pairs; the permutation is drawn with ``generator``.
+    The batch is flattened to ``N`` pairs; the permutation is drawn with ``generator``. A
+    batch holding ``encoded`` with an autograd graph and ``("next", encoded)`` (a caller that
+    already ran the encoder, e.g. for the critic) is not encoded again; stored encodings
+    without a graph are ignored and recomputed.
 
     Example:
         >>> from tensordict.nn import TensorDictModule as Mod
@@ -164,9 +168,8 @@ class DBCBisimulationLoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """Compute the three DBC losses; the input tensordict is not modified."""
         action, reward = self._read(tensordict)
-        z = self._encode(tensordict).reshape(action.shape[0], -1)
-        with torch.no_grad():
-            z_next = self._encode(tensordict.get(keys.NEXT)).reshape(z.shape)
+        z, z_next = self._encodings(tensordict)
+        z, z_next = z.reshape(action.shape[0], -1), z_next.reshape(action.shape[0], -1)
         perm = torch.randperm(z.shape[0], generator=self.generator, device=z.device)
         loss_bisim, z_dist, target = self._bisim_loss(z, action, reward, perm)
         mu, sigma = self.transition_model(z, action)
@@ -197,6 +200,19 @@ class DBCBisimulationLoss(LossModule):
             target = r_dist + self.gamma * w2  # SPEC §3 DBC target
         return (z_dist - target).pow(2).mean(), z_dist, target
 
+    def _encodings(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
+        """``(z_t, z_{t+1})``: reused when the batch holds a fresh ``encoded`` (with a graph)
+        and ``("next", encoded)``, else computed (``z_{t+1}`` without grad)."""
+        key = self.tensor_keys.encoded
+        z = tensordict.get(key, None)
+        z_next = tensordict.get(_next(key), None)
+        if z is not None and z.requires_grad and z_next is not None:
+            return z, z_next.detach()
+        z = self._encode(tensordict)
+        with torch.no_grad():
+            z_next = self._encode(tensordict.get(keys.NEXT))
+        return z, z_next
+
     def _encode(self, tensordict: TensorDictBase) -> Tensor:
         td = tensordict.select(*self.encoder.in_keys).copy()
         return self.encoder(td).get(self.tensor_keys.encoded)
@@ -208,8 +224,7 @@ class DBCBisimulationLoss(LossModule):
             value = tensordict.get(key, None)
             if value is None:
                 raise KeyError(f"DBCBisimulationLoss needs key {key!r} in the input tensordict")
-            if not bool(torch.isfinite(value).all()):
-                raise ValueError(f"input {key!r} contains NaN or inf; expected finite values")
+            check_finite(f"input {key!r}", value)
             out.append(value.detach())
         action, reward = out
         if action.shape[:-1] != reward.shape[:-1] or reward.shape[-1] != 1:
