@@ -1,0 +1,351 @@
+"""The cost table: modules, full updates and acting of every variant, measured in one run.
+
+    python benchmarks/cost_table.py                       # CPU, batch 256, Hopper-P
+    python benchmarks/cost_table.py --device cuda --out benchmarks/results/cuda
+    python benchmarks/cost_table.py --batch 64 --compile  # torch.compile'd updates
+
+Sections (all from this run, on this machine; ratios are to ``sac`` measured here):
+
+* modules of the ``cadiff`` agent (theta, phi, zeta, SAC actor, Q nets): parameters, calls
+  and GFLOPs per update (forward + backward, at ``--batch`` and at the paper's 64), and the
+  forward+backward ms of one call at ``--batch``;
+* full update per variant (sample, losses, backward, clipping, Adam, target update): median
+  ms (best of ``--repeats`` interleaved rounds), ratio to ``sac``, GFLOPs, peak memory;
+* acting latency per env step (policy + env step, batch 1) per variant;
+* the issue-6 targets, each with the measured value and met / missed.
+
+Writes ``<out>.json`` and ``<out>_modules.csv`` / ``<out>_updates.csv`` and prints the
+tables as Markdown (what the README holds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import tensordict
+import torch
+import torchrl
+from module_flops import ModuleFlops
+from torch.profiler import profile
+
+from cadiff_torchrl import keys
+from recipes.builders import build_env, storable
+from recipes.sac_cadiff import Trainer, make_config
+
+PAPER_BATCH = 64
+
+
+def make_trainer(variant: str, args, log_dir: str) -> Trainer:
+    """A recipe ``Trainer`` whose buffer holds frames of its own policy (and its env)."""
+    cfg = make_config(
+        args.preset,
+        [
+            f"variant={variant}",
+            f"buffer.batch_size={args.batch}",
+            f"device={args.device}",
+            f"compile={str(args.compile).lower()}",
+            f"logger.log_dir={log_dir}",
+            "logger.progress_bar=false",
+            "env.norm_frames=300",
+            *args.overrides,
+        ],
+    )
+    trainer = Trainer(cfg)
+    env = build_env(
+        cfg,
+        trainer.norm,
+        seed=0,
+        state_dim=trainer.agent.state_dim,
+        action_dim=trainer.identity["action_dim"],
+    )
+    with torch.no_grad():
+        data = env.rollout(
+            max(600, 2 * args.batch), trainer.agent.policy(), break_when_any_done=False
+        )
+    trainer.buffer.extend(storable(data))
+    trainer.env = env
+    return trainer
+
+
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def median_ms(fn, n: int, device: str) -> float:
+    times = []
+    for _ in range(n):
+        _sync(device)
+        start = time.perf_counter()
+        fn()
+        _sync(device)
+        times.append(time.perf_counter() - start)
+    return 1e3 * statistics.median(times)
+
+
+def acting_ms(trainer: Trainer, n: int, device: str) -> float:
+    policy, env = trainer.agent.policy(), trainer.env
+    td = env.reset()
+
+    def step():
+        nonlocal td
+        with torch.no_grad():
+            td = env.step_and_maybe_reset(policy(td))[1]
+
+    return median_ms(step, n, device)
+
+
+def peak_memory_mb(trainer: Trainer, device: str) -> float:
+    """Peak memory allocated during one update above what was live before it."""
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+        before = torch.cuda.memory_allocated()
+        torch.cuda.reset_peak_memory_stats()
+        trainer.update()
+        torch.cuda.synchronize()
+        return (torch.cuda.max_memory_allocated() - before) / 2**20
+    with profile(profile_memory=True) as prof:  # CPU: the allocator's running total
+        trainer.update()
+    with tempfile.NamedTemporaryFile(suffix=".json") as f:
+        prof.export_chrome_trace(f.name)
+        events = json.loads(Path(f.name).read_text())["traceEvents"]
+    totals = [e["args"]["Total Allocated"] for e in events if e.get("name") == "[memory]"]
+    return max(totals, default=0) / 2**20
+
+
+def named_modules(trainer: Trainer) -> dict[str, torch.nn.Module]:
+    agent = trainer.agent
+    out = {
+        "zeta": agent.encoder,
+        "theta": agent.theta.network if agent.theta is not None else None,
+        "phi": agent.phi.network if agent.phi is not None else None,
+        "actor": agent.actor.module[0],  # SACLoss calls get_dist, which runs this module
+    }
+    return {k: v for k, v in out.items() if v is not None}
+
+
+def update_flops(trainer: Trainer, batch_size: int) -> tuple[float, dict[str, float]]:
+    """GFLOPs of the losses' forward + backward on one batch: total and per module.
+
+    The Q nets run under ``vmap`` inside ``SACLoss``, where backward hooks do not fire; their
+    share is the rest of the update (every other matmul is inside a named module).
+    """
+    agent = trainer.agent
+    batch = trainer.buffer.sample(batch_size).to(trainer.cfg.device)
+    with ModuleFlops(named_modules(trainer)) as counter:
+        losses = agent.losses(batch)
+        sum(v for k, v in losses.items() if k.startswith("loss_")).backward()
+    trainer.optimizer.zero_grad(set_to_none=True)
+    per = {k: v / 1e9 for k, v in counter.flops.items()}
+    per["qvalue"] = counter.total / 1e9 - sum(per.values())
+    return counter.total / 1e9, per
+
+
+def module_call_ms(trainer: Trainer, name: str, n: int, device: str) -> float:
+    """Forward + backward of one call of a module on a batch of ``--batch`` rows."""
+    agent, cfg = trainer.agent, trainer.cfg
+    batch = trainer.buffer.sample().to(cfg.device)
+    rows, d_s, d_a = batch.shape[0], agent.state_dim, agent.action_dim
+    dev = cfg.device
+
+    def run():
+        if name == "zeta":
+            out = agent.encoder(batch.select(keys.HISTORY))[keys.STATE_NOISY]
+        elif name in ("theta", "phi"):
+            den = getattr(agent, name)
+            x = torch.randn(rows, den.network.x_dim, device=dev, requires_grad=True)
+            k = torch.full((rows,), max(den.delta, 1), device=dev)
+            out = den.network(x, k, torch.randn(rows, d_s + d_a, device=dev))
+        elif name == "actor":
+            td = batch.select().set(agent.policy_key, torch.randn(rows, d_s, device=dev))
+            out = agent.actor.module[0](td)["loc"]
+        else:  # both Q nets, through SACLoss's vmapped call
+            loss = agent.sac_loss
+            td = batch.select().set(agent.policy_key, torch.randn(rows, d_s, device=dev))
+            td.set(keys.ACTION, torch.rand(rows, d_a, device=dev) * 2 - 1)
+            out = loss._vmap_qnetworkN0(td, loss.qvalue_network_params)["state_action_value"]
+        out.sum().backward()
+
+    ms = median_ms(run, n, device)
+    trainer.optimizer.zero_grad(set_to_none=True)
+    return ms
+
+
+def parameter_counts(trainer: Trainer) -> dict[str, int]:
+    groups = trainer.agent.module_groups()
+    names = {"zeta": "encoder", "theta": "theta", "phi": "phi", "actor": "actor"}
+    out = {k: sum(p.numel() for p in groups[g]) for k, g in names.items() if g in groups}
+    out["qvalue"] = sum(p.numel() for p in groups["qvalue"])
+    return out
+
+
+def _cpu_name() -> str:
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.exists():
+        for line in cpuinfo.read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    return platform.processor() or platform.machine()
+
+
+def header(args, cfg) -> dict[str, str | int]:
+    if args.device.startswith("cuda"):
+        device = torch.cuda.get_device_name()
+    else:
+        device = (
+            f"{platform.processor() or platform.machine()} CPU, {torch.get_num_threads()} thread"
+        )
+    return {
+        "device": device,
+        "torch": torch.__version__,
+        "torchrl": torchrl.__version__,
+        "tensordict": tensordict.__version__,
+        "python": platform.python_version(),
+        "env": f"{cfg.env.name}-{cfg.env.pomdp}",
+        "batch": args.batch,
+        "actor/critic hidden": cfg.network.hidden,
+        "encoder": f"GRU {cfg.network.encoder_hidden}, window {cfg.network.history}, "
+        f"latent {cfg.network.latent_dim}",
+        "ADM": f"{cfg.adm.network} hidden {cfg.adm.hidden}, K {cfg.adm.num_steps}, "
+        f"delta {cfg.adm.delta}, {cfg.adm.sampling_steps} DDIM steps",
+        "bisimulation samples M": cfg.bisim.num_samples,
+        "compile": str(args.compile),
+        "timing": f"median of {args.updates} updates, best of {args.repeats} interleaved rounds",
+    }
+
+
+def targets(updates: dict, modules: dict, batch: int) -> list[dict]:
+    cad, sac = updates.get("cadiff"), updates.get("sac")
+    if cad is None or sac is None:
+        return []
+    extra = sum(modules[m]["gflops_paper_batch"] for m in ("theta", "phi", "zeta"))
+    rows = [
+        (f"cadiff update / sac (batch {batch})", cad["update_ms"] / sac["update_ms"], 2.0),
+        ("cadiff acting / sac (batch 1)", cad["act_ms"] / sac["act_ms"], 3.0),
+        (f"theta + phi + zeta GFLOPs per update (batch {PAPER_BATCH})", extra, 1.4),
+    ]
+    return [{"target": n, "measured": v, "bound": b, "met": v <= b} for n, v, b in rows]
+
+
+def markdown(result: dict) -> str:
+    lines = ["| " + " | ".join(f"{k}: {v}" for k, v in result["header"].items()) + " |", ""]
+    lines += [
+        f"| module | params | calls / update | GFLOPs / update (batch {result['header']['batch']})"
+        f" | GFLOPs / update (batch {PAPER_BATCH}) | fwd+bwd ms, 1 call |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, m in result["modules"].items():
+        lines.append(
+            f"| {name} | {m['params']:,} | {m['calls']} | {m['gflops']:.3f} | "
+            f"{m['gflops_paper_batch']:.3f} | {m['call_ms']:.2f} |"
+        )
+    lines += [
+        "",
+        "| variant | update ms | x sac | GFLOPs | peak MB | act+step ms | x sac |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    sac = result["updates"].get("sac")
+    for name, u in result["updates"].items():
+        ru = f"{u['update_ms'] / sac['update_ms']:.2f}" if sac else "-"
+        ra = f"{u['act_ms'] / sac['act_ms']:.2f}" if sac else "-"
+        lines.append(
+            f"| {name} | {u['update_ms']:.1f} | {ru} | {u['gflops']:.3f} | "
+            f"{u['peak_mb']:.1f} | {u['act_ms']:.2f} | {ra} |"
+        )
+    lines += ["", "| target | measured | bound | |", "|---|---|---|---|"]
+    for t in result["targets"]:
+        verdict = "met" if t["met"] else "**missed**"
+        lines.append(f"| {t['target']} | {t['measured']:.2f} | {t['bound']} | {verdict} |")
+    return "\n".join(lines)
+
+
+def call_counts(trainer: Trainer) -> dict[str, int]:
+    """Forward calls per update (``qvalue``: vmapped calls, each running both Q nets)."""
+    watched = {**named_modules(trainer), "qvalue": trainer.agent.sac_loss.qvalue_network}
+    counts = dict.fromkeys(watched, 0)
+    handles = [
+        m.register_forward_hook(lambda *_, n=n: counts.__setitem__(n, counts[n] + 1))
+        for n, m in watched.items()
+    ]
+    batch = trainer.buffer.sample().to(trainer.cfg.device)
+    losses = trainer.agent.losses(batch)  # eager: a compiled update runs no module hooks
+    sum(v for k, v in losses.items() if k.startswith("loss_")).backward()
+    trainer.optimizer.zero_grad(set_to_none=True)
+    for h in handles:
+        h.remove()
+    return counts
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--preset", default="default")
+    parser.add_argument("--batch", type=int, default=256)
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--variants", default="sac,dbc,dmbp,cadiff")
+    parser.add_argument("--compile", action="store_true", help="torch.compile every update")
+    parser.add_argument("--updates", type=int, default=30)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--out", default="benchmarks/results/cost_table")
+    parser.add_argument("overrides", nargs="*", help="recipe config overrides")
+    args = parser.parse_args()
+    variants = args.variants.split(",")
+    with tempfile.TemporaryDirectory() as log_dir:
+        trainers = {v: make_trainer(v, args, log_dir) for v in variants}
+        for t in trainers.values():  # warm-up (and compilation)
+            for _ in range(3):
+                t.update()
+        updates = {v: {"update_ms": float("inf"), "act_ms": float("inf")} for v in variants}
+        for _ in range(args.repeats):
+            for v, t in trainers.items():
+                u = updates[v]
+                u["update_ms"] = min(u["update_ms"], median_ms(t.update, args.updates, args.device))
+                u["act_ms"] = min(u["act_ms"], acting_ms(t, 100, args.device))
+        for v, t in trainers.items():
+            updates[v]["gflops"] = update_flops(t, args.batch)[0]
+            updates[v]["peak_mb"] = peak_memory_mb(t, args.device)
+        modules: dict[str, dict] = {}
+        if "cadiff" in trainers:
+            cad = trainers["cadiff"]
+            _, per = update_flops(cad, args.batch)
+            _, per_paper = update_flops(cad, PAPER_BATCH)
+            calls = call_counts(cad)
+            for name, params in parameter_counts(cad).items():
+                modules[name] = {
+                    "params": params,
+                    "calls": calls[name],
+                    "gflops": per[name],
+                    "gflops_paper_batch": per_paper[name],
+                    "call_ms": module_call_ms(cad, name, args.updates, args.device),
+                }
+        result = {
+            "header": header(args, trainers[variants[0]].cfg),
+            "modules": modules,
+            "updates": updates,
+            "targets": targets(updates, modules, args.batch),
+        }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(result, indent=2))
+    for section in ("modules", "updates"):
+        rows = result[section]
+        if rows:
+            with open(f"{out}_{section}.csv", "w", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=["name", *next(iter(rows.values()))])
+                writer.writeheader()
+                writer.writerows({"name": n, **r} for n, r in rows.items())
+    print(markdown(result))
+
+
+if __name__ == "__main__":
+    main()

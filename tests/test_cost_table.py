@@ -1,0 +1,57 @@
+"""benchmarks/cost_table.py: the cost-table command runs end to end and its FLOPs add up."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+import cost_table
+
+
+def _qvalue_flops(in_dim: int, hidden: int, rows: int) -> int:
+    """FLOPs of SACLoss's two Q nets per update, by hand: per net and row, the forward is
+    ``2 (in*h + h*h + h)``; the critic loss runs it with weight and input grads (3x), the
+    target once, the actor loss with input grads only (2x): 6 forwards' worth per net."""
+    forward = 2 * (in_dim * hidden + hidden * hidden + hidden)
+    return 2 * 6 * forward * rows
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory) -> dict:
+    out = tmp_path_factory.mktemp("cost") / "table"
+    argv = ["cost_table.py", "--preset", "pendulum", "--batch", "32", "--updates", "2"]
+    argv += ["--repeats", "1", "--variants", "sac,cadiff", "--out", str(out), "--device", "cpu"]
+    saved, sys.argv = sys.argv, argv
+    try:
+        cost_table.main()
+    finally:
+        sys.argv = saved
+    assert Path(f"{out}_modules.csv").exists() and Path(f"{out}_updates.csv").exists()
+    return json.loads(out.with_suffix(".json").read_text())
+
+
+def test_table_has_every_section_and_a_ratio_per_target(result):
+    assert set(result["modules"]) == {"zeta", "theta", "phi", "actor", "qvalue"}
+    assert set(result["updates"]) == {"sac", "cadiff"}
+    for u in result["updates"].values():
+        assert u["update_ms"] > 0 and u["act_ms"] > 0 and u["peak_mb"] > 0
+    assert result["updates"]["cadiff"]["gflops"] > result["updates"]["sac"]["gflops"]
+    assert [t["bound"] for t in result["targets"]] == [2.0, 3.0, 1.4]
+    assert result["header"]["torch"] and result["header"]["batch"] == 32
+
+
+def test_module_flops_match_hand_counts(result):
+    """The Q nets' share (the rest of the update) equals the hand count at both batch sizes;
+    the cadiff modules' shares add up to no more than the whole update."""
+    q = result["modules"]["qvalue"]
+    in_dim = 16 + 1  # latent s_hat (16) + Pendulum action (1); hidden 256
+    assert q["gflops"] * 1e9 == pytest.approx(_qvalue_flops(in_dim, 256, 32), rel=1e-6)
+    assert q["gflops_paper_batch"] * 1e9 == pytest.approx(_qvalue_flops(in_dim, 256, 64), rel=1e-6)
+    total = sum(m["gflops"] for m in result["modules"].values())
+    assert total == pytest.approx(result["updates"]["cadiff"]["gflops"], rel=1e-6)
+    assert all(m["gflops"] > 0 and m["params"] > 0 for m in result["modules"].values())
