@@ -74,6 +74,7 @@ def _batch(n: int) -> TensorDict:
 
 
 def _sac() -> SACLoss:
+    """Plain TorchRL SAC as its docs build it (the reference, not the recipe's agent)."""
     actor_net = nn.Sequential(
         MLP(in_features=LATENT, num_cells=[256, 256], out_features=2 * ACT),
         NormalParamExtractor(),

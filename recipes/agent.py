@@ -207,9 +207,10 @@ class Agent(nn.Module):
         }
         if self.encoder is not None:
             groups["encoder"] = list(self.encoder.parameters())
-        if self.theta is not None:
+        # An identity denoiser (no_obs_denoise / no_reward_denoise) has nothing to train.
+        if self.theta is not None and self.spec.train_state_denoiser:
             groups["theta"] = list(self.theta.network.parameters())
-        if self.phi is not None:
+        if self.phi is not None and self.spec.train_reward_denoiser:
             groups["phi"] = list(self.phi.network.parameters())
         if self.spec.bisim == "dbc":
             groups["dbc_transition"] = list(self.bisim_loss.transition_model.parameters())
