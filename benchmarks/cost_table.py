@@ -15,7 +15,7 @@ Sections (all from this run, on this machine; ratios are to ``sac`` measured her
 * the issue-6 targets, each with the measured value and met / missed.
 
 Writes ``<out>.json`` and ``<out>_modules.csv`` / ``<out>_updates.csv`` and prints the
-tables as Markdown (what the README holds).
+tables as Markdown (what the README holds); ``--show <out>.json`` reprints a saved run.
 """
 
 from __future__ import annotations
@@ -203,9 +203,7 @@ def header(args, cfg) -> dict[str, str | int]:
     if args.device.startswith("cuda"):
         device = torch.cuda.get_device_name()
     else:
-        device = (
-            f"{platform.processor() or platform.machine()} CPU, {torch.get_num_threads()} thread"
-        )
+        device = f"{_cpu_name()} ({platform.machine()}), {torch.get_num_threads()} thread(s)"
     return {
         "device": device,
         "torch": torch.__version__,
@@ -240,15 +238,19 @@ def targets(updates: dict, modules: dict, batch: int) -> list[dict]:
 
 def markdown(result: dict) -> str:
     lines = ["| " + " | ".join(f"{k}: {v}" for k, v in result["header"].items()) + " |", ""]
+    batch = result["header"]["batch"]
+    both = batch != PAPER_BATCH  # one FLOPs column when the table runs at the paper's batch
+    paper_col = f" GFLOPs / update (batch {PAPER_BATCH}) |" if both else ""
     lines += [
-        f"| module | params | calls / update | GFLOPs / update (batch {result['header']['batch']})"
-        f" | GFLOPs / update (batch {PAPER_BATCH}) | fwd+bwd ms, 1 call |",
-        "|---|---|---|---|---|---|",
+        f"| module | params | calls / update | GFLOPs / update (batch {batch}) |{paper_col}"
+        " fwd+bwd ms, 1 call |",
+        "|---|---|---|---|" + ("---|" if both else "") + "---|",
     ]
     for name, m in result["modules"].items():
+        paper = f" {m['gflops_paper_batch']:.3f} |" if both else ""
         lines.append(
-            f"| {name} | {m['params']:,} | {m['calls']} | {m['gflops']:.3f} | "
-            f"{m['gflops_paper_batch']:.3f} | {m['call_ms']:.2f} |"
+            f"| {name} | {m['params']:,} | {m['calls']} | {m['gflops']:.3f} |{paper}"
+            f" {m['call_ms']:.2f} |"
         )
     lines += [
         "",
@@ -297,8 +299,12 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=30)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--out", default="benchmarks/results/cost_table")
+    parser.add_argument("--show", metavar="JSON", help="print the tables of a saved run, no timing")
     parser.add_argument("overrides", nargs="*", help="recipe config overrides")
     args = parser.parse_args()
+    if args.show:
+        print(markdown(json.loads(Path(args.show).read_text())))
+        return
     variants = args.variants.split(",")
     with tempfile.TemporaryDirectory() as log_dir:
         trainers = {v: make_trainer(v, args, log_dir) for v in variants}

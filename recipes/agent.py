@@ -278,7 +278,9 @@ class Agent(nn.Module):
             guidance_reward = self._guided(self.phi, reward, s_hat_t.detach(), action)
             if self.adm_reward_loss is not None:
                 out["loss_adm_reward"] = self.adm_reward_loss(guidance_reward).get("loss_adm")
-        targets = self._bisim(batch, s_hat_t, s_t, s_next, out) if self.bisim_loss else {}
+        targets = {}
+        if self.bisim_loss is not None:
+            targets = self._bisim(batch, s_hat_t, s_t, s_next, out)
         s_hat_next = targets.get("target_state")
         if s_hat_next is None:
             s_hat_next = s_next
