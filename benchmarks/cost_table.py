@@ -317,13 +317,14 @@ def main() -> None:
                 u = updates[v]
                 u["update_ms"] = min(u["update_ms"], median_ms(t.update, args.updates, args.device))
                 u["act_ms"] = min(u["act_ms"], acting_ms(t, 100, args.device))
+        flops = {v: update_flops(t, args.batch) for v, t in trainers.items()}
         for v, t in trainers.items():
-            updates[v]["gflops"] = update_flops(t, args.batch)[0]
+            updates[v]["gflops"] = flops[v][0]
             updates[v]["peak_mb"] = peak_memory_mb(t, args.device)
         modules: dict[str, dict] = {}
         if "cadiff" in trainers:
             cad = trainers["cadiff"]
-            _, per = update_flops(cad, args.batch)
+            per = flops["cadiff"][1]
             _, per_paper = update_flops(cad, PAPER_BATCH)
             calls = call_counts(cad)
             for name, params in parameter_counts(cad).items():

@@ -62,19 +62,21 @@ class ModuleFlops(TorchDispatchMode):
         return fn
 
     def _hooks(self, name: str, module: nn.Module) -> None:
+        enter, leave = self._enter(name), self._leave(name)
+
         def pre(mod, args) -> None:
-            self.active[name] += 1
+            enter()
             watched = _grad_tensors(args) + [p for p in mod.parameters() if p.requires_grad]
             if watched:  # backward leaves the module once its inputs' and weights' grads exist
-                self._handles.append(register_multi_grad_hook(watched, self._leave(name)))
+                self._handles.append(register_multi_grad_hook(watched, leave))
 
         def post(mod, args, output) -> None:
-            self.active[name] = max(0, self.active[name] - 1)
+            leave()
             if isinstance(output, TensorDictBase):
                 output = list(output.values(True, True))
             outs = _grad_tensors(output)
             if outs:  # backward enters the module when the grads of all its outputs exist
-                self._handles.append(register_multi_grad_hook(outs, self._enter(name)))
+                self._handles.append(register_multi_grad_hook(outs, enter))
 
         self._handles.append(module.register_forward_pre_hook(pre))
         self._handles.append(module.register_forward_hook(post))
