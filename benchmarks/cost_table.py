@@ -135,18 +135,22 @@ def named_modules(trainer: Trainer) -> dict[str, torch.nn.Module]:
     return {k: v for k, v in out.items() if v is not None}
 
 
+def losses_backward(trainer: Trainer, batch_size: int | None = None) -> None:
+    """Eager forward + backward of every loss on one sampled batch; gradients discarded."""
+    batch = trainer.buffer.sample(batch_size).to(trainer.cfg.device)
+    losses = trainer.agent.losses(batch)
+    sum(v for k, v in losses.items() if k.startswith("loss_")).backward()
+    trainer.optimizer.zero_grad(set_to_none=True)
+
+
 def update_flops(trainer: Trainer, batch_size: int) -> tuple[float, dict[str, float]]:
     """GFLOPs of the losses' forward + backward on one batch: total and per module.
 
     The Q nets run under ``vmap`` inside ``SACLoss``, where backward hooks do not fire; their
     share is the rest of the update (every other matmul is inside a named module).
     """
-    agent = trainer.agent
-    batch = trainer.buffer.sample(batch_size).to(trainer.cfg.device)
     with ModuleFlops(named_modules(trainer)) as counter:
-        losses = agent.losses(batch)
-        sum(v for k, v in losses.items() if k.startswith("loss_")).backward()
-    trainer.optimizer.zero_grad(set_to_none=True)
+        losses_backward(trainer, batch_size)
     per = {k: v / 1e9 for k, v in counter.flops.items()}
     per["qvalue"] = counter.total / 1e9 - sum(per.values())
     return counter.total / 1e9, per
@@ -280,10 +284,7 @@ def call_counts(trainer: Trainer) -> dict[str, int]:
         m.register_forward_hook(lambda *_, n=n: counts.__setitem__(n, counts[n] + 1))
         for n, m in watched.items()
     ]
-    batch = trainer.buffer.sample().to(trainer.cfg.device)
-    losses = trainer.agent.losses(batch)  # eager: a compiled update runs no module hooks
-    sum(v for k, v in losses.items() if k.startswith("loss_")).backward()
-    trainer.optimizer.zero_grad(set_to_none=True)
+    losses_backward(trainer)  # eager: a compiled update runs no module hooks
     for h in handles:
         h.remove()
     return counts
