@@ -124,12 +124,20 @@ def peak_memory_mb(trainer: Trainer, device: str) -> float:
     return max(totals, default=0) / 2**20
 
 
-def named_modules(trainer: Trainer) -> dict[str, torch.nn.Module]:
+def _denoiser_parts(denoiser) -> list[torch.nn.Module] | None:
+    """The score network and, when whitened, the whitening maps (matmuls of theta's too)."""
+    if denoiser is None:
+        return None
+    maps = [denoiser.whiten_map, denoiser.unwhiten_map] if denoiser.whitened else []
+    return [denoiser.network, *maps]
+
+
+def named_modules(trainer: Trainer) -> dict[str, torch.nn.Module | list[torch.nn.Module]]:
     agent = trainer.agent
     out = {
         "zeta": agent.encoder,
-        "theta": agent.theta.network if agent.theta is not None else None,
-        "phi": agent.phi.network if agent.phi is not None else None,
+        "theta": _denoiser_parts(agent.theta),
+        "phi": _denoiser_parts(agent.phi),
         "actor": agent.actor.module[0],  # SACLoss calls get_dist, which runs this module
     }
     return {k: v for k, v in out.items() if v is not None}
@@ -278,7 +286,11 @@ def markdown(result: dict) -> str:
 
 def call_counts(trainer: Trainer) -> dict[str, int]:
     """Forward calls per update (``qvalue``: vmapped calls, each running both Q nets)."""
-    watched = {**named_modules(trainer), "qvalue": trainer.agent.sac_loss.qvalue_network}
+    watched = {
+        name: group[0] if isinstance(group, list) else group  # the score network's calls
+        for name, group in named_modules(trainer).items()
+    }
+    watched["qvalue"] = trainer.agent.sac_loss.qvalue_network
     counts = dict.fromkeys(watched, 0)
     handles = [
         m.register_forward_hook(lambda *_, n=n: counts.__setitem__(n, counts[n] + 1))

@@ -12,7 +12,7 @@ the module's outputs and the gradients of its inputs and parameters (the same ho
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -41,7 +41,7 @@ class ModuleFlops(TorchDispatchMode):
         (576, 864)
     """
 
-    def __init__(self, modules: dict[str, nn.Module]) -> None:
+    def __init__(self, modules: dict[str, nn.Module | Sequence[nn.Module]]) -> None:
         super().__init__()
         self.modules = modules
         self.active: Counter[str] = Counter()
@@ -82,8 +82,9 @@ class ModuleFlops(TorchDispatchMode):
         self._handles.append(module.register_forward_hook(post))
 
     def __enter__(self):
-        for name, module in self.modules.items():
-            self._hooks(name, module)
+        for name, group in self.modules.items():
+            for module in [group] if isinstance(group, nn.Module) else group:
+                self._hooks(name, module)
         return super().__enter__()
 
     def __exit__(self, *args):

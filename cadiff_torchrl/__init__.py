@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from cadiff_torchrl import keys
 
-# --- bisimulation (issue 4) ---
+# --- bisimulation and the encoder ---
 from cadiff_torchrl.bisim.encoder import (
     DEFAULT_HISTORY,
     WindowGRUEncoder,
@@ -16,6 +16,7 @@ from cadiff_torchrl.bisim.encoder import (
     make_encoder,
 )
 from cadiff_torchrl.bisim.history import HistoryWindow, history_from_trajectory, next_history
+from cadiff_torchrl.bisim.latent_noise import LatentNoiseEstimator, latent_noise_response
 from cadiff_torchrl.bisim.tabular import bisimulation_metric, policy_evaluation, value_iteration
 from cadiff_torchrl.bisim.wasserstein import (
     diagonal_gaussian_w2,
@@ -25,13 +26,13 @@ from cadiff_torchrl.bisim.wasserstein import (
     sample_mean_std,
 )
 
-# --- diffusion (issue 3) ---
+# --- diffusion ---
 from cadiff_torchrl.diffusion.denoiser import AsyncDiffusionDenoiser
 from cadiff_torchrl.diffusion.networks import ResidualMLPScoreNet, UNet1DScoreNet
 from cadiff_torchrl.diffusion.samplers import ddim_sample, ddpm_sample, diffuse_forward
 from cadiff_torchrl.diffusion.schedule import NoiseSchedule
 
-# --- envs (issue 2) ---
+# --- envs ---
 from cadiff_torchrl.envs.carry import CarryForward
 from cadiff_torchrl.envs.factory import make_env
 from cadiff_torchrl.envs.pomdp import POMDP_PRESETS
@@ -43,7 +44,12 @@ from cadiff_torchrl.envs.transforms import (
     UniformNoise,
 )
 from cadiff_torchrl.objectives.adm import ADMLoss
-from cadiff_torchrl.objectives.bisimulation import BisimulationLoss, frozen_parameters
+from cadiff_torchrl.objectives.bisimulation import (
+    BisimulationLoss,
+    PairwiseBisimulationLoss,
+    conditional_samples,
+    frozen_parameters,
+)
 from cadiff_torchrl.objectives.dbc import DBCBisimulationLoss, GaussianTransitionModel
 
 __all__ = [
@@ -58,14 +64,17 @@ __all__ = [
     "GaussianNoise",
     "GaussianTransitionModel",
     "HistoryWindow",
+    "LatentNoiseEstimator",
     "NoiseSchedule",
     "ObservationDropout",
     "ObservationMask",
+    "PairwiseBisimulationLoss",
     "ResidualMLPScoreNet",
     "UNet1DScoreNet",
     "UniformNoise",
     "WindowGRUEncoder",
     "bisimulation_metric",
+    "conditional_samples",
     "ddim_sample",
     "ddpm_sample",
     "diagonal_gaussian_w2",
@@ -77,6 +86,7 @@ __all__ = [
     "gaussian_w2",
     "history_from_trajectory",
     "keys",
+    "latent_noise_response",
     "make_encoder",
     "make_env",
     "next_history",

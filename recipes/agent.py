@@ -1,17 +1,25 @@
 """The CaDiff agent and its baselines: modules, acting policy and the per-update losses.
 
-SPEC §4. Acting: history -> zeta -> s_tilde_t -> theta(. | s_hat_{t-1}, a_{t-1}) -> s_hat_t
--> SAC actor. The recursion for s_hat inside an update uses the *stored* acting-time
-guidance: ``prev_state_denoised`` (s_hat_{t-1}) and ``prev_action`` are written into each
-transition by :class:`cadiff_torchrl.envs.carry.CarryForward`; the update recomputes
+SPEC §4. One module, ``causal_state`` = encoder ▸ theta (whichever exist), maps a history
+window and the guidance ``(s_hat_{t-1}, a_{t-1})`` to ``s_tilde_t`` and ``s_hat_t``. It is
+applied identically when acting and, in an update, to the batch root (guided by the stored
+acting-time ``prev_state_denoised`` / ``prev_action`` written by
+:class:`cadiff_torchrl.envs.carry.CarryForward`) and to ``"next"`` (guided by the
+recomputed ``s_hat_t`` and ``a_t``):
 
     s_hat_t     = theta(zeta(o_t)     | stored s_hat_{t-1}, a_{t-1})
     s_hat_{t+1} = theta(zeta(o_{t+1}) | s_hat_t,            a_t)
 
 so acting and updating apply the same rule, truncated one step back (docs/recipe.md).
+An update then reads, top to bottom: causal states -> denoised reward -> ADM losses ->
+bisimulation losses -> SAC losses -> diagnostics.
 """
 
 from __future__ import annotations
+
+import copy
+import functools
+from contextlib import nullcontext
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -27,14 +35,17 @@ from cadiff_torchrl import (
     BisimulationLoss,
     DBCBisimulationLoss,
     GaussianTransitionModel,
+    LatentNoiseEstimator,
     NoiseSchedule,
+    PairwiseBisimulationLoss,
     ResidualMLPScoreNet,
     UNet1DScoreNet,
+    conditional_samples,
     frozen_parameters,
     keys,
     make_encoder,
 )
-from recipes.variants import VARIANT_SPECS, VariantSpec
+from recipes.variants import Components, components, gradient_table
 
 
 class Agent(nn.Module):
@@ -45,63 +56,70 @@ class Agent(nn.Module):
         obs_dim: observation width seen by the agent (after masking).
         action_dim: action width.
         action_spec: the env's action spec (bounds of the tanh-normal policy).
-        norm: the run's ``Normalisation`` (``adm.delta="auto"`` needs the noise std in
+        norm: the run's ``Normalisation`` (``delta="auto"`` needs the noise std in
             normalised units).
     """
 
     def __init__(self, cfg, *, obs_dim: int, action_dim: int, action_spec, norm) -> None:
         super().__init__()
-        self.norm = norm
-        self.spec: VariantSpec = VARIANT_SPECS[cfg.variant]
+        self.cfg = cfg
+        self.parts: Components = components(cfg.variant, cfg.bisim.form)
+        self.zeta_grad: str = cfg.zeta_grad
+        self.table = gradient_table(cfg.zeta_grad)
         net = cfg.network
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.encoder: TensorDictModuleBase | None = None
-        if self.spec.encoder:
+        if self.parts.encoder:
             self.encoder = make_encoder(
                 obs_dim, action_dim, hidden=net.encoder_hidden, latent_dim=net.latent_dim
             )
-        self.state_dim = net.latent_dim if self.spec.encoder else obs_dim
-        self.theta = self._make_state_denoiser(cfg)
-        self.phi = self._make_reward_denoiser(cfg)
+        self.state_dim = net.latent_dim if self.parts.encoder else obs_dim
+        obs_noise = torch.as_tensor(cfg.env.obs_noise) / torch.tensor(norm.obs_scale)
+        self.theta = self._make_state_denoiser(cfg, obs_noise)
+        self.phi = self._make_reward_denoiser(cfg, norm)
+        # theta's delta follows the latent noise the encoder passes through (docs/diffusion.md).
+        self.noise_estimator: LatentNoiseEstimator | None = None
+        if self.parts.theta == "latent" and self.parts.denoise_state and cfg.adm.delta == "auto":
+            self.noise_estimator = LatentNoiseEstimator(
+                latent_dim=self.state_dim,
+                obs_noise_std=obs_noise.tolist(),
+                momentum=cfg.adm.noise_momentum,
+            )
+        stages = [m for m in (self.encoder, self.theta) if m is not None]
+        self.causal_state = TensorDictSequential(*stages) if stages else None
         self.policy_key = self._policy_key()
         self.actor = _make_actor(
             self.policy_key, self.state_dim, action_dim, action_spec, net.hidden
         )
-        qvalue = ValueOperator(
-            MLP(
-                in_features=self.state_dim + action_dim,
-                num_cells=[net.hidden, net.hidden],
-                out_features=1,
-                activation_class=nn.ReLU,
-            ),
-            in_keys=[self.policy_key, keys.ACTION],
+        self.sac_loss = _make_sac_loss(
+            cfg, self.actor, self.policy_key, self.state_dim, action_spec
         )
-        self.sac_loss = SACLoss(
-            actor_network=self.actor,
-            qvalue_network=qvalue,
-            num_qvalue_nets=2,
-            loss_function="l2",
-            delay_qvalue=True,
-            alpha_init=1.0,
-            target_entropy=cfg.optim.target_entropy,
-            action_spec=action_spec,
-        )
-        self.sac_loss.make_value_estimator(gamma=cfg.optim.gamma)
-        _ = self.sac_loss.target_entropy  # registers its lazy buffer, so state_dicts match
         if self.phi is not None:
             self.sac_loss.set_keys(reward=keys.REWARD_DENOISED)
-        self.adm_state_loss = self._adm_loss(self.theta, self.spec.train_state_denoiser)
-        self.adm_reward_loss = self._adm_loss(self.phi, self.spec.train_reward_denoiser)
+        self.adm_state_loss = self._adm_loss(self.theta)
+        self.adm_reward_loss = self._adm_loss(self.phi)
         self.bisim_loss = self._make_bisim_loss(cfg)
+        self.encoder_target: nn.Module | None = None
+        if self.parts.bisim == "pairwise":
+            assert self.encoder is not None
+            self.encoder_target = copy.deepcopy(self.encoder).requires_grad_(False)
 
     # ------------------------------------------------------------------ builders
     def _policy_key(self) -> str:
         if self.theta is not None:
             return keys.STATE
-        return keys.STATE_NOISY if self.spec.encoder else keys.OBSERVATION
+        return keys.STATE_NOISY if self.parts.encoder else keys.OBSERVATION
 
     def _denoiser(
-        self, cfg, *, x_dim: int, in_key, out_key, train: bool, noise_std: float | None
+        self,
+        cfg,
+        *,
+        x_dim: int,
+        in_key,
+        out_key,
+        delta: int,
+        project: nn.Module | None = None,
+        whiten: bool = False,
     ) -> AsyncDiffusionDenoiser:
         adm = cfg.adm
         guidance_dim = self.state_dim + self.action_dim
@@ -111,91 +129,90 @@ class Agent(nn.Module):
             network = ResidualMLPScoreNet(
                 x_dim=x_dim, guidance_dim=guidance_dim, hidden_dim=adm.hidden
             )
-        delta = adm.delta if train else 0
-        if delta != "auto":
-            noise_std = None
         return AsyncDiffusionDenoiser(
+            whiten=whiten,
             network=network,
             schedule=NoiseSchedule(num_steps=adm.num_steps),
             in_key=in_key,
             guidance_keys=(keys.PREV_STATE, keys.PREV_ACTION),
             out_key=out_key,
             delta=delta,
-            noise_std=noise_std,
             num_sampling_steps=adm.sampling_steps,
+            guidance_weight=adm.guidance_weight,
+            project=project,
         )
 
-    def _make_state_denoiser(self, cfg) -> AsyncDiffusionDenoiser | None:
-        kind = self.spec.state_denoiser
+    def _make_state_denoiser(self, cfg, obs_noise: torch.Tensor) -> AsyncDiffusionDenoiser | None:
+        kind = self.parts.theta
         if kind is None:
             return None
+        delta = cfg.adm.delta
+        if not self.parts.denoise_state:
+            delta = 0  # a generator only (no_obs_denoise)
+        elif delta == "auto" and kind == "raw":  # known: the normalised observation noise
+            delta = NoiseSchedule(num_steps=cfg.adm.num_steps).delta_for_std(
+                float(obs_noise.mean())
+            )
+        elif delta == "auto":
+            delta = 0  # the latent estimate replaces it at the first update
         in_key = keys.STATE_NOISY if kind == "latent" else keys.OBSERVATION
-        # "auto" needs the perturbation std in the denoised units: known for normalised
-        # raw observations (mean over dims), unknown for a latent (config.validate refuses).
-        scales = torch.tensor(self.norm.obs_scale)
-        noise_std = float((cfg.env.obs_noise / scales).mean()) if kind == "raw" else None
+        # the encoder's head is a LayerNorm: clean latents lie on its output sphere
+        project = (
+            nn.LayerNorm(self.state_dim, elementwise_affine=False) if kind == "latent" else None
+        )
         return self._denoiser(
             cfg,
             x_dim=self.state_dim,
             in_key=in_key,
             out_key=keys.STATE,
-            train=self.spec.train_state_denoiser,
-            noise_std=noise_std,
+            delta=delta,
+            project=project,
+            whiten=kind == "latent" and self.parts.denoise_state and cfg.adm.whiten,
         )
 
-    def _make_reward_denoiser(self, cfg) -> AsyncDiffusionDenoiser | None:
-        if not self.spec.reward_denoiser:
+    def _make_reward_denoiser(self, cfg, norm) -> AsyncDiffusionDenoiser | None:
+        if not self.parts.phi:
             return None
+        delta = cfg.adm.reward_delta
+        if delta == "auto":
+            std = cfg.env.reward_noise / norm.reward_scale
+            delta = NoiseSchedule(num_steps=cfg.adm.num_steps).delta_for_std(std)
         return self._denoiser(
-            cfg,
-            x_dim=1,
-            in_key=keys.REWARD,
-            out_key=keys.REWARD_DENOISED,
-            train=self.spec.train_reward_denoiser,
-            noise_std=cfg.env.reward_noise / self.norm.reward_scale,
+            cfg, x_dim=1, in_key=keys.REWARD, out_key=keys.REWARD_DENOISED, delta=delta
         )
 
-    def _adm_loss(self, denoiser, train: bool) -> ADMLoss | None:
-        if denoiser is None or not train:
+    def _adm_loss(self, denoiser) -> ADMLoss | None:
+        if denoiser is None:
             return None
-        return ADMLoss(denoiser, asynchronous=self.spec.asynchronous)
-
-    def _cadiff_bisim_terms(self) -> tuple[str, ...]:
-        """The CaDiff bisimulation terms that are not identically zero.
-
-        The target is conditioned on s_hat_t, the prediction on zeta(o_t). With theta the
-        identity (no_obs_denoise) s_hat_t == zeta(o_t) and both terms vanish; with phi the
-        identity (no_reward_denoise) phi ignores its guidance and the reward term vanishes.
-        """
-        if self.spec.bisim != "cadiff" or not self.spec.train_state_denoiser:
-            return ()
-        if not self.spec.train_reward_denoiser:
-            return ("loss_bisim_state",)
-        return ("loss_bisim_state", "loss_bisim_reward")
+        return ADMLoss(
+            denoiser,
+            asynchronous=self.parts.asynchronous,
+            k0=self.cfg.adm.k0,
+            low_step_fraction=self.cfg.adm.low_step_fraction,
+        )
 
     def _make_bisim_loss(self, cfg) -> nn.Module | None:
-        if self._cadiff_bisim_terms():
+        gamma = cfg.optim.gamma
+        if self.parts.bisim == "paper":
             return BisimulationLoss(
-                self.encoder,
-                self.theta,
-                self.phi,
-                c_r=cfg.bisim.c_r,
-                c_s=cfg.bisim.c_s,
-                num_samples=cfg.bisim.num_samples,
+                c_r=cfg.bisim.c_r, c_s=cfg.bisim.c_s, reward=self.phi is not None, gamma=gamma
             )
-        if self.spec.bisim == "dbc":
+        if self.parts.bisim == "pairwise":
+            return PairwiseBisimulationLoss(c_r=cfg.bisim.c_r, c_s=cfg.bisim.c_s, gamma=gamma)
+        if self.parts.bisim == "dbc":
+            assert self.encoder is not None
             return DBCBisimulationLoss(
                 self.encoder,
                 GaussianTransitionModel(latent_dim=self.state_dim, action_dim=self.action_dim),
                 nn.Linear(self.state_dim, 1),
-                gamma=cfg.optim.gamma,
+                gamma=gamma,
             )
         return None
 
     # ------------------------------------------------------------------ acting
     def policy(self) -> TensorDictSequential:
-        """encoder -> theta -> actor (whichever exist) as one TensorDictSequential."""
-        parts = [m for m in (self.encoder, self.theta, self.actor) if m is not None]
+        """causal_state (encoder ▸ theta) ▸ actor, as one TensorDictSequential."""
+        parts = [m for m in (self.causal_state, self.actor) if m is not None]
         return TensorDictSequential(*parts)
 
     def module_groups(self) -> dict[str, list[nn.Parameter]]:
@@ -207,127 +224,274 @@ class Agent(nn.Module):
         }
         if self.encoder is not None:
             groups["encoder"] = list(self.encoder.parameters())
-        # An identity denoiser (no_obs_denoise / no_reward_denoise) has nothing to train.
-        if self.theta is not None and self.spec.train_state_denoiser:
+        if self.theta is not None:
             groups["theta"] = list(self.theta.network.parameters())
-        if self.phi is not None and self.spec.train_reward_denoiser:
+        if self.phi is not None:
             groups["phi"] = list(self.phi.network.parameters())
-        if self.spec.bisim == "dbc":
+        if self.parts.bisim == "dbc":
+            assert isinstance(self.bisim_loss, DBCBisimulationLoss)
             groups["dbc_transition"] = list(self.bisim_loss.transition_model.parameters())
             groups["dbc_reward"] = list(self.bisim_loss.reward_model.parameters())
         return groups
 
+    # ------------------------------------------------------------------ around an update
+    @torch.no_grad()
+    def before_update(self, batch: TensorDictBase, updates: int) -> None:
+        """Re-estimate theta's latent noise and delta every ``adm.noise_every`` updates."""
+        if self.noise_estimator is None or updates % self.cfg.adm.noise_every:
+            return
+        assert self.encoder is not None and self.theta is not None
+        std = self.noise_estimator.update(
+            self.encoder.module, batch.get(keys.HISTORY), obs_dim=self.obs_dim
+        )
+        if self.theta.whitened:
+            w, w_inv, std = self.noise_estimator.whitening(self.cfg.adm.whiten_reg)
+            self.theta.set_whitening(w, w_inv)
+        sched = self.theta.schedule
+        top = sched.noise_to_signal(sched.num_steps)
+        self.theta.set_delta(sched.delta_for_std(min(std, top)))
+
+    @torch.no_grad()
+    def after_update(self) -> None:
+        """Soft-update the pairwise form's target encoder."""
+        if self.encoder_target is None:
+            return
+        assert self.encoder is not None
+        target = list(self.encoder_target.parameters())
+        online = [p.detach() for p in self.encoder.parameters()]
+        torch._foreach_lerp_(target, online, self.cfg.bisim.target_tau)
+
     # ------------------------------------------------------------------ update
     def losses(self, batch: TensorDictBase) -> TensorDict:
-        """All ``loss_*`` entries of one update (each reaches only its GRADIENT_TABLE modules),
-        plus detached diagnostics (``encoded_std``)."""
+        """All ``loss_*`` entries of one update (each reaches only its ``self.table`` groups),
+        plus detached diagnostics."""
         out: dict[str, torch.Tensor] = {}
-        sac_td = self._sac_inputs(batch, out)
-        loss_q, _ = self.sac_loss.qvalue_v2_loss(sac_td)
-        actor_td = sac_td.clone(False)
-        actor_td.set(self.policy_key, sac_td.get(self.policy_key).detach())
-        loss_actor, meta = self.sac_loss.actor_loss(actor_td)
-        out["loss_qvalue"] = loss_q
-        out["loss_actor"] = loss_actor
-        out["loss_alpha"] = self.sac_loss.alpha_loss(meta["log_prob"]).mean()
-        return TensorDict(out, batch_size=[])
-
-    def _encode(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
-        """s_tilde_t (with grad, for the critic) and s_tilde_{t+1} (a target: no grad)."""
-        assert self.encoder is not None
-        td_t = self.encoder(batch.select(*self.encoder.in_keys))
-        with torch.no_grad():
-            td_next = self.encoder(batch.get(keys.NEXT).select(*self.encoder.in_keys))
-        return td_t.get(keys.STATE_NOISY), td_next.get(keys.STATE_NOISY)
-
-    def _guided(
-        self, denoiser, x: torch.Tensor, prev_state: torch.Tensor, prev_action: torch.Tensor
-    ) -> TensorDict:
-        td = TensorDict(
-            {denoiser.in_keys[0]: x, keys.PREV_STATE: prev_state, keys.PREV_ACTION: prev_action},
-            batch_size=x.shape[:-1],
-        )
-        return td
-
-    def _sac_inputs(self, batch: TensorDictBase, out: dict[str, torch.Tensor]) -> TensorDict:
-        """The (state, action, next state, reward) tensordict SACLoss reads, per variant.
-
-        With the CaDiff bisimulation loss, the critic's s_hat_{t+1} and denoised reward are
-        the loss's target means: the same denoiser calls, made once (docs/recipe.md).
-        """
-        nxt = batch.get(keys.NEXT)
-        action = batch.get(keys.ACTION)
-        if self.encoder is not None:
-            s_t, s_next = self._encode(batch)
-            # Collapse monitor (docs/bisimulation.md): mean per-dimension spread over the batch.
-            out["encoded_std"] = s_t.detach().reshape(-1, s_t.shape[-1]).std(0).mean()
-        else:
-            s_t, s_next = batch.get(keys.OBSERVATION), nxt.get(keys.OBSERVATION)
-        reward = nxt.get(keys.REWARD)
-        s_hat_t, guidance_next, guidance_reward = s_t, None, None
+        nxt, action = batch.get(keys.NEXT), batch.get(keys.ACTION)
+        # 1. causal states: the acting module on the root (graph to zeta) and on "next"
+        td_t = self._causal(batch)
+        s_tilde_t = td_t.get(keys.STATE_NOISY) if self.encoder is not None else None
+        s_hat_t = td_t.get(self.policy_key)
+        next_in = nxt.select(*self._causal_in_keys())
         if self.theta is not None:
-            with frozen_parameters(self.theta.network):
-                td_t = self._guided(
-                    self.theta, s_t, batch.get(keys.PREV_STATE), batch.get(keys.PREV_ACTION)
-                )
-                s_hat_t = self.theta(td_t).get(keys.STATE)
-            guidance_next = self._guided(self.theta, s_next.detach(), s_hat_t.detach(), action)
-            if self.adm_state_loss is not None:
-                out["loss_adm_state"] = self.adm_state_loss(guidance_next).get("loss_adm")
+            next_in.set(keys.PREV_STATE, s_hat_t.detach())
+            next_in.set(keys.PREV_ACTION, action)
+        with torch.no_grad():
+            td_next = self._causal(next_in)
+        s_hat_next = td_next.get(self.policy_key)
+        # 2. the critic's reward: phi(r_{t+1} | s_hat_t, a_t)
+        reward = nxt.get(keys.REWARD)
+        r_hat = reward
         if self.phi is not None:
-            guidance_reward = self._guided(self.phi, reward, s_hat_t.detach(), action)
-            if self.adm_reward_loss is not None:
-                out["loss_adm_reward"] = self.adm_reward_loss(guidance_reward).get("loss_adm")
-        targets = {}
+            with torch.no_grad():
+                r_hat = self.phi.denoise(reward, self._guidance(s_hat_t, action))
+        # 3. ADM objectives on s_tilde_{t+1} and r_{t+1}, guided by (s_hat_t, a_t), detached
+        guide = {keys.PREV_STATE: s_hat_t.detach(), keys.PREV_ACTION: action}
+        if self.adm_state_loss is not None:
+            x_next = td_next.get(self.adm_state_loss.tensor_keys.x)
+            res = self.adm_state_loss(
+                _td({self.adm_state_loss.tensor_keys.x: x_next, **guide}, batch.batch_size)
+            )
+            out["loss_adm_state"] = res.get("loss_adm")
+            out["adm_low_step_mse_state"] = res.get("adm_low_step_mse")
+        if self.adm_reward_loss is not None:
+            res = self.adm_reward_loss(_td({keys.REWARD: reward, **guide}, batch.batch_size))
+            out["loss_adm_reward"] = res.get("loss_adm")
+            out["adm_low_step_mse_reward"] = res.get("adm_low_step_mse")
+        # 4. bisimulation
         if self.bisim_loss is not None:
-            targets = self._bisim(batch, s_hat_t, s_t, s_next, out)
-        s_hat_next = targets.get("target_state")
-        if s_hat_next is None:
-            s_hat_next = s_next
-            if guidance_next is not None:
-                s_hat_next = self._denoised(self.theta, guidance_next)
-        reward_key = keys.REWARD
-        if guidance_reward is not None:
-            reward_key = keys.REWARD_DENOISED
-            reward = targets.get("target_reward")
-            if reward is None:
-                reward = self._denoised(self.phi, guidance_reward)
-        return TensorDict(
+            assert s_tilde_t is not None
+            zeta_t = s_tilde_t if self.zeta_grad != "critic" else s_tilde_t.detach()
+            out.update(self._bisim(batch, td_next, s_hat_t.detach(), zeta_t, r_hat))
+        # 5. SAC on s_hat (critic: graph to zeta unless zeta_grad=bisim; actor: detached)
+        critic_state = s_hat_t if self.zeta_grad != "bisim" else s_hat_t.detach()
+        sac_td = _td(
             {
-                self.policy_key: s_hat_t,
+                self.policy_key: critic_state,
                 keys.ACTION: action,
                 keys.NEXT: {
-                    self.policy_key: s_hat_next.detach(),
-                    reward_key: reward,
+                    self.policy_key: s_hat_next,
+                    self.sac_loss.tensor_keys.reward: r_hat,
                     keys.DONE: nxt.get(keys.DONE),
                     keys.TERMINATED: nxt.get(keys.TERMINATED),
                 },
             },
-            batch_size=batch.batch_size,
+            batch.batch_size,
         )
+        out["loss_qvalue"], _ = self.sac_loss.qvalue_v2_loss(sac_td)
+        actor_td = sac_td.clone(False).set(self.policy_key, s_hat_t.detach())
+        out["loss_actor"], meta = self.sac_loss.actor_loss(actor_td)
+        out["loss_alpha"] = self.sac_loss.alpha_loss(meta["log_prob"]).mean()
+        # 6. diagnostics (detached)
+        out["alpha"] = self.sac_loss.log_alpha.detach().exp()
+        out["entropy"] = -meta["log_prob"].detach().mean()
+        if s_tilde_t is not None:
+            flat = s_tilde_t.detach().reshape(-1, s_tilde_t.shape[-1])
+            out["encoded_std"] = flat.std(0).mean()  # collapse monitor
+        out.update(self._denoising_diagnostics(td_t, reward, r_hat))
+        return TensorDict(out, batch_size=[])
 
-    @staticmethod
-    @torch.no_grad()
-    def _denoised(denoiser, guided: TensorDict) -> torch.Tensor:
-        return denoiser(guided.clone(False)).get(denoiser.out_keys[0])
+    def _causal_in_keys(self) -> list:
+        if self.causal_state is None:
+            return [keys.OBSERVATION]
+        return list(self.causal_state.in_keys)
 
-    def _bisim(self, batch, s_hat_t, s_t, s_next, out) -> dict[str, torch.Tensor]:
-        """Write the bisimulation losses into ``out``; return the CaDiff target means."""
-        assert self.encoder is not None
-        td = batch.select(*self.encoder.in_keys, keys.ACTION)
-        td.set((keys.NEXT, keys.REWARD), batch.get((keys.NEXT, keys.REWARD)))
-        if self.spec.bisim == "cadiff":
-            td.set(keys.STATE, s_hat_t.detach())
-            td.set(keys.STATE_NOISY, s_t)  # zeta(o_t) with its graph: not encoded twice
-            td.set((keys.NEXT, keys.STATE_NOISY), s_next.detach())
-            res = self.bisim_loss(td)
-            out.update({k: res.get(k) for k in self._cadiff_bisim_terms()})
-            return {k: res.get(k) for k in ("target_state", "target_reward")}
-        td.set(keys.STATE_NOISY, s_t)  # DBC reuses both encodings (not run again)
-        td.set((keys.NEXT, keys.STATE_NOISY), s_next.detach())
-        res = self.bisim_loss(td)
-        out.update({k: res.get(k) for k in ("loss_bisim", "loss_transition", "loss_reward")})
-        return {}
+    def _causal(self, td: TensorDictBase) -> TensorDictBase:
+        """encoder ▸ theta on ``td``'s inputs (theta's weights frozen: the critic shapes zeta
+        through theta's chain, never theta itself); a new tensordict."""
+        inputs = td.select(*self._causal_in_keys())
+        if self.causal_state is None:
+            return inputs
+        frozen = frozen_parameters(self.theta.network) if self.theta is not None else nullcontext()
+        with frozen:
+            return self.causal_state(inputs)
+
+    def _guidance(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return torch.cat([state.detach(), action.to(state.dtype)], dim=-1)
+
+    def _noise(self, like: torch.Tensor, width: int) -> torch.Tensor:
+        m = self.cfg.bisim.num_samples
+        return torch.randn(*like.shape[:-1], m, width, device=like.device, dtype=like.dtype)
+
+    def _bisim(self, batch, td_next, s_hat_t, zeta_t, r_hat) -> dict[str, torch.Tensor]:
+        """The bisimulation loss entries and their diagnostics."""
+        action, steps = batch.get(keys.ACTION), self.cfg.bisim.generation_steps
+        if self.parts.bisim == "dbc":
+            td = batch.select(*self.bisim_loss.in_keys)
+            td.set(keys.STATE_NOISY, zeta_t)  # DBC reuses both encodings (not run again)
+            td.set((keys.NEXT, keys.STATE_NOISY), td_next.get(keys.STATE_NOISY))
+            frozen = (
+                frozen_parameters(self.encoder) if self.zeta_grad == "critic" else nullcontext()
+            )
+            with frozen:
+                res = self.bisim_loss(td)
+            return {k: res.get(k) for k in self.parts.bisim_terms}
+        assert self.theta is not None
+        s_next = td_next.get(keys.STATE_NOISY)
+        noise = self._noise(zeta_t, self.state_dim)
+        if self.parts.bisim == "pairwise":
+            assert self.encoder_target is not None
+            with torch.no_grad():
+                hist = batch.select(*self.encoder_target.in_keys)
+                s_bar = self.encoder_target(hist).get(keys.STATE_NOISY)
+                samples = conditional_samples(self.theta, s_bar, action, noise, num_steps=steps)
+            entries = {keys.STATE_NOISY: zeta_t, keys.REWARD_DENOISED: r_hat, "next_state": samples}
+            res = self.bisim_loss(_td(entries, batch.batch_size))
+            diag = {k: res.get(k) for k in ("bisim_distance", "latent_distance")}
+            return {
+                "loss_bisim_pairwise": res.get("loss_bisim_pairwise"),
+                **diag,
+                **_sample_diagnostics(samples, s_next),
+            }
+        # the paper's form: the same noise for target and prediction (common random numbers)
+        with torch.no_grad():
+            target = conditional_samples(self.theta, s_hat_t, action, noise, num_steps=steps)
+        inputs = {
+            "target_state": target,
+            "predicted_state": conditional_samples(
+                self.theta, zeta_t, action, noise, num_steps=steps
+            ),
+        }
+        if self.phi is not None:
+            noise_r = self._noise(zeta_t, 1)
+            reward = batch.get((keys.NEXT, keys.REWARD))
+            low, high = float(reward.min()), float(reward.max())
+            clip = functools.partial(torch.clamp, min=low, max=high)  # the batch's reward range
+            with torch.no_grad():
+                inputs["target_reward"] = conditional_samples(
+                    self.phi, s_hat_t, action, noise_r, num_steps=steps, project=clip
+                )
+            inputs["predicted_reward"] = conditional_samples(
+                self.phi, zeta_t, action, noise_r, num_steps=steps, project=clip
+            )
+        res = self.bisim_loss(_td(inputs, batch.batch_size))
+        return {**res.to_dict(), **_sample_diagnostics(target, s_next)}
+
+    def _denoising_diagnostics(self, td_t, reward, r_hat) -> dict[str, torch.Tensor]:
+        """How much theta and phi change their inputs, and the deltas in use."""
+        out: dict[str, torch.Tensor] = {}
+        if self.theta is not None:
+            x = td_t.get(self.theta.in_keys[0]).detach()
+            change = (td_t.get(keys.STATE).detach() - x).norm(dim=-1)
+            out["denoise_state_rel"] = (change / x.norm(dim=-1).clamp_min(1e-8)).mean()
+            out["delta_state"] = self.theta.delta_step.detach().float()
+        if self.noise_estimator is not None:
+            out["latent_noise_std"] = torch.tensor(self.noise_estimator.noise_std).nan_to_num()
+            out["latent_noise_top3"] = torch.tensor(self.noise_estimator.top_share(3))
+        if self.phi is not None:
+            out["denoise_reward_abs"] = (r_hat - reward).abs().mean()
+            out["delta_reward"] = self.phi.delta_step.detach().float()
+        return out
+
+    # ------------------------------------------------------------------ gradient diagnostics
+    def zeta_gradients(self, losses: TensorDictBase, weights: dict[str, float]) -> dict[str, float]:
+        """Norm of the gradient each (weighted) loss sends into zeta, and each one's cosine
+        with the critic's (``grad_zeta/<loss>``, ``grad_zeta_cos/<loss>``). Keeps the graph."""
+        if self.encoder is None:
+            return {}
+        params = [p for p in self.encoder.parameters() if p.requires_grad]
+        grads: dict[str, torch.Tensor] = {}
+        for name in [n for n in losses.keys() if n.startswith("loss_")]:  # noqa: SIM118
+            if "encoder" not in self.table.get(name, frozenset()):
+                continue
+            g = torch.autograd.grad(
+                losses.get(name) * weights.get(name, 1.0),
+                params,
+                retain_graph=True,
+                allow_unused=True,
+            )
+            grads[name] = torch.cat(
+                [
+                    (gi if gi is not None else torch.zeros_like(p)).reshape(-1)
+                    for gi, p in zip(g, params, strict=True)
+                ]
+            )
+        out = {f"grad_zeta/{k}": float(v.norm()) for k, v in grads.items()}
+        critic = grads.get("loss_qvalue")
+        for name, g in grads.items():
+            if critic is not None and name != "loss_qvalue":
+                denom = float(critic.norm() * g.norm())
+                out[f"grad_zeta_cos/{name}"] = float(critic @ g) / denom if denom > 0 else 0.0
+        return out
+
+
+def _td(entries: dict, batch_size: torch.Size) -> TensorDict:
+    return TensorDict(entries, batch_size=batch_size)
+
+
+def _sample_diagnostics(samples: torch.Tensor, latents: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Do conditional samples ``(N, M, d)`` lie on the data? Norm and per-dim batch spread,
+    each as a ratio to the observed next latents ``(N, d)``."""
+    s = samples.detach()[..., 0, :].reshape(-1, samples.shape[-1])
+    z = latents.detach().reshape(-1, latents.shape[-1])
+    norm = s.norm(dim=-1).mean() / z.norm(dim=-1).mean().clamp_min(1e-8)
+    spread = s.std(0).mean() / z.std(0).mean().clamp_min(1e-8)
+    return {"sample_norm_ratio": norm, "sample_spread_ratio": spread}
+
+
+def _make_sac_loss(cfg, actor, policy_key: str, state_dim: int, action_spec) -> SACLoss:
+    action_dim = action_spec.shape[-1]
+    qvalue = ValueOperator(
+        MLP(
+            in_features=state_dim + action_dim,
+            num_cells=[cfg.network.hidden, cfg.network.hidden],
+            out_features=1,
+            activation_class=nn.ReLU,
+        ),
+        in_keys=[policy_key, keys.ACTION],
+    )
+    loss = SACLoss(
+        actor_network=actor,
+        qvalue_network=qvalue,
+        num_qvalue_nets=2,
+        loss_function="l2",
+        delay_qvalue=True,
+        alpha_init=1.0,
+        target_entropy=cfg.optim.target_entropy,
+        action_spec=action_spec,
+    )
+    loss.make_value_estimator(gamma=cfg.optim.gamma)
+    _ = loss.target_entropy  # registers its lazy buffer, so state_dicts match
+    return loss
 
 
 def _make_actor(

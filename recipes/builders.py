@@ -19,7 +19,7 @@ from torchrl.envs import EnvBase, ObservationNorm, RewardScaling, TransformedEnv
 from torchrl.record.loggers import Logger, get_logger
 
 from cadiff_torchrl import CarryForward, encoder_transforms, keys, make_env
-from recipes.variants import VARIANT_SPECS
+from recipes.variants import components
 
 
 @dataclass(frozen=True)
@@ -63,21 +63,23 @@ def build_env(cfg, norm: Normalisation, *, seed: int, state_dim: int, action_dim
     """The perturbed POMDP of ``cfg.env`` plus what the variant's policy reads.
 
     make_env -> observation/reward normalisation -> [history window] -> [carried guidance].
+    The clean observation copy is normalised too, so that evaluation diagnostics compare
+    like with like (no training code reads it, SPEC §1).
     """
-    spec = VARIANT_SPECS[cfg.variant]
+    parts = components(cfg.variant, cfg.bisim.form)
     env = _perturbed_env(cfg, seed, device=cfg.device)
     env.append_transform(
         ObservationNorm(
             loc=torch.tensor(norm.obs_loc, dtype=torch.float32),
             scale=torch.tensor(norm.obs_scale, dtype=torch.float32),
-            in_keys=[keys.OBSERVATION],
+            in_keys=[keys.OBSERVATION, keys.OBSERVATION_CLEAN],
             standard_normal=True,
         )
     )
     env.append_transform(RewardScaling(loc=0.0, scale=norm.reward_scale, standard_normal=True))
-    if spec.encoder:
+    if parts.encoder:
         env = encoder_transforms(env, history=cfg.network.history)
-    if spec.state_denoiser is not None:
+    if parts.theta is not None:
         env.append_transform(CarryForward(keys.ACTION, keys.PREV_ACTION, shape=(action_dim,)))
         env.append_transform(CarryForward(keys.STATE, keys.PREV_STATE, shape=(state_dim,)))
     return env

@@ -54,18 +54,29 @@ class NetworkConfig:
 @dataclass
 class ADMConfig:
     num_steps: int = 500  # diffusion steps K (paper: 500, linear schedule)
-    delta: Any = 2  # noise intensity (int) or "auto" (paper: 2)
+    delta: Any = "auto"  # theta's noise intensity: an int or "auto" (latent noise estimate)
+    reward_delta: Any = "auto"  # phi's: an int or "auto" (reward_noise / reward scale)
     sampling_steps: int = 2  # DDIM steps on the acting/update path
     network: str = "mlp"  # "mlp" or "unet" score network
     hidden: int = 64  # score network width (docs/diffusion.md: best quality per FLOP)
+    k0: Any = "delta"  # term A's lowest step: "delta" (delta + 1) or an int (paper: 1)
+    low_step_fraction: float = 0.0  # share of term A's steps on k0..k* (needs an int k0)
+    guidance_weight: float = 0.0  # classifier-free guidance weight w at sampling
+    noise_every: int = 10  # updates between two latent-noise estimates (delta=auto)
+    noise_momentum: float = 0.05  # EMA weight of a new latent-noise estimate
+    whiten: bool = True  # theta denoises the latent whitened by the noise covariance estimate
+    whiten_reg: float = 0.1  # ridge of that whitening (relative to the mean noise variance)
 
 
 @dataclass
 class BisimConfig:
-    c_r: float = 0.5  # weight of the reward Wasserstein term
-    c_s: float = 0.495  # weight of the state term (>= gamma for the value bound if set so)
-    num_samples: int = 1  # M samples per distribution
+    form: str = "paper"  # "paper" (s_hat_t vs zeta(o_t)) or "pairwise" (Theorem 1's metric)
+    c_r: float = 0.005  # reward weight (Theorem 1: c_r + c_s < 1)
+    c_s: float = 0.99  # next-state weight (Theorem 1: c_s >= optim.gamma)
+    num_samples: int = 2  # M conditional samples per distribution
+    generation_steps: int = 3  # DDIM steps of a conditional sample, from x^K
     weight: float = 1.0  # multiplier of the bisimulation losses in the zeta objective
+    target_tau: float = 0.005  # soft-update rate of the pairwise form's target encoder
 
 
 @dataclass
@@ -102,6 +113,7 @@ class CheckpointConfig:
 @dataclass
 class Config:
     variant: str = "cadiff"  # one of recipes.variants.VARIANT_SPECS
+    zeta_grad: str = "both"  # what trains zeta: "both", "critic" or "bisim" (paper Alg. 1)
     seed: int = 0
     device: str = "cpu"  # "cpu" or "cuda"
     compile: bool = False  # torch.compile the update
@@ -177,6 +189,8 @@ _MIN_INT = {
     "adm.sampling_steps": 1,
     "adm.hidden": 1,
     "bisim.num_samples": 1,
+    "bisim.generation_steps": 1,
+    "adm.noise_every": 1,
     "eval.every_frames": 1,
     "eval.episodes": 1,
     "eval.max_steps": 1,
@@ -193,10 +207,17 @@ _FLOAT_RANGE = {
     "optim.utd_ratio": (0.0, math.inf, False, False),
     "optim.max_grad_norm": (0.0, math.inf, False, False),
     "bisim.weight": (0.0, math.inf, False, False),
+    "bisim.target_tau": (0.0, 1.0, False, True),
+    "adm.low_step_fraction": (0.0, 1.0, True, True),
+    "adm.guidance_weight": (0.0, math.inf, True, False),
+    "adm.noise_momentum": (0.0, 1.0, False, True),
+    "adm.whiten_reg": (0.0, math.inf, False, False),
 }
 _CHOICES = {
     "env.pomdp": (None, "P", "V"),
     "adm.network": ("mlp", "unet"),
+    "bisim.form": ("paper", "pairwise"),
+    "zeta_grad": ("both", "critic", "bisim"),
     "collector.distributed_launcher": ("mp", "submitit"),
     "logger.backend": ("csv", "tensorboard", "wandb"),
 }
@@ -206,7 +227,7 @@ def validate(cfg: Any) -> None:
     """Fails before training starts, naming the offending field."""
     from cadiff_torchrl import POMDP_PRESETS
     from cadiff_torchrl.objectives.bisimulation import check_bisimulation_weights
-    from recipes.variants import VARIANT_SPECS
+    from recipes.variants import VARIANT_SPECS, components
 
     get = lambda name: OmegaConf.select(cfg, name)  # noqa: E731
     _require(
@@ -271,21 +292,28 @@ def validate(cfg: Any) -> None:
         f"must be a positive multiple of checkpoint.every_frames "
         f"(or of frames_per_batch when it is 0), got {stop}",
     )
-    delta = cfg.adm.delta
+    for name in ("adm.delta", "adm.reward_delta"):
+        delta = get(name)
+        _require(
+            delta == "auto" or (isinstance(delta, int) and 0 <= delta <= cfg.adm.num_steps),
+            name,
+            f"expected 'auto' or an int in [0, adm.num_steps={cfg.adm.num_steps}], got {delta!r}",
+        )
+    k0 = cfg.adm.k0
     _require(
-        delta == "auto" or (isinstance(delta, int) and 0 <= delta <= cfg.adm.num_steps),
-        "adm.delta",
-        f"expected 'auto' or an int in [0, adm.num_steps={cfg.adm.num_steps}], got {delta!r}",
+        k0 == "delta" or (isinstance(k0, int) and 1 <= k0 <= cfg.adm.num_steps),
+        "adm.k0",
+        f"expected 'delta' or an int in [1, adm.num_steps={cfg.adm.num_steps}], got {k0!r}",
     )
-    spec = VARIANT_SPECS[cfg.variant]
+    parts = components(cfg.variant, cfg.bisim.form)
     _require(
-        delta != "auto" or spec.state_denoiser != "latent",
-        "adm.delta",
-        f"'auto' needs the perturbation std in the denoised units, unknown for the latent "
-        f"state of variant={cfg.variant!r}; give an int",
+        cfg.zeta_grad != "bisim" or (parts.encoder and parts.bisim is not None),
+        "zeta_grad",
+        f"'bisim' trains zeta by the bisimulation loss alone, which variant={cfg.variant!r} "
+        "does not have (the encoder would never learn)",
     )
     try:
-        check_bisimulation_weights(cfg.bisim.c_r, cfg.bisim.c_s)
+        check_bisimulation_weights(cfg.bisim.c_r, cfg.bisim.c_s, cfg.optim.gamma)
     except ValueError as err:
         raise ConfigError(f"bisim.c_r/c_s: {err}") from None
     target = cfg.optim.target_entropy

@@ -49,6 +49,7 @@ from recipes.builders import (
     storable,
 )
 from recipes.config import PRESETS, Config, register_configs, validate
+from recipes.diagnostics import denoising_quality
 
 
 def make_config(preset: str = "default", overrides: list[str] | None = None) -> DictConfig:
@@ -147,18 +148,22 @@ class Trainer:
         checkpoint.save(path or self.ckpt_path, self.state(), buffer)
 
     # ------------------------------------------------------------------ update
-    def update(self) -> dict[str, float]:
+    def update(self, diagnose: bool = False) -> dict[str, float]:
+        """One gradient step; with ``diagnose``, also the gradient each loss sends into zeta."""
         batch = self.buffer.sample().to(self.cfg.device)
+        self.agent.before_update(batch, self.updates)
         losses = self.loss_fn(batch)
         total = torch.zeros((), device=batch.device)
+        weights: dict[str, float] = {}
         for name, value in losses.items():
             if not torch.isfinite(value):
                 raise FloatingPointError(
                     f"{name} is {value.item()} at frame {self.frames}: stopping"
                 )
             if name.startswith("loss_"):
-                weight = self.cfg.bisim.weight if name.startswith("loss_bisim") else 1.0
-                total = total + weight * value
+                weights[name] = self.cfg.bisim.weight if name.startswith("loss_bisim") else 1.0
+                total = total + weights[name] * value
+        grads = self.agent.zeta_gradients(losses, weights) if diagnose else {}
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         for group in self.optimizer.param_groups:  # per module group: a large critic
@@ -166,8 +171,9 @@ class Trainer:
             torch.nn.utils.clip_grad_norm_(group["params"], self.cfg.optim.max_grad_norm)
         self.optimizer.step()
         self.target_updater.step()
+        self.agent.after_update()
         self.updates += 1
-        return {k: float(v.detach()) for k, v in losses.items()}
+        return {**{k: float(v.detach()) for k, v in losses.items()}, **grads}
 
     # ------------------------------------------------------------------ eval
     def evaluate(self) -> dict[str, float]:
@@ -181,16 +187,24 @@ class Trainer:
             action_dim=self.identity["action_dim"],
         )
         policy = self.agent.policy()
-        clean, perturbed = [], []
+        clean, perturbed, episodes = [], [], []
         with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
             for _ in range(cfg.eval.episodes):
                 td = env.rollout(cfg.eval.max_steps, policy, break_when_any_done=True)
                 clean.append(float(td[keys.NEXT, "episode_reward_clean"][-1].sum()))
                 perturbed.append(float(td[keys.NEXT, "episode_reward"][-1].sum()))
+                episodes.append(td)
         env.close()
+        quality = denoising_quality(
+            self.agent,
+            episodes,
+            reward_scale=self.norm.reward_scale,
+            history=cfg.network.history,
+        )
         return {
             "eval/return_clean": sum(clean) / len(clean),
             "eval/return_perturbed": sum(perturbed) / len(perturbed),
+            **{f"eval/{k}": v for k, v in quality.items()},
         }
 
     # ------------------------------------------------------------------ loop
@@ -286,10 +300,13 @@ class Trainer:
             n = math.floor(self.update_credit)
             self.update_credit -= n
             sums: dict[str, float] = {}
-            for _ in range(n):
-                for k, v in self.update().items():
+            for i in range(n):
+                for k, v in self.update(diagnose=i == n - 1).items():
                     sums[k] = sums.get(k, 0.0) + v
-            logged.update({f"train/{k}": v / n for k, v in sums.items()})
+            # gradient diagnostics come from the last update of the round only
+            logged.update(
+                {f"train/{k}": v / (1 if k.startswith("grad_zeta") else n) for k, v in sums.items()}
+            )
         if (
             self.frames - self.last_eval_frame >= cfg.eval.every_frames
             or self.frames >= cfg.collector.total_frames

@@ -1,6 +1,7 @@
 """What each ``variant=`` switches on (SPEC §4 "Variants") and which parameters each loss trains.
 
-One table, read by the builders and by the gradient-flow test.
+The one place a variant is given meaning: builders, the agent and the gradient-flow test
+read :func:`components` and :func:`gradient_table`.
 """
 
 from __future__ import annotations
@@ -14,37 +15,87 @@ class VariantSpec:
 
     encoder: bool = True  # recurrent encoder zeta over the observation history
     state_denoiser: str | None = "latent"  # "latent" (ADM on zeta's output), "raw" (on obs), None
-    train_state_denoiser: bool = True  # L_State is optimised (False: theta is the identity)
-    reward_denoiser: bool = True  # phi is built (False: the critic sees the perturbed reward)
-    train_reward_denoiser: bool = True  # L_Rew is optimised (False: phi is the identity)
+    denoise_state: bool = True  # theta on the acting / critic path (False: identity)
+    reward_denoiser: bool = True  # phi denoises the critic's reward
     bisim: str | None = "cadiff"  # "cadiff", "dbc" or None
     asynchronous: bool = True  # ADM objective; False: plain (DMBP-style) diffusion from delta
 
 
-_NOTHING = dict(
-    encoder=False,
-    state_denoiser=None,
-    train_state_denoiser=False,
-    reward_denoiser=False,
-    train_reward_denoiser=False,
-    bisim=None,
-)
+_NOTHING = dict(encoder=False, state_denoiser=None, reward_denoiser=False, bisim=None)
 
 VARIANT_SPECS: dict[str, VariantSpec] = {
     "cadiff": VariantSpec(),
     "sac": VariantSpec(**_NOTHING),
-    "dmbp": VariantSpec(
-        **{**_NOTHING, "state_denoiser": "raw", "train_state_denoiser": True}, asynchronous=False
-    ),
+    "dmbp": VariantSpec(**{**_NOTHING, "state_denoiser": "raw"}, asynchronous=False),
     "dbc": VariantSpec(**{**_NOTHING, "encoder": True, "bisim": "dbc"}),
+    # recurrent SAC: the same encoder, trained by the critic only (isolates the encoder)
+    "sac_encoder": VariantSpec(**{**_NOTHING, "encoder": True}),
     "no_bisim": VariantSpec(bisim=None),
-    # theta / phi as the identity (delta = 0). The bisimulation terms that then vanish
-    # identically are not computed (Agent._cadiff_bisim_terms; docs/recipe.md).
-    "no_obs_denoise": VariantSpec(train_state_denoiser=False),
-    "no_reward_denoise": VariantSpec(train_reward_denoiser=False),
+    # theta kept only as the bisimulation's generative model (delta 0 on the path)
+    "no_obs_denoise": VariantSpec(denoise_state=False),
+    "no_reward_denoise": VariantSpec(reward_denoiser=False),
 }
 
-#: SPEC §4 gradient table: loss entry -> the module groups it may reach.
+
+@dataclass(frozen=True)
+class Components:
+    """The parts one (variant, bisimulation form) builds.
+
+    Attributes:
+        encoder: zeta exists.
+        theta: ``"latent"``, ``"raw"`` or None.
+        denoise_state: theta denoises on the path (False: ``delta = 0``, a generator only).
+        phi: the reward denoiser exists.
+        bisim: ``"paper"``, ``"pairwise"``, ``"dbc"`` or None.
+        bisim_terms: the loss entries the bisimulation loss adds.
+        asynchronous: ADM objective (False: plain diffusion, DMBP).
+    """
+
+    encoder: bool
+    theta: str | None
+    denoise_state: bool
+    phi: bool
+    bisim: str | None
+    bisim_terms: tuple[str, ...]
+    asynchronous: bool
+
+
+def components(variant: str, form: str) -> Components:
+    """Resolve ``variant`` with ``bisim.form`` (``"paper"`` or ``"pairwise"``).
+
+    In the paper form the target is guided by ``s_hat_t`` and the prediction by
+    ``zeta(o_t)``: with theta the identity (``no_obs_denoise``) the two are equal and both
+    terms vanish identically, so that variant then needs neither theta nor a bisimulation
+    loss. The pairwise form uses theta's predictions whatever theta does on the path.
+    """
+    spec = VARIANT_SPECS[variant]
+    bisim: str | None = spec.bisim
+    if bisim == "cadiff":
+        bisim = form if (form == "pairwise" or spec.denoise_state) else None
+    theta = spec.state_denoiser if (spec.denoise_state or bisim == "pairwise") else None
+    terms: tuple[str, ...] = ()
+    if bisim == "paper":
+        terms = (
+            ("loss_bisim_state", "loss_bisim_reward")
+            if spec.reward_denoiser
+            else ("loss_bisim_state",)
+        )
+    elif bisim == "pairwise":
+        terms = ("loss_bisim_pairwise",)
+    elif bisim == "dbc":
+        terms = ("loss_bisim", "loss_transition", "loss_reward")
+    return Components(
+        encoder=spec.encoder,
+        theta=theta,
+        denoise_state=spec.denoise_state,
+        phi=spec.reward_denoiser,
+        bisim=bisim,
+        bisim_terms=terms,
+        asynchronous=spec.asynchronous,
+    )
+
+
+#: SPEC §4 gradient table for ``zeta_grad=both``: loss entry -> the module groups it reaches.
 GRADIENT_TABLE: dict[str, frozenset[str]] = {
     "loss_qvalue": frozenset({"qvalue", "encoder"}),
     "loss_actor": frozenset({"actor"}),
@@ -53,8 +104,24 @@ GRADIENT_TABLE: dict[str, frozenset[str]] = {
     "loss_adm_reward": frozenset({"phi"}),
     "loss_bisim_state": frozenset({"encoder"}),
     "loss_bisim_reward": frozenset({"encoder"}),
+    "loss_bisim_pairwise": frozenset({"encoder"}),
     # DBC (Zhang et al. 2021): the metric and the model losses shape the encoder too.
     "loss_bisim": frozenset({"encoder"}),
     "loss_transition": frozenset({"encoder", "dbc_transition"}),
     "loss_reward": frozenset({"encoder", "dbc_transition", "dbc_reward"}),
 }
+
+ZETA_GRAD = ("both", "critic", "bisim")
+
+
+def gradient_table(zeta_grad: str = "both") -> dict[str, frozenset[str]]:
+    """The table for ``zeta_grad``: ``critic`` keeps the encoder out of every non-critic loss,
+    ``bisim`` keeps it out of the critic (the paper's Alg. 1: zeta trained by L_BS + L_BR)."""
+    if zeta_grad not in ZETA_GRAD:
+        raise ValueError(f"zeta_grad must be one of {ZETA_GRAD}, got {zeta_grad!r}")
+    table = dict(GRADIENT_TABLE)
+    for name, groups in table.items():
+        critic = name == "loss_qvalue"
+        if (zeta_grad == "critic" and not critic) or (zeta_grad == "bisim" and critic):
+            table[name] = groups - {"encoder"}
+    return table

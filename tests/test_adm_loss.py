@@ -161,7 +161,13 @@ def test_guidance_dimension_mismatch_raises():
 
 @pytest.mark.parametrize(
     ("kwargs", "match"),
-    [({"k0": 0}, "k0"), ({"k0": 501}, "k0"), ({"guidance_dropout": 1.5}, "guidance_dropout")],
+    [
+        ({"k0": 0}, "k0"),
+        ({"k0": 501}, "k0"),
+        ({"k0": "auto"}, "k0"),
+        ({"guidance_dropout": 1.5}, "guidance_dropout"),
+        ({"low_step_fraction": -0.1}, "low_step_fraction"),
+    ],
 )
 def test_bad_constructor_arguments_raise(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -222,3 +228,28 @@ def test_plain_objective_learns_the_perturbed_data_marginal_score(one_thread):
     net = _fit_1d_gaussian(asynchronous=False, k0=1)
     for k in (45, 150, 300):
         assert _max_eps_error(net, k, S0**2 + std2) < 0.06, k
+
+
+# ------------------------------------------------------ where training mass goes
+def _steps_of(loss: ADMLoss, n: int = 40_000) -> torch.Tensor:
+    return loss.term_a_steps(n, torch.device("cpu"))
+
+
+def test_term_a_starts_above_delta_by_default_and_follows_a_new_delta():
+    den = _denoiser(delta=12)
+    loss = ADMLoss(den, generator=torch.Generator().manual_seed(0))
+    k = _steps_of(loss)
+    assert int(k.min()) == 13 and int(k.max()) == 500
+    den.set_delta(40)
+    assert int(_steps_of(loss).min()) == 41
+
+
+def test_low_step_mixture_puts_its_share_on_the_visited_steps():
+    den = _denoiser(delta=12)
+    loss = ADMLoss(den, k0=1, low_step_fraction=0.5, generator=torch.Generator().manual_seed(0))
+    k = _steps_of(loss)
+    # P(k <= 12) = 0.5 + 0.5 * 12 / 500 = 0.512; 40k draws: std 0.0025, allow 4 std
+    assert float((k <= 12).float().mean()) == pytest.approx(0.512, abs=0.01)
+    assert set(k.unique().tolist()) == set(range(1, 501))  # every step keeps mass
+    uniform = ADMLoss(den, k0=1, generator=torch.Generator().manual_seed(0))
+    assert float((_steps_of(uniform) <= 12).float().mean()) == pytest.approx(0.024, abs=0.005)

@@ -13,7 +13,7 @@ from recipes.agent import Agent
 from recipes.builders import Normalisation, build_env, storable
 from recipes.config import ConfigError
 from recipes.sac_cadiff import Trainer, main, make_config
-from recipes.variants import GRADIENT_TABLE, VARIANT_SPECS
+from recipes.variants import VARIANT_SPECS, gradient_table
 
 VARIANTS = tuple(VARIANT_SPECS)
 
@@ -54,14 +54,17 @@ def tiny(tmp_path: Path, variant: str, *extra: str, preset: str = "pendulum"):
         ("adm.delta=501", "adm.delta"),
         ("adm.delta=-1", "adm.delta"),
         ("env.obs_noise=-0.1", "env.obs_noise"),
-        ("bisim.c_r=0.9", "bisim.c_r/c_s"),
+        ("bisim.c_r=1.5", "bisim.c_r/c_s"),
+        ("bisim.form=foo", "bisim.form"),
+        ("zeta_grad=encoder", "zeta_grad"),
+        ("adm.whiten_reg=0", "adm.whiten_reg"),
         ("checkpoint.every_frames=150", "checkpoint.every_frames"),
         ("stop_after_frames=300", "stop_after_frames"),
         ("env.norm_frames=1", "env.norm_frames"),
         ("optim.gamma=1.0", "optim.gamma"),
         ("adm.sampling_steps=0", "adm.sampling_steps"),
         ("device=cuda", "device"),
-        ("adm.delta=auto", "adm.delta"),
+        ("adm.reward_delta=-3", "adm.reward_delta"),
     ],
 )
 def test_bad_config_fails_before_training_naming_the_field(tmp_path, override, field):
@@ -71,8 +74,21 @@ def test_bad_config_fails_before_training_naming_the_field(tmp_path, override, f
     assert not any(tmp_path.iterdir())  # nothing was built or written
 
 
-def _agent_and_batch(variant: str, tmp_path: Path):
-    cfg = tiny(tmp_path, variant)
+def test_zeta_grad_bisim_needs_a_bisimulation_loss(tmp_path):
+    for variant in ("sac", "sac_encoder", "no_bisim"):
+        with pytest.raises(ConfigError, match="zeta_grad"):
+            main(tiny(tmp_path, variant, "zeta_grad=bisim"))
+
+
+def test_weights_outside_theorem_1_warn_but_run(tmp_path):
+    from recipes.config import validate
+
+    with pytest.warns(UserWarning, match="Theorem 1"):
+        validate(tiny(tmp_path, "cadiff", "bisim.c_r=0.5", "bisim.c_s=0.495"))
+
+
+def _agent_and_batch(variant: str, tmp_path: Path, *extra: str):
+    cfg = tiny(tmp_path, variant, *extra)
     probe = build_env(cfg, PENDULUM_NORM, seed=0, state_dim=1, action_dim=1)
     agent = Agent(cfg, obs_dim=2, action_dim=1, action_spec=probe.action_spec, norm=PENDULUM_NORM)
     # Score networks start with a zero output layer (eps = 0, independent of the guidance),
@@ -84,12 +100,30 @@ def _agent_and_batch(variant: str, tmp_path: Path):
     env = build_env(cfg, PENDULUM_NORM, seed=0, state_dim=agent.state_dim, action_dim=1)
     with torch.no_grad():
         data = env.rollout(40, agent.policy(), break_when_any_done=False)
-    return agent, storable(data)
+    batch = storable(data)
+    agent.before_update(batch, 0)  # theta's delta from the latent-noise estimate
+    return agent, batch
 
 
-@pytest.mark.parametrize("variant", VARIANTS)
-def test_each_loss_reaches_exactly_its_table_parameters(variant, tmp_path):
-    agent, batch = _agent_and_batch(variant, tmp_path)
+#: every variant at the defaults, then the other bisimulation form and zeta_grad settings
+GRADIENT_CASES = [(v, "paper", "both") for v in VARIANTS] + [
+    ("cadiff", "pairwise", "both"),
+    ("no_obs_denoise", "pairwise", "both"),
+    ("no_reward_denoise", "pairwise", "both"),
+    ("cadiff", "paper", "critic"),
+    ("cadiff", "paper", "bisim"),
+    ("cadiff", "pairwise", "critic"),
+    ("cadiff", "pairwise", "bisim"),
+    ("dbc", "paper", "bisim"),
+]
+
+
+@pytest.mark.parametrize(("variant", "form", "zeta_grad"), GRADIENT_CASES)
+def test_each_loss_reaches_exactly_its_table_parameters(variant, form, zeta_grad, tmp_path):
+    agent, batch = _agent_and_batch(
+        variant, tmp_path, f"bisim.form={form}", f"zeta_grad={zeta_grad}"
+    )
+    table = gradient_table(zeta_grad)
     groups = agent.module_groups()
     losses = agent.losses(batch)
     assert losses.keys(), "no loss computed"
@@ -99,6 +133,9 @@ def test_each_loss_reaches_exactly_its_table_parameters(variant, tmp_path):
             assert not value.requires_grad, name  # diagnostics are detached
             continue
         params = [p for ps in groups.values() for p in ps]
+        if not value.requires_grad:  # e.g. the bisimulation terms under zeta_grad=critic
+            assert not table[name] & set(groups), (variant, name)
+            continue
         grads = torch.autograd.grad(value, params, retain_graph=True, allow_unused=True)
         by_param = {id(p): g for p, g in zip(params, grads, strict=True)}
         reached = {
@@ -106,7 +143,7 @@ def test_each_loss_reaches_exactly_its_table_parameters(variant, tmp_path):
             for group, ps in groups.items()
             if any(by_param[id(p)] is not None and by_param[id(p)].abs().sum() > 0 for p in ps)
         }
-        assert reached == GRADIENT_TABLE[name] & set(groups), (variant, name, reached)
+        assert reached == table[name] & set(groups), (variant, name, reached)
 
 
 @pytest.mark.parametrize("variant", VARIANTS)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, Literal, cast
 
 import torch
@@ -20,6 +20,19 @@ from cadiff_torchrl.diffusion.schedule import NoiseSchedule
 __all__ = ["AsyncDiffusionDenoiser"]
 
 SamplerName = Literal["ddim", "ddpm"]
+
+
+class LinearMap(nn.Module):
+    """``x -> x @ matrix.T`` with a fixed (buffer) ``(d, d)`` matrix, identity at start."""
+
+    matrix: Tensor
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.register_buffer("matrix", torch.eye(dim))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x @ self.matrix.T
 
 
 class AsyncDiffusionDenoiser(TensorDictModuleBase):
@@ -48,6 +61,12 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         start_step: ``k* >= delta``; default ``delta``.
         guidance_weight: classifier-free guidance weight ``w`` (0: purely conditional).
         generator: RNG for DDPM and SDEdit noise (None: the global RNG).
+        project: module mapping an ``x^0`` estimate (data units) onto the data's support,
+            used by the DDIM sampler at every step (e.g. ``nn.LayerNorm(d,
+            elementwise_affine=False)`` for a layer-normalised latent); None: no projection.
+        whiten: denoise ``u = W x`` instead of ``x``, with ``W`` set by :meth:`set_whitening`
+            (identity until then): the remedy for anisotropic perturbations (ADM assumes
+            isotropic noise; docs/diffusion.md).
 
     Example:
         >>> from tensordict import TensorDict
@@ -76,6 +95,8 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         start_step: int | None = None,
         guidance_weight: float = 0.0,
         generator: torch.Generator | None = None,
+        project: nn.Module | None = None,
+        whiten: bool = False,
     ) -> None:
         super().__init__()
         if not isinstance(schedule, NoiseSchedule):
@@ -102,8 +123,13 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         self.in_keys = all_keys
         self.out_keys = cast("list[Any]", [out_key])
         self.data_std = float(data_std)
-        self.delta = self._resolve_delta(delta, noise_std)
-        self.start_step = self._resolve_start(start_step)
+        # A persistent buffer, not an int attribute: a delta re-estimated during training
+        # (latent theta, docs/diffusion.md) travels with state_dicts, checkpoints and the
+        # weights a collector ships to its workers.
+        self.register_buffer("delta_step", torch.zeros((), dtype=torch.long))
+        self.set_delta(self._resolve_delta(delta, noise_std))
+        self._explicit_start = start_step
+        self._resolve_start(start_step)
         self.sampler = sampler
         if isinstance(num_sampling_steps, bool) or not isinstance(num_sampling_steps, int):
             raise ValueError(f"num_sampling_steps must be an int >= 1, got {num_sampling_steps!r}.")
@@ -112,6 +138,11 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         self.num_sampling_steps = num_sampling_steps
         self.guidance_weight = float(guidance_weight)
         self.generator = generator
+        self.project = project
+        self.whitened = bool(whiten)
+        if self.whitened:  # persistent buffers: they travel with checkpoints and worker weights
+            self.whiten_map = LinearMap(network.x_dim)
+            self.unwhiten_map = LinearMap(network.x_dim)
 
     def _resolve_delta(self, delta: int | str, noise_std: float | None) -> int:
         if delta == "auto":
@@ -130,13 +161,54 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
             raise ValueError(f"start_step must be >= delta={self.delta}, got {start_step}.")
         return k_star
 
+    @property
+    def delta(self) -> int:
+        """Noise intensity: the step ``x`` is read as (``delta_step`` buffer, as an int)."""
+        return int(self.delta_step)
+
+    def set_delta(self, delta: int) -> None:
+        """Change ``delta`` (e.g. to a re-estimated perturbation scale), an int in ``[0, K]``."""
+        self.delta_step.fill_(self.schedule.check_step(delta, "delta"))
+
+    @property
+    def start_step(self) -> int:
+        """``k*``: where the reverse chain starts (``delta`` unless set explicitly)."""
+        return self._resolve_start(self._explicit_start)
+
+    def _diffusion_projection(
+        self, project: Callable[[Tensor], Tensor] | None = None
+    ) -> Callable[[Tensor], Tensor] | None:
+        """``project`` (or the module's), acting on diffusion-space ``x^0``."""
+        project = self.project if project is None else project
+        if project is None:
+            return None
+        return lambda x0: self.to_diffusion(project(self.from_diffusion(x0)), 0)
+
+    def set_whitening(self, matrix: Tensor, inverse: Tensor) -> None:
+        """Set ``W`` and ``W^-1`` (``(x_dim, x_dim)``) of a ``whiten=True`` denoiser."""
+        if not self.whitened:
+            raise ValueError("set_whitening needs a denoiser built with whiten=True")
+        d = self.network.x_dim
+        for name, value in (("matrix", matrix), ("inverse", inverse)):
+            if value.shape != (d, d):
+                raise ValueError(f"{name} must have shape ({d}, {d}), got {tuple(value.shape)}")
+            check_finite(name, value)
+        self.whiten_map.matrix.copy_(matrix)
+        self.unwhiten_map.matrix.copy_(inverse)
+
     # ------------------------------------------------------------ unit mapping
-    def to_diffusion(self, x: Tensor) -> Tensor:
-        """Perturbed input ``(*batch, x_dim)`` -> ``x^delta = sqrt(abar_delta) x / data_std``."""
-        return x * (math.sqrt(self.schedule.abar64[self.delta]) / self.data_std)
+    def to_diffusion(self, x: Tensor, delta: int | None = None) -> Tensor:
+        """Perturbed input ``(*batch, x_dim)`` -> ``x^delta = sqrt(abar_delta) W x / data_std``
+        (``W = I`` unless whitened)."""
+        delta = self.delta if delta is None else delta
+        if self.whitened:
+            x = self.whiten_map(x)
+        return x * (math.sqrt(self.schedule.abar64[delta]) / self.data_std)
 
     def from_diffusion(self, x0: Tensor) -> Tensor:
-        """Clean diffusion-space value ``x^0`` -> data units (``* data_std``)."""
+        """Clean diffusion-space value ``x^0`` -> data units (``W^-1 x^0 * data_std``)."""
+        if self.whitened:
+            x0 = self.unwhiten_map(x0)
         return x0 * self.data_std
 
     def check_inputs(self, x: Tensor, guidance: Tensor | None) -> None:
@@ -182,25 +254,27 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
             Denoised value, same shape as ``x``; ``x`` itself when ``delta == 0``.
         """
         self.check_inputs(x, guidance)
-        if self.delta == 0 and self.start_step == 0:
+        delta, k_star = self.delta, self.start_step  # read the buffer once
+        if delta == 0 and k_star == 0:
             return x  # SPEC §2: delta = 0 is the identity
         gen = self.generator if generator is None else generator
         batch = x.shape[:-1]
         n = batch.numel()
-        xd = self.to_diffusion(x.reshape(n, x.shape[-1]))
+        xd = self.to_diffusion(x.reshape(n, x.shape[-1]), delta)
         g = None if guidance is None else guidance.reshape(n, guidance.shape[-1])
         with torch.set_grad_enabled(requires_grad):
-            x_start = diffuse_forward(self.schedule, xd, self.delta, self.start_step, generator=gen)
+            x_start = diffuse_forward(self.schedule, xd, delta, k_star, generator=gen)
         if self.sampler == "ddim":
             x0 = ddim_sample(
                 self.network,
                 self.schedule,
                 x_start,
                 g,
-                start_step=self.start_step,
+                start_step=k_star,
                 num_steps=self.num_sampling_steps,
                 guidance_weight=self.guidance_weight,
                 requires_grad=requires_grad,
+                project_x0=self._diffusion_projection(),
             )
         else:
             x0 = ddpm_sample(
@@ -208,13 +282,58 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
                 self.schedule,
                 x_start,
                 g,
-                start_step=self.start_step,
+                start_step=k_star,
                 num_steps=self.num_sampling_steps,
                 guidance_weight=self.guidance_weight,
                 generator=gen,
                 requires_grad=requires_grad,
             )
         return self.from_diffusion(x0).reshape(*batch, x.shape[-1])
+
+    def generate(
+        self,
+        guidance: Tensor | None,
+        noise: Tensor,
+        *,
+        num_steps: int,
+        requires_grad: bool = False,
+        project: Callable[[Tensor], Tensor] | None = None,
+    ) -> Tensor:
+        """Samples of the conditional model ``p(x | y)``: the reverse process from ``x^K``.
+
+        Unlike :meth:`denoise` this reads no observed value: it is the model's *prediction*
+        of ``x`` given the guidance alone (SPEC §3, the bisimulation distributions). The
+        deterministic DDIM chain maps each noise row to one sample, so passing the same
+        ``noise`` for two guidances couples their samples (common random numbers).
+
+        Args:
+            guidance: ``(*batch, guidance_dim)`` or None for an unconditional network.
+            noise: ``x^K``, standard normal, ``(*batch, x_dim)``.
+            num_steps: DDIM network evaluations from ``K`` to 0.
+            requires_grad: differentiable w.r.t. the guidance (and parameters, unless
+                frozen by the caller).
+            project: maps an ``x^0`` estimate (data units) onto the data's support at each
+                step (default: the denoiser's ``project``).
+
+        Returns:
+            Samples in data units, ``(*batch, x_dim)``.
+        """
+        self.check_inputs(noise, guidance)
+        batch, d = noise.shape[:-1], noise.shape[-1]
+        n = batch.numel()
+        g = None if guidance is None else guidance.reshape(n, guidance.shape[-1])
+        x0 = ddim_sample(
+            self.network,
+            self.schedule,
+            noise.reshape(n, d),
+            g,
+            start_step=self.schedule.num_steps,
+            num_steps=num_steps,
+            guidance_weight=self.guidance_weight,
+            requires_grad=requires_grad,
+            project_x0=self._diffusion_projection(project),
+        )
+        return self.from_diffusion(x0).reshape(*batch, d)
 
     def read_inputs(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor | None]:
         """``(x, guidance)`` from ``tensordict``: guidance is the last-dim concatenation."""

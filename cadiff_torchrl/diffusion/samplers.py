@@ -10,6 +10,7 @@ possibly respaced step sequence). Both run under ``no_grad`` unless
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from itertools import pairwise
 from typing import Protocol
 
@@ -115,6 +116,7 @@ def ddim_sample(
     num_steps: int,
     guidance_weight: float = 0.0,
     requires_grad: bool = False,
+    project_x0: Callable[[Tensor], Tensor] | None = None,
 ) -> Tensor:
     """Deterministic DDIM chain ``k* -> 0`` (Song et al. 2021, eq. 12 with eta = 0).
 
@@ -127,6 +129,10 @@ def ddim_sample(
         num_steps: network evaluations (capped at ``k*``).
         guidance_weight: classifier-free guidance weight ``w``.
         requires_grad: build an autograd graph through the chain.
+        project_x0: maps each step's ``x^0`` estimate onto the data's support (diffusers'
+            ``clip_sample`` generalised); ``eps`` is then recomputed from the projected
+            ``x^0``. Near ``k = K`` the estimate divides by ``sqrt(abar_K)`` (0.006 at the
+            paper's schedule), so without it a small ``eps`` error becomes a huge ``x^0``.
 
     Returns:
         ``x^0``, shape ``(n, dim)``.
@@ -138,6 +144,9 @@ def ddim_sample(
         for k, k_prev in pairwise(ts):
             eps = guided_eps(network, x, k, guidance, guidance_weight)
             x0 = (x - math.sqrt(1.0 - abar[k]) * eps) / math.sqrt(abar[k])  # eq. 9
+            if project_x0 is not None:
+                x0 = project_x0(x0)
+                eps = (x - math.sqrt(abar[k]) * x0) / math.sqrt(1.0 - abar[k])
             x = math.sqrt(abar[k_prev]) * x0 + math.sqrt(1.0 - abar[k_prev]) * eps
     return x
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -54,14 +55,27 @@ class ADMLoss(LossModule):
             ``in_keys`` give the default keys (x = ``in_keys[0]``, guidance = the rest)
             and its ``delta``, ``data_std`` and schedule define ``x^delta``.
         asynchronous: both terms (CaDiff) or the plain objective (DMBP baseline).
-        k0: early-stopping step, term A draws ``k ~ U{k0..K}``.
+        k0: early-stopping step, term A draws ``k ~ U{k0..K}``; ``"delta"`` (default) is
+            ``delta + 1``, re-read at every call. Term A's target is built from the
+            network's own estimate ``x_hat^0``; on the steps ``k <= delta`` it then only
+            asks the network to agree with itself, and on Pendulum-P latents (and the
+            synthetic benchmark) that self-reference sharpened the denoiser step by step
+            until it made latents worse than the input (docs/diffusion.md). Above
+            ``delta`` both terms carry the perturbed data's information.
         guidance_dropout: probability of replacing the guidance by the null token.
+        low_step_fraction: share of term A's steps drawn from the steps the reverse chain
+            visits, ``U{k0..max(k0, k*)}`` (``k*`` the denoiser's start step); the rest are
+            ``U{k0..K}``. Every step keeps positive mass, so the minimiser (the score at
+            every ``k``) is unchanged; 0 (default) is the uniform draw of the paper. It needs
+            an int ``k0 <= k*`` to act; measured, it made denoising worse
+            (docs/diffusion.md), so it stays off.
         generator: RNG for steps, noise and the dropout mask (None: global RNG).
 
     Input keys (``set_keys(x=..., guidance=[...])``): ``x`` of shape
     ``(*batch, x_dim)`` and the guidance entries (concatenated on the last dim,
     detached). Output: TensorDict with ``loss_adm`` and detached diagnostics
-    ``adm_term_a``, ``adm_term_b``.
+    ``adm_term_a``, ``adm_term_b`` and ``adm_low_step_mse`` (term A's per-dim noise-prediction
+    error on the draws with ``k <= k*``, the steps the sampler uses; 1 = predicts nothing).
 
     Example:
         >>> from tensordict import TensorDict
@@ -94,8 +108,9 @@ class ADMLoss(LossModule):
         denoiser: AsyncDiffusionDenoiser,
         *,
         asynchronous: bool = True,
-        k0: int = 1,
+        k0: int | Literal["delta"] = "delta",
         guidance_dropout: float = 0.5,
+        low_step_fraction: float = 0.0,
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
@@ -104,10 +119,15 @@ class ADMLoss(LossModule):
                 f"denoiser must be an AsyncDiffusionDenoiser, got {type(denoiser).__name__}."
             )
         num_steps = denoiser.schedule.num_steps
-        if isinstance(k0, bool) or not isinstance(k0, int) or not 1 <= k0 <= num_steps:
-            raise ValueError(f"k0 must be an int in [1, {num_steps}], got {k0!r}.")
+        if k0 != "delta" and (
+            isinstance(k0, bool) or not isinstance(k0, int) or not 1 <= k0 <= num_steps
+        ):
+            raise ValueError(f'k0 must be "delta" or an int in [1, {num_steps}], got {k0!r}.')
         if not 0.0 <= float(guidance_dropout) <= 1.0:
             raise ValueError(f"guidance_dropout must be in [0, 1], got {guidance_dropout!r}.")
+        if not 0.0 <= float(low_step_fraction) <= 1.0:
+            raise ValueError(f"low_step_fraction must be in [0, 1], got {low_step_fraction!r}.")
+        self.low_step_fraction = float(low_step_fraction)
         self.denoiser = denoiser
         self.asynchronous = bool(asynchronous)
         self.k0 = k0
@@ -130,12 +150,30 @@ class ADMLoss(LossModule):
 
     @property
     def out_keys(self) -> list[str]:
-        return ["loss_adm", "adm_term_a", "adm_term_b"]
+        return ["loss_adm", "adm_term_a", "adm_term_b", "adm_low_step_mse"]
 
     # ------------------------------------------------------------------ helpers
     def _randint(self, low: int, high: int, n: int, device: torch.device) -> Tensor:
         """``n`` steps uniform on ``{low, ..., high}``."""
         return torch.randint(low, high + 1, (n,), generator=self.generator, device=device)
+
+    def term_a_steps(self, n: int, device: torch.device) -> Tensor:
+        """Term A's ``n`` steps: a ``low_step_fraction`` mixture of ``U{k0..max(k0, k*)}`` and
+        ``U{k0..K}`` (SPEC §2 "Where training mass goes")."""
+        top, k_star = self.denoiser.schedule.num_steps, self.denoiser.start_step
+        low = self.term_a_min_step()
+        if k_star < low:  # no visited step above k0 (k0="delta", or delta = 0)
+            return self._randint(low, top, n, device)
+        k_low = self._randint(low, k_star, n, device)
+        k_all = self._randint(low, top, n, device)
+        low = torch.rand(n, generator=self.generator, device=device) < self.low_step_fraction
+        return torch.where(low, k_low, k_all)
+
+    def term_a_min_step(self) -> int:
+        """The smallest step term A draws: ``k0``, or ``min(delta + 1, K)`` for ``"delta"``."""
+        if self.k0 == "delta":
+            return min(self.denoiser.delta + 1, self.denoiser.schedule.num_steps)
+        return self.k0
 
     def _randn(self, like: Tensor) -> Tensor:
         return torch.randn(
@@ -168,7 +206,7 @@ class ADMLoss(LossModule):
         with torch.no_grad():  # eps_hat is a stop-gradient estimate
             eps_hat = den.network(x_delta, torch.full((), delta, device=x_delta.device), g)
             x0_hat = sched.predict_x0(x_delta, eps_hat, delta)
-        k = self._randint(self.k0, sched.num_steps, n, x_delta.device)
+        k = self.term_a_steps(n, x_delta.device)
         eps = self._randn(x0_hat)
         return sched.add_noise(x0_hat, eps, k), k, eps
 
@@ -188,13 +226,15 @@ class ADMLoss(LossModule):
         n = x.shape[0]
         drop = torch.rand(n, generator=self.generator, device=x.device) < self.guidance_dropout
         if not self.asynchronous:
-            xb, kb, cb, eps_b = self._term_b_inputs(x / den.data_std, 0)
+            xb, kb, cb, eps_b = self._term_b_inputs(den.to_diffusion(x, 0), 0)
             term_b = (cb * den.network(xb, kb, g, drop) - eps_b).pow(2).mean()  # plain DDPM
             term_a = x.new_zeros(())
+            low_mse = x.new_zeros(())  # no term A
         elif den.delta >= den.schedule.num_steps:  # empty k-range for term B
             xa, ka, eps_a = self._term_a_inputs(den.to_diffusion(x), g)
-            term_a = (den.network(xa, ka, g, drop) - eps_a).pow(2).mean()
-            term_b = x.new_zeros(())
+            err_a = (den.network(xa, ka, g, drop) - eps_a).pow(2)
+            term_a, term_b = err_a.mean(), x.new_zeros(())
+            low_mse = self._low_step_mse(err_a.detach(), ka)
         else:
             x_delta = den.to_diffusion(x)
             xa, ka, eps_a = self._term_a_inputs(x_delta, g)
@@ -204,10 +244,22 @@ class ADMLoss(LossModule):
             pred = den.network(
                 torch.cat([xa, xb]), torch.cat([ka, kb]), g2, torch.cat([drop, drop])
             )
-            term_a = (pred[:n] - eps_a).pow(2).mean()  # eq. 8, from x_hat^0
+            err_a = (pred[:n] - eps_a).pow(2)
+            term_a = err_a.mean()  # eq. 8, from x_hat^0
             term_b = (cb * pred[n:] - eps_b).pow(2).mean()  # eq. 10, sigma_{k|delta}^2-weighted
+            low_mse = self._low_step_mse(err_a.detach(), ka)
         loss = term_a + term_b
         return TensorDict(
-            {"loss_adm": loss, "adm_term_a": term_a.detach(), "adm_term_b": term_b.detach()},
+            {
+                "loss_adm": loss,
+                "adm_term_a": term_a.detach(),
+                "adm_term_b": term_b.detach(),
+                "adm_low_step_mse": low_mse,
+            },
             batch_size=[],
         )
+
+    def _low_step_mse(self, err: Tensor, k: Tensor) -> Tensor:
+        """Mean per-dim squared error over rows with ``k <= k*`` (0 when there are none)."""
+        low = (k <= self.denoiser.start_step).to(err.dtype).unsqueeze(-1)
+        return (err * low).sum() / (low.sum() * err.shape[-1]).clamp_min(1.0)

@@ -1,30 +1,45 @@
-"""CaDiff bisimulation loss between causal state and observation (SPEC §3, §4; paper eq. (12)).
+"""CaDiff bisimulation losses (SPEC §3, §4; paper Definition 3, eq. (12), Theorem 1).
 
-``L_BS(zeta) = C_s / 2 E[W2(P(s_hat_{t+1} | s_hat_t, a_t), theta(zeta(o_t), a_t))]`` and
-``L_BR(zeta) = C_r / 2 E[W2(P(r_{t+1} | s_hat_t, a_t), phi(zeta(o_t), a_t))]``: their sum is half
-the sampled-action estimate of the metric ``d(s_hat_t, o_t)`` of paper Definition 3. Each
-distribution is summarised by a diagonal Gaussian over ``M`` denoiser samples (``M = 1``: point
-masses, W2 = Euclidean distance).
+Two forms, both taking what they compare as inputs (the caller draws the samples):
+
+* ``BisimulationLoss`` (the paper's form, ``bisim.form=paper``): for each transition, W2
+  between theta's (phi's) *conditional predictions* of the next latent (reward) guided by
+  ``(s_hat_t, a_t)`` (the target) and by ``(zeta(o_t), a_t)`` (the prediction, whose graph
+  reaches zeta through the guidance): ``L_BS = C_s/2 E[W2]``, ``L_BR = C_r/2 E[W2]``.
+* ``PairwiseBisimulationLoss`` (``bisim.form=pairwise``, Theorem 1's metric): on pairs
+  ``(i, j)`` of the batch, regress ``|zeta_i - zeta_j|`` onto the detached target
+  ``C_r |r_hat_i - r_hat_j| + C_s W2(P_i, P_j)``, whose fixed point is the bisimulation
+  metric (DBC's construction with CaDiff's denoised reward and diffusion predictions).
+
+Samples have shape ``(*batch, M, d)``; a distribution is summarised by the diagonal Gaussian
+of its ``M`` samples (``|m1 - m2|^2 + |s1 - s2|^2``, SPEC §3).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import math
+import warnings
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.objectives import LossModule
 
 from cadiff_torchrl import keys
-from cadiff_torchrl.bisim.wasserstein import diagonal_gaussian_w2, sample_mean_std
+from cadiff_torchrl.bisim.wasserstein import diagonal_gaussian_w2, safe_sqrt, sample_mean_std
 from cadiff_torchrl.checks import check_finite
+from cadiff_torchrl.diffusion.denoiser import AsyncDiffusionDenoiser
 
-__all__ = ["BisimulationLoss", "check_bisimulation_weights"]
+__all__ = [
+    "BisimulationLoss",
+    "PairwiseBisimulationLoss",
+    "check_bisimulation_weights",
+    "conditional_samples",
+]
 
 
 @contextmanager
@@ -54,23 +69,32 @@ def frozen_parameters(module: nn.Module) -> Iterator[None]:
             p.requires_grad_(True)
 
 
-def _rows(t: Tensor) -> Tensor:
-    """``(*batch, d) -> (N, d)``."""
-    return t.reshape(-1, t.shape[-1])
+def check_bisimulation_weights(c_r: float, c_s: float, gamma: float | None = None) -> bool:
+    """Validate ``C_r, C_s in (0, 1)``; warn unless Theorem 1's premise holds.
 
+    Theorem 1 (``C_r |V(s_i) - V(s_j)| <= d(s_i, s_j)``) needs ``C_r + C_s < 1`` and, for the
+    value bound under discount ``gamma``, ``C_s >= gamma``. Other weights still define a
+    contraction (``C_s < 1``) and are allowed, with a ``UserWarning`` that names the theorem.
 
-def check_bisimulation_weights(c_r: float, c_s: float, gamma: float | None = None) -> None:
-    """Validate ``C_r, C_s in (0, 1)``, ``C_r + C_s < 1`` and, with ``gamma``, ``C_s >= gamma``.
-
-    The last condition is the one Theorem 1's value bound needs (SPEC §3).
+    Returns:
+        Whether the premise holds.
     """
     for name, value in (("c_r", c_r), ("c_s", c_s)):
-        if not isinstance(value, int | float) or not 0 < value < 1:
+        if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < 1:
             raise ValueError(f"{name} must be a number in (0, 1), got {value!r}")
+    problems = []
     if not c_r + c_s < 1:
-        raise ValueError(f"c_r + c_s must be < 1, got {c_r} + {c_s} = {c_r + c_s}")
+        problems.append(f"c_r + c_s = {c_r + c_s:g} >= 1")
     if gamma is not None and not c_s >= gamma:
-        raise ValueError(f"c_s must be >= gamma for the value bound, got c_s={c_s} < gamma={gamma}")
+        problems.append(f"c_s = {c_s:g} < gamma = {gamma:g}")
+    if problems:
+        warnings.warn(
+            "bisimulation weights do not satisfy Theorem 1's premise (c_r + c_s < 1 and "
+            f"c_s >= gamma): {'; '.join(problems)}; the learned metric carries no value bound",
+            UserWarning,
+            stacklevel=2,
+        )
+    return not problems
 
 
 def check_encoder_keys(loss: LossModule) -> None:
@@ -86,45 +110,89 @@ def check_encoder_keys(loss: LossModule) -> None:
         raise ValueError(f"{type(loss).__name__} may not read clean keys, got {bad}")
 
 
-class BisimulationLoss(LossModule):
-    """CaDiff bisimulation losses ``loss_bisim_state`` and ``loss_bisim_reward``.
+def conditional_samples(
+    denoiser: AsyncDiffusionDenoiser,
+    state: Tensor,
+    action: Tensor,
+    noise: Tensor,
+    *,
+    num_steps: int,
+    project: Callable[[Tensor], Tensor] | None = None,
+) -> Tensor:
+    """``M`` samples of the denoiser's conditional model given ``(state, action)``.
 
-    Gradients reach the encoder ``zeta`` only: targets are computed from detached ``s_hat_t``
-    under ``no_grad``; predictions call the denoisers with detached parameters, so the
-    reparameterised sample is differentiable w.r.t. ``zeta(o_t)`` but not w.r.t. theta / phi.
+    The reverse process from ``x^K = noise`` (:meth:`AsyncDiffusionDenoiser.generate`) with
+    the denoiser's parameters frozen: the samples are differentiable w.r.t. ``state`` when it
+    requires grad (the bisimulation prediction), never w.r.t. the denoiser's weights.
 
     Args:
-        encoder: writes ``tensor_keys.encoded`` (default ``keys.STATE_NOISY``) from its in_keys.
-        state_denoiser: theta; in_keys ``[x, guidance_state, guidance_action]``, one out_key.
-        reward_denoiser: phi; same layout, ``x`` the reward ``(*batch, 1)``.
+        denoiser: theta or phi, guidance = ``[state, action]``.
+        state: guidance state ``(*batch, d_s)``.
+        action: ``(*batch, d_a)``.
+        noise: standard normal ``(*batch, M, x_dim)``; share it between the two
+            distributions a loss compares (common random numbers).
+        num_steps: DDIM steps from ``K``.
+        project: ``x^0`` projection for this call (default: the denoiser's own).
+
+    Returns:
+        ``(*batch, M, x_dim)``.
+    """
+    m = noise.shape[-2]
+    guidance = torch.cat([state, action.to(state.dtype)], dim=-1).unsqueeze(-2)
+    guidance = guidance.expand(*guidance.shape[:-2], m, guidance.shape[-1])
+    with frozen_parameters(denoiser.network):
+        return denoiser.generate(
+            guidance, noise, num_steps=num_steps, requires_grad=state.requires_grad, project=project
+        )
+
+
+def _summary(samples: Tensor) -> tuple[Tensor, Tensor]:
+    """Diagonal-Gaussian ``(mean, std)`` of ``(*batch, M, d)`` samples, each ``(*batch, d)``."""
+    return sample_mean_std(samples.movedim(-2, 0))
+
+
+def samples_w2(first: Tensor, second: Tensor) -> Tensor:
+    """W2 between the diagonal-Gaussian summaries of two sample sets ``(*batch, M, d)``."""
+    return diagonal_gaussian_w2(*_summary(first), *_summary(second))
+
+
+def _check_samples(name: str, value: Tensor | None, batch: torch.Size) -> Tensor:
+    if value is None:
+        raise KeyError(f"the input tensordict needs {name!r}")
+    if value.dim() < 2 or value.shape[:-2] != batch:
+        raise ValueError(
+            f"{name!r} must have shape (*batch, M, d) with batch {tuple(batch)}, "
+            f"got {tuple(value.shape)}"
+        )
+    check_finite(f"input {name!r}", value)
+    return value
+
+
+class BisimulationLoss(LossModule):
+    """The paper's CaDiff bisimulation losses ``loss_bisim_state`` and ``loss_bisim_reward``.
+
+    ``L_BS = C_s/2 E[W2(P(s_{t+1} | s_hat_t, a_t), P(s_{t+1} | zeta(o_t), a_t))]`` and the same
+    for the reward with ``C_r`` (Definition 3's weights; their sum is half the
+    sampled-action estimate of ``d(s_hat_t, o_t)``). Targets are detached; the predictions
+    carry the caller's graph (to zeta, through the guidance).
+
+    Args:
         c_r: reward weight in (0, 1).
-        c_s: state weight in (0, 1), ``c_r + c_s < 1``.
-        num_samples: ``M``, denoiser samples per distribution.
-        gamma: if given, also require ``c_s >= gamma`` (Theorem 1's value bound).
+        c_s: state weight in (0, 1).
+        reward: compute ``loss_bisim_reward`` (False: only the state term).
+        gamma: warn unless ``c_s >= gamma`` and ``c_r + c_s < 1`` (Theorem 1).
 
-    Input keys (``set_keys``): ``state`` (s_hat_t, ``(*batch, d)``), ``action`` (``(*batch,
-    d_a)``), ``next_state_noisy`` (``("next", STATE_NOISY)``, s_tilde_{t+1}), ``next_reward``
-    (``("next", REWARD)``, ``(*batch, 1)``) and the encoder's in_keys. If the batch already
-    holds ``encoded`` with an autograd graph (zeta(o_t) computed for the critic), it is
-    reused instead of running the encoder a second time; a stored encoding without a graph
-    (e.g. written at acting time) is ignored and recomputed.
-
-    The target means are returned too (``target_state``: ``theta(s_tilde_{t+1} | s_hat_t,
-    a_t)``, ``target_reward``: ``phi(r_{t+1} | s_hat_t, a_t)``, detached, ``(*batch, d)``):
-    the denoised next state and reward a critic needs, so a caller does not run the two
-    denoisers again (with one deterministic DDIM sample they are exactly those values).
+    Input keys (``set_keys``), each ``(*batch, M, d)``: ``target_state`` /
+    ``predicted_state`` (theta's samples of the next latent), ``target_reward`` /
+    ``predicted_reward`` (phi's samples of the reward, ``d = 1``).
 
     Example:
-        >>> from tensordict.nn import TensorDictModule as Mod
-        >>> enc = Mod(torch.nn.Linear(3, 2), ["observation"], ["state_noisy"])
-        >>> th = Mod(lambda x, s, a: x + s + a, [("next", "state_noisy"), "g_s", "g_a"], ["o"])
-        >>> ph = Mod(lambda x, s, a: x + s[..., :1] + a, [("next", "reward"), "g_s", "g_a"], ["o"])
-        >>> loss = BisimulationLoss(enc, th, ph, c_r=0.4, c_s=0.5)
-        >>> td = TensorDict({"observation": torch.randn(8, 3), "state_denoised": torch.randn(8, 2),
-        ...     "action": torch.randn(8, 1), ("next", "state_noisy"): torch.randn(8, 2),
-        ...     ("next", "reward"): torch.randn(8, 1)}, [8])
-        >>> sorted(k for k in loss(td).keys() if k.startswith("loss"))
-        ['loss_bisim_reward', 'loss_bisim_state']
+        >>> loss = BisimulationLoss(c_r=0.005, c_s=0.99)
+        >>> td = TensorDict({"target_state": torch.randn(8, 2, 4),
+        ...     "predicted_state": torch.randn(8, 2, 4, requires_grad=True),
+        ...     "target_reward": torch.randn(8, 2, 1),
+        ...     "predicted_reward": torch.randn(8, 2, 1)}, [8])
+        >>> loss(td)["loss_bisim_state"].backward()
     """
 
     @dataclass
@@ -132,180 +200,170 @@ class BisimulationLoss(LossModule):
         """Configurable tensordict keys.
 
         Attributes:
-            state: s_hat_t, the target's guidance state. Defaults to ``keys.STATE``.
-            action: a_t. Defaults to ``keys.ACTION``.
-            next_state_noisy: s_tilde_{t+1}, theta's perturbed input. Defaults to
-                ``("next", keys.STATE_NOISY)``.
-            next_reward: r_{t+1}, phi's perturbed input. Defaults to ``("next", keys.REWARD)``.
-            encoded: the encoder's output zeta(o_t). Defaults to ``keys.STATE_NOISY``.
+            target_state: samples given ``(s_hat_t, a_t)``. Defaults to ``"target_state"``.
+            predicted_state: samples given ``(zeta(o_t), a_t)``. Defaults to
+                ``"predicted_state"``.
+            target_reward: reward samples given ``(s_hat_t, a_t)``. Defaults to
+                ``"target_reward"``.
+            predicted_reward: reward samples given ``(zeta(o_t), a_t)``. Defaults to
+                ``"predicted_reward"``.
         """
 
-        state: NestedKey = keys.STATE
-        action: NestedKey = keys.ACTION
-        next_state_noisy: NestedKey = (keys.NEXT, keys.STATE_NOISY)
-        next_reward: NestedKey = (keys.NEXT, keys.REWARD)
+        target_state: NestedKey = "target_state"
+        predicted_state: NestedKey = "predicted_state"
+        target_reward: NestedKey = "target_reward"
+        predicted_reward: NestedKey = "predicted_reward"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    def __init__(
+        self, *, c_r: float, c_s: float, reward: bool = True, gamma: float | None = None
+    ) -> None:
+        super().__init__()
+        check_bisimulation_weights(c_r, c_s, gamma)
+        self.c_r, self.c_s, self.reward = float(c_r), float(c_s), bool(reward)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        k = self.tensor_keys
+        state = [k.target_state, k.predicted_state]
+        return [*state, k.target_reward, k.predicted_reward] if self.reward else state
+
+    @property
+    def out_keys(self) -> list[str]:
+        out = ["loss_bisim_state", "w2_state"]
+        return [*out, "loss_bisim_reward", "w2_reward"] if self.reward else out
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """Losses (scalars) and detached mean W2 per term; the input is not modified."""
+        k = self.tensor_keys
+        batch = tensordict.batch_size
+        out: dict[str, Tensor] = {}
+        terms = [("state", k.target_state, k.predicted_state, self.c_s)]
+        if self.reward:
+            terms.append(("reward", k.target_reward, k.predicted_reward, self.c_r))
+        for name, target_key, pred_key, weight in terms:
+            target = _check_samples(target_key, tensordict.get(target_key, None), batch)
+            pred = _check_samples(pred_key, tensordict.get(pred_key, None), batch)
+            if target.shape != pred.shape:
+                raise ValueError(
+                    f"{target_key!r} {tuple(target.shape)} and {pred_key!r} "
+                    f"{tuple(pred.shape)} must have the same shape"
+                )
+            w2 = samples_w2(target.detach(), pred)
+            out[f"loss_bisim_{name}"] = 0.5 * weight * w2.mean()  # paper eq. (12)
+            out[f"w2_{name}"] = w2.detach().mean()
+        return TensorDict(out, batch_size=[])
+
+
+class PairwiseBisimulationLoss(LossModule):
+    """Theorem 1's metric learned on pairs of the batch: ``loss_bisim_pairwise``.
+
+    For pairs ``(i, pi(i))`` from a random permutation ``pi`` of the flattened batch,
+
+        loss = E[(rho(zeta_i, zeta_j) - (C_r |r_i - r_j| + C_s W2(P_i, P_j)))^2],
+
+    with ``rho(x, y) = |x - y|_2 / sqrt(d)`` (the RMS distance: the latent is layer-normalised
+    to RMS 1 per dim) and W2 in the same units. The target is detached, and the next-state
+    predictions ``P_i`` should come from a slowly moving *target* encoder's guidance. At the
+    fixed point ``rho`` is the bisimulation metric of the policy's transitions (``P_i`` the
+    predicted next latent given ``(s_i, a_i)``, sampled action: the pi-metric); a constant
+    encoder is no solution where rewards differ.
+
+    Args:
+        c_r: reward weight in (0, 1).
+        c_s: state weight in (0, 1).
+        gamma: warn unless ``c_s >= gamma`` and ``c_r + c_s < 1`` (Theorem 1).
+        generator: RNG of the pairing permutation (None: the global RNG).
+
+    Input keys (``set_keys``): ``encoded`` (``(*batch, d)``, zeta(o_t) with its graph),
+    ``reward`` (``(*batch, 1)``, the denoised reward), ``next_state`` (``(*batch, M, d)``,
+    samples of the predicted next latent, detached).
+
+    Example:
+        >>> loss = PairwiseBisimulationLoss(c_r=0.005, c_s=0.99)
+        >>> td = TensorDict({"state_noisy": torch.randn(8, 4, requires_grad=True),
+        ...     "reward_denoised": torch.randn(8, 1), "next_state": torch.randn(8, 2, 4)}, [8])
+        >>> loss(td)["loss_bisim_pairwise"].backward()
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys.
+
+        Attributes:
+            encoded: zeta(o_t). Defaults to ``keys.STATE_NOISY``.
+            reward: denoised reward r_hat_{t+1}. Defaults to ``keys.REWARD_DENOISED``.
+            next_state: predicted next-latent samples. Defaults to ``"next_state"``.
+        """
+
         encoded: NestedKey = keys.STATE_NOISY
+        reward: NestedKey = keys.REWARD_DENOISED
+        next_state: NestedKey = "next_state"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
 
     def __init__(
         self,
-        encoder: TensorDictModuleBase,
-        state_denoiser: TensorDictModuleBase,
-        reward_denoiser: TensorDictModuleBase,
         *,
         c_r: float,
         c_s: float,
-        num_samples: int = 1,
         gamma: float | None = None,
+        generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
         check_bisimulation_weights(c_r, c_s, gamma)
-        if not isinstance(num_samples, int) or isinstance(num_samples, bool) or num_samples < 1:
-            raise ValueError(f"num_samples must be an int >= 1, got {num_samples!r}")
-        for name, module in (
-            ("encoder", encoder),
-            ("state_denoiser", state_denoiser),
-            ("reward_denoiser", reward_denoiser),
-        ):
-            if not isinstance(module, TensorDictModuleBase):
-                raise TypeError(f"{name} must be a TensorDictModuleBase, got {type(module)}")
-        for name, module in (
-            ("state_denoiser", state_denoiser),
-            ("reward_denoiser", reward_denoiser),
-        ):
-            if len(module.in_keys) != 3 or len(module.out_keys) != 1:
-                raise ValueError(
-                    f"{name} must have in_keys [x, guidance_state, guidance_action] and one "
-                    "out_key, "
-                    f"got in_keys={module.in_keys}, out_keys={module.out_keys}"
-                )
-        self.encoder = encoder
-        self.state_denoiser = state_denoiser
-        self.reward_denoiser = reward_denoiser
-        self.c_r = float(c_r)
-        self.c_s = float(c_s)
-        self.num_samples = num_samples
-        check_encoder_keys(self)
+        self.c_r, self.c_s = float(c_r), float(c_s)
+        self.generator = generator
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
-        check_encoder_keys(self)  # set_keys re-checks
+        pass
 
     @property
     def in_keys(self) -> list[NestedKey]:
-        """Keys read from the input tensordict."""
         k = self.tensor_keys
-        return [k.state, k.action, k.next_state_noisy, k.next_reward, *self.encoder.in_keys]
+        return [k.encoded, k.reward, k.next_state]
 
     @property
     def out_keys(self) -> list[str]:
-        """Keys of the returned tensordict."""
-        return [
-            "loss_bisim_state",
-            "loss_bisim_reward",
-            "w2_state",
-            "w2_reward",
-            "bisim_distance",
-            "encoded_std",
-            "target_state",
-            "target_reward",
-        ]
+        return ["loss_bisim_pairwise", "bisim_distance", "latent_distance"]
+
+    def metric_target(self, reward: Tensor, next_state: Tensor, perm: Tensor) -> Tensor:
+        """``C_r |r_i - r_pi(i)| + C_s W2(P_i, P_pi(i))`` for flat ``(N, 1)``, ``(N, M, d)``."""
+        scale = 1.0 / math.sqrt(next_state.shape[-1])
+        w2 = samples_w2(next_state, next_state[perm]) * scale
+        return self.c_r * (reward - reward[perm]).abs().squeeze(-1) + self.c_s * w2
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        """Compute the losses. The input tensordict is not modified.
-
-        Returns:
-            TensorDict with ``loss_bisim_state``, ``loss_bisim_reward`` (scalars), detached
-            diagnostics ``w2_state``, ``w2_reward`` (unweighted mean W2), ``bisim_distance``
-            (mean ``C_r W_r + C_s W_s``), ``encoded_std`` (mean per-dim batch std of zeta), and
-            the detached target means ``target_state`` / ``target_reward`` (``(*batch, d)``).
-        """
+        """The regression loss and detached means of the target and the latent distance."""
         k = self.tensor_keys
-        self._check_input(tensordict)
-        encoded = tensordict.get(k.encoded, None)
-        if encoded is None or not encoded.requires_grad:  # stored data has no graph to zeta
-            td = tensordict.select(*self.encoder.in_keys).copy()
-            encoded = self.encoder(td).get(k.encoded)
-        state = tensordict.get(k.state).detach()
-        action = tensordict.get(k.action).detach()
-        w_state, target_state = self._distribution_distance(
-            self.state_denoiser, tensordict.get(k.next_state_noisy), state, encoded, action
-        )
-        w_reward, target_reward = self._distribution_distance(
-            self.reward_denoiser, tensordict.get(k.next_reward), state, encoded, action
-        )
-        # L_BS = C_s/2 E[W], L_BR = C_r/2 E[W] (paper eq. (12), weighted as in Definition 3).
-        loss_state = 0.5 * self.c_s * w_state.mean()
-        loss_reward = 0.5 * self.c_r * w_reward.mean()
-        flat = encoded.detach().reshape(-1, encoded.shape[-1])
+        batch = tensordict.batch_size
+        encoded, reward = tensordict.get(k.encoded, None), tensordict.get(k.reward, None)
+        for key, value, width in ((k.encoded, encoded, None), (k.reward, reward, 1)):
+            if value is None:
+                raise KeyError(f"the input tensordict needs {key!r}")
+            if value.shape[:-1] != batch or (width is not None and value.shape[-1] != width):
+                raise ValueError(f"{key!r} has shape {tuple(value.shape)}, batch {tuple(batch)}")
+            check_finite(f"input {key!r}", value)
+        assert encoded is not None and reward is not None
+        samples = _check_samples(k.next_state, tensordict.get(k.next_state, None), batch)
+        d = encoded.shape[-1]
+        z, r = encoded.reshape(-1, d), reward.reshape(-1, 1).detach()
+        nxt = samples.reshape(-1, *samples.shape[-2:]).detach()
+        perm = torch.randperm(z.shape[0], generator=self.generator, device=z.device)
+        with torch.no_grad():
+            target = self.metric_target(r, nxt, perm)
+        distance = safe_sqrt((z - z[perm]).pow(2).sum(-1)) / math.sqrt(d)
         return TensorDict(
             {
-                "loss_bisim_state": loss_state,
-                "loss_bisim_reward": loss_reward,
-                "w2_state": w_state.detach().mean(),
-                "w2_reward": w_reward.detach().mean(),
-                "bisim_distance": (self.c_r * w_reward + self.c_s * w_state).detach().mean(),
-                "encoded_std": flat.std(0).mean() if flat.shape[0] > 1 else flat.new_zeros(()),
-                "target_state": target_state,
-                "target_reward": target_reward,
+                "loss_bisim_pairwise": (distance - target).pow(2).mean(),
+                "bisim_distance": target.mean(),
+                "latent_distance": distance.detach().mean(),
             },
             batch_size=[],
         )
-
-    def _distribution_distance(
-        self,
-        denoiser: TensorDictModuleBase,
-        x: Tensor,
-        target_state: Tensor,
-        encoded: Tensor,
-        action: Tensor,
-    ) -> tuple[Tensor, Tensor]:
-        """W2 between the diagonal-Gaussian summaries of target and prediction, ``(*batch,)``,
-        and the target mean ``(*batch, d_x)``.
-
-        Target and prediction go through the denoiser in one call on the stacked batch
-        (half the sampler's network calls); the target half has no path to ``zeta``
-        (``s_hat_t`` is detached, the denoiser's parameters too) and is detached.
-        """
-        batch, d_x = x.shape[:-1], x.shape[-1]
-        x, action = _rows(x.detach()), _rows(action)
-        n = x.shape[0]
-        both = self._sample(
-            denoiser,
-            torch.cat([x, x]),
-            torch.cat([_rows(target_state.detach()), _rows(encoded)]),
-            torch.cat([action, action]),
-        )  # (M, 2n, d_x)
-        target = both[:, :n].detach().reshape(-1, *batch, d_x)
-        prediction = both[:, n:].reshape(-1, *batch, d_x)
-        mean_t, std_t = sample_mean_std(target)
-        mean_p, std_p = sample_mean_std(prediction)
-        return diagonal_gaussian_w2(mean_t, std_t, mean_p, std_p), mean_t  # SPEC §3 closed form
-
-    def _sample(
-        self, denoiser: TensorDictModuleBase, x: Tensor, guide_state: Tensor, action: Tensor
-    ) -> Tensor:
-        """``M`` denoiser samples, ``(M, *batch, d_x)``, with the denoiser's parameters detached."""
-        x_key, state_key, action_key = denoiser.in_keys
-        batch = x.shape[:-1]
-        td = TensorDict({x_key: x, state_key: guide_state, action_key: action}, batch_size=batch)
-        td = td.expand(self.num_samples, *batch)
-        with frozen_parameters(denoiser):
-            out = denoiser(td)
-        return out.get(denoiser.out_keys[0])
-
-    def _check_input(self, tensordict: TensorDictBase) -> None:
-        k = self.tensor_keys
-        for key in (k.state, k.action, k.next_state_noisy, k.next_reward):
-            value = tensordict.get(key, None)
-            if value is None:
-                raise KeyError(f"BisimulationLoss needs key {key!r} in the input tensordict")
-            check_finite(f"input {key!r}", value)
-        batch = tensordict.get(k.state).shape[:-1]
-        for key in (k.action, k.next_state_noisy, k.next_reward):
-            if tensordict.get(key).shape[:-1] != batch:
-                raise ValueError(
-                    f"{key!r} has batch shape {tuple(tensordict.get(key).shape[:-1])}, expected "
-                    f"{tuple(batch)} like {k.state!r}"
-                )

@@ -1,0 +1,87 @@
+"""Does each CaDiff part do work? Measurements on evaluation episodes (clean copies allowed).
+
+Evaluation envs keep the clean copies (SPEC §1), so on the trained agent's own held-out
+episodes we can measure what training cannot see:
+
+* latent denoising (issue M1): ``MSE(s_hat, zeta(clean window)) / MSE(s_tilde, zeta(clean
+  window))`` (< 1: theta moves the latent toward the clean one), and the true latent noise
+  ``RMS(s_tilde - zeta(clean window))`` next to the training-time estimate;
+* theta's noise-prediction error at ``k = delta`` on clean latents diffused to ``delta``
+  (``eps_mse_at_delta``; 1 = predicts nothing);
+* reward denoising (M2): ``MSE(r_hat, r_clean) / MSE(r, r_clean)`` in normalised units.
+
+Only this module and evaluation read clean keys; no loss does.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+
+from cadiff_torchrl import history_from_trajectory, keys
+
+
+@torch.no_grad()
+def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: float, history: int):
+    """Pooled squared errors over ``episodes`` (each one rollout from a reset, ``[T]``).
+
+    Returns:
+        dict of floats: ``latent_mse_ratio``, ``latent_noise_true`` (with an encoder and
+        theta), ``obs_mse_ratio`` (theta on raw observations), ``reward_mse_ratio`` (with
+        phi); absent entries do not apply.
+    """
+    sums: dict[str, float] = {}
+
+    def add(name: str, value: torch.Tensor) -> None:
+        sums[name] = sums.get(name, 0.0) + float(value)
+
+    for td in episodes:
+        is_init = torch.zeros(td.shape[0], dtype=torch.bool)
+        is_init[0] = True
+        s_hat = td.get(agent.policy_key)
+        if agent.encoder is not None:
+            window = history_from_trajectory(
+                td.get(keys.OBSERVATION_CLEAN), td.get(keys.ACTION), is_init, history=history
+            )
+            z_clean = agent.encoder.module(window)
+            s_tilde = td.get(keys.STATE_NOISY)
+            add("tilde", (s_tilde - z_clean).pow(2).sum())
+            add("hat", (s_hat - z_clean).pow(2).sum())
+            add("latent_count", torch.tensor(s_tilde.numel()))
+            if agent.theta is not None and agent.theta.delta > 0:
+                add("eps_err", _eps_error_at_delta(agent.theta, z_clean, td))
+        elif agent.theta is not None:  # DMBP: theta on the raw observation
+            obs, clean = td.get(keys.OBSERVATION), td.get(keys.OBSERVATION_CLEAN)
+            add("obs", (obs - clean).pow(2).sum())
+            add("obs_hat", (s_hat - clean).pow(2).sum())
+        if agent.phi is not None:
+            reward = td.get((keys.NEXT, keys.REWARD))
+            clean = td.get((keys.NEXT, keys.REWARD_CLEAN)) / reward_scale
+            guidance = torch.cat([s_hat, td.get(keys.ACTION).to(s_hat.dtype)], dim=-1)
+            r_hat = agent.phi.denoise(reward, guidance)
+            add("r", (reward - clean).pow(2).sum())
+            add("r_hat", (r_hat - clean).pow(2).sum())
+    out: dict[str, float] = {}
+    if "tilde" in sums:
+        out["latent_noise_true"] = (sums["tilde"] / sums["latent_count"]) ** 0.5
+        if agent.theta is not None:
+            out["latent_mse_ratio"] = sums["hat"] / max(sums["tilde"], 1e-12)
+        if "eps_err" in sums:
+            out["eps_mse_at_delta"] = sums["eps_err"] / sums["latent_count"]
+    if "obs" in sums:
+        out["obs_mse_ratio"] = sums["obs_hat"] / max(sums["obs"], 1e-12)
+    if "r" in sums:
+        out["reward_mse_ratio"] = sums["r_hat"] / max(sums["r"], 1e-12)
+    return out
+
+
+def _eps_error_at_delta(theta, z_clean: torch.Tensor, td: TensorDictBase) -> torch.Tensor:
+    """Summed squared noise-prediction error of theta at ``k = delta`` on *clean* latents
+    diffused to ``delta`` (per dim, 1 = predicts nothing): the step its chain starts from."""
+    delta = theta.delta
+    x0 = theta.to_diffusion(z_clean, 0)
+    eps = torch.randn(x0.shape, generator=torch.Generator().manual_seed(0)).to(x0)
+    x_k = theta.schedule.add_noise(x0, eps, delta)
+    guidance = torch.cat([td.get(keys.PREV_STATE), td.get(keys.PREV_ACTION).to(x0.dtype)], -1)
+    pred = theta.network(x_k, torch.full((), delta, device=x0.device), guidance)
+    return (pred - eps).pow(2).sum()
