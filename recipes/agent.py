@@ -209,6 +209,14 @@ class Agent(nn.Module):
             )
         return None
 
+    def loss_weights(self, names) -> dict[str, float]:
+        """Weight of each ``loss_*`` entry in the total (``bisim.weight`` on the bisimulation
+        terms; ``"auto"``: 1 for the paper form, ``latent_dim`` for the pairwise form)."""
+        weight = self.cfg.bisim.weight
+        if weight == "auto":
+            weight = self.state_dim if self.parts.bisim == "pairwise" else 1.0
+        return {n: float(weight) if n.startswith("loss_bisim") else 1.0 for n in names}
+
     # ------------------------------------------------------------------ acting
     def policy(self) -> TensorDictSequential:
         """causal_state (encoder ▸ theta) ▸ actor, as one TensorDictSequential."""
@@ -447,10 +455,10 @@ class Agent(nn.Module):
             )
         out = {f"grad_zeta/{k}": float(v.norm()) for k, v in grads.items()}
         critic = grads.get("loss_qvalue")
-        for name, g in grads.items():
+        for name, flat in grads.items():
             if critic is not None and name != "loss_qvalue":
-                denom = float(critic.norm() * g.norm())
-                out[f"grad_zeta_cos/{name}"] = float(critic @ g) / denom if denom > 0 else 0.0
+                denom = float(critic.norm() * flat.norm())
+                out[f"grad_zeta_cos/{name}"] = float(critic @ flat) / denom if denom > 0 else 0.0
         return out
 
 

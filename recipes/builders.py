@@ -99,13 +99,21 @@ def derive_seed(seed: int, purpose: str, index: int = 0) -> int:
 
 
 def default_exp_name(cfg) -> str:
-    """``<variant>_<env>_<pomdp>_n<noise>_r<reward noise>_d<delta>_s<seed>``.
+    """The run folder: ``<variant>[_<form>][_z<zeta_grad>]_<env>_<pomdp>_n<noise>`` then
+    ``_r<reward noise>_d<delta>_s<seed>`` (form and zeta_grad only where not the defaults).
 
-    Noise and delta are in the name so that sweeps over them don't collide.
+    Noise, delta, a non-default bisimulation form and ``zeta_grad`` are in the name so that
+    sweeps over them don't collide.
     """
     env = cfg.env
+    tags = "".join(
+        [
+            f"_{cfg.bisim.form}" if cfg.bisim.form != "paper" else "",
+            f"_z{cfg.zeta_grad}" if cfg.zeta_grad != "both" else "",
+        ]
+    )
     return (
-        f"{cfg.variant}_{env.name}_{env.pomdp}_n{env.obs_noise}_r{env.reward_noise}"
+        f"{cfg.variant}{tags}_{env.name}_{env.pomdp}_n{env.obs_noise}_r{env.reward_noise}"
         f"_d{cfg.adm.delta}_s{cfg.seed}"
     )
 

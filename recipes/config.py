@@ -75,7 +75,8 @@ class BisimConfig:
     c_s: float = 0.99  # next-state weight (Theorem 1: c_s >= optim.gamma)
     num_samples: int = 2  # M conditional samples per distribution
     generation_steps: int = 3  # DDIM steps of a conditional sample, from x^K
-    weight: float = 1.0  # multiplier of the bisimulation losses in the zeta objective
+    weight: Any = "auto"  # multiplier of the bisimulation losses; "auto": 1 (paper form) or
+    # network.latent_dim (pairwise: its RMS-unit squared error times d = Euclidean units)
     target_tau: float = 0.005  # soft-update rate of the pairwise form's target encoder
 
 
@@ -206,7 +207,6 @@ _FLOAT_RANGE = {
     "optim.tau": (0.0, 1.0, False, True),
     "optim.utd_ratio": (0.0, math.inf, False, False),
     "optim.max_grad_norm": (0.0, math.inf, False, False),
-    "bisim.weight": (0.0, math.inf, False, False),
     "bisim.target_tau": (0.0, 1.0, False, True),
     "adm.low_step_fraction": (0.0, 1.0, True, True),
     "adm.guidance_weight": (0.0, math.inf, True, False),
@@ -299,6 +299,12 @@ def validate(cfg: Any) -> None:
             name,
             f"expected 'auto' or an int in [0, adm.num_steps={cfg.adm.num_steps}], got {delta!r}",
         )
+    weight = cfg.bisim.weight
+    _require(
+        weight == "auto" or (isinstance(weight, int | float) and 0 < weight < math.inf),
+        "bisim.weight",
+        f"expected 'auto' or a number > 0, got {weight!r}",
+    )
     k0 = cfg.adm.k0
     _require(
         k0 == "delta" or (isinstance(k0, int) and 1 <= k0 <= cfg.adm.num_steps),

@@ -154,14 +154,13 @@ class Trainer:
         self.agent.before_update(batch, self.updates)
         losses = self.loss_fn(batch)
         total = torch.zeros((), device=batch.device)
-        weights: dict[str, float] = {}
+        weights = self.agent.loss_weights([n for n in losses.keys() if n.startswith("loss_")])  # noqa: SIM118
         for name, value in losses.items():
             if not torch.isfinite(value):
                 raise FloatingPointError(
                     f"{name} is {value.item()} at frame {self.frames}: stopping"
                 )
-            if name.startswith("loss_"):
-                weights[name] = self.cfg.bisim.weight if name.startswith("loss_bisim") else 1.0
+            if name in weights:
                 total = total + weights[name] * value
         grads = self.agent.zeta_gradients(losses, weights) if diagnose else {}
         self.optimizer.zero_grad(set_to_none=True)

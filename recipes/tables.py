@@ -4,8 +4,11 @@
     python recipes/tables.py runs/ --plots plots/   # + learning-curve PNGs (needs matplotlib)
 
 Reads every ``<run>/config.yaml`` and ``<run>/scalars/eval/return_clean.csv`` (CSV
-logger). Table 1: final clean return per task x variant (mean ± std over seeds).
-Table 2 (paper Table III): CaDiff's final clean return per task, noise scale x delta.
+logger). Table 1: clean return per task x variant (mean ± std over seeds), final and
+averaged over the run's evaluations. Table 2: the mechanism diagnostics (docs/recipe.md).
+Table 3 (paper Table III): CaDiff's final clean return per task, noise scale x delta.
+A variant's label names a non-default bisimulation form or ``zeta_grad``
+(``cadiff[pairwise]``, ``cadiff[zeta_grad=bisim]``).
 """
 
 from __future__ import annotations
@@ -27,20 +30,39 @@ def read_runs(root: Path) -> list[dict]:
         if not curve_path.is_file():
             continue
         cfg = OmegaConf.load(cfg_path)
-        with curve_path.open() as f:
-            curve = [(int(float(step)), float(value)) for step, value in csv.reader(f)]
+        curve = _read_scalar(curve_path)
         if curve:
             runs.append(
                 {
                     "task": f"{cfg.env.name}-{cfg.env.pomdp or 'full'}",
                     "noise": float(cfg.env.obs_noise),
-                    "variant": cfg.variant,
+                    "variant": variant_label(cfg),
                     "delta": cfg.adm.delta,
                     "seed": cfg.seed,
                     "curve": curve,
+                    "scalars": cfg_path.parent / "scalars",
                 }
             )
     return runs
+
+
+def variant_label(cfg) -> str:
+    """``variant``, plus the bisimulation form / zeta_grad where they are not the defaults."""
+    extra = []
+    form = OmegaConf.select(cfg, "bisim.form", default="paper")
+    if form != "paper" and cfg.variant in ("cadiff", "no_obs_denoise", "no_reward_denoise"):
+        extra.append(str(form))
+    zeta_grad = OmegaConf.select(cfg, "zeta_grad", default="both")
+    if zeta_grad != "both":
+        extra.append(f"zeta_grad={zeta_grad}")
+    return cfg.variant + (f"[{','.join(extra)}]" if extra else "")
+
+
+def _read_scalar(path: Path) -> list[tuple[int, float]]:
+    if not path.is_file():
+        return []
+    with path.open() as f:
+        return [(int(float(step)), float(value)) for step, value in csv.reader(f)]
 
 
 def _mean_std(values: list[float]) -> str:
@@ -60,20 +82,86 @@ def _table(rows: dict, row_names: list, col_names: list, corner: str) -> str:
     return "\n".join(lines)
 
 
-def variant_table(runs: list[dict]) -> str:
-    """Final clean return per (task, noise) x variant."""
+def variant_table(runs: list[dict], *, average: bool = False) -> str:
+    """Clean return per (task, noise) x variant: the final evaluation, or (``average``) the
+    mean over all of a run's evaluations."""
     rows: dict = defaultdict(lambda: defaultdict(list))
     for run in runs:
-        rows[f"{run['task']} noise={run['noise']}"][run["variant"]].append(run["curve"][-1][1])
+        values = [v for _, v in run["curve"]]
+        value = statistics.mean(values) if average else values[-1]
+        rows[f"{run['task']} noise={run['noise']}"][run["variant"]].append(value)
     variants = sorted({run["variant"] for run in runs})
     return _table(rows, sorted(rows), variants, "task")
+
+
+#: Mechanism columns: (heading, how a run's logged scalars reduce to one number).
+def _final(name: str):
+    return lambda s: _last(_read_scalar(s / f"{name}.csv"))
+
+
+def _last(curve: list[tuple[int, float]]) -> float | None:
+    return curve[-1][1] if curve else None
+
+
+def _bisim_share(scalars: Path) -> float | None:
+    """Run average of (sum of the bisimulation terms' gradient norms into zeta) / critic's."""
+    critic = dict(_read_scalar(scalars / "train" / "grad_zeta" / "loss_qvalue.csv"))
+    bisim: dict[int, float] = defaultdict(float)
+    for path in (scalars / "train" / "grad_zeta").glob("loss_bisim*.csv"):
+        for step, value in _read_scalar(path):
+            bisim[step] += value
+    shares = [bisim[s] / critic[s] for s in bisim if critic.get(s)]
+    return statistics.mean(shares) if shares else None
+
+
+def _spread_kept(scalars: Path) -> float | None:
+    """Smallest logged encoded_std over its first value (>= 0.5: no collapse)."""
+    curve = _read_scalar(scalars / "train" / "encoded_std.csv")
+    return min(v for _, v in curve) / curve[0][1] if curve and curve[0][1] > 0 else None
+
+
+MECHANISMS = {
+    "latent MSE ratio (final)": _final("eval/latent_mse_ratio"),
+    "reward MSE ratio (final)": _final("eval/reward_mse_ratio"),
+    "bisim / critic grad into zeta (run mean)": _bisim_share,
+    "min encoded_std / first": _spread_kept,
+    "latent noise: estimate / true (final)": lambda s: _ratio(
+        _final("train/latent_noise_std")(s), _final("eval/latent_noise_true")(s)
+    ),
+}
+
+
+def _ratio(a: float | None, b: float | None) -> float | None:
+    return a / b if a is not None and b else None
+
+
+def mechanism_table(runs: list[dict]) -> str:
+    """Per (task, noise, variant): each mechanism diagnostic, mean ± std over seeds."""
+    rows: dict = defaultdict(lambda: defaultdict(list))
+    for run in runs:
+        row = f"{run['task']} noise={run['noise']} {run['variant']}"
+        for heading, reduce in MECHANISMS.items():
+            value = reduce(run["scalars"])
+            if value is not None:
+                rows[row][heading].append(value)
+    lines = ["| run | " + " | ".join(MECHANISMS) + " |", "|---" * (len(MECHANISMS) + 1) + "|"]
+    for r in sorted(rows):
+        cells = [_mean_std_small(rows[r][h]) if rows[r].get(h) else "-" for h in MECHANISMS]
+        lines.append(f"| {r} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _mean_std_small(values: list[float]) -> str:
+    if len(values) == 1:
+        return f"{values[0]:.3f}"
+    return f"{statistics.mean(values):.3f} ± {statistics.stdev(values):.3f}"
 
 
 def delta_table(runs: list[dict]) -> str:
     """CaDiff's final clean return per (task, noise) x delta (paper Table III)."""
     rows: dict = defaultdict(lambda: defaultdict(list))
     for run in runs:
-        if run["variant"] == "cadiff":
+        if run["variant"].split("[")[0] == "cadiff":
             row = f"{run['task']} noise={run['noise']}"
             rows[row][str(run["delta"])].append(run["curve"][-1][1])
     deltas = sorted(
@@ -128,6 +216,10 @@ def main() -> None:
         raise SystemExit(f"no runs with config.yaml and eval/return_clean.csv under {args.log_dir}")
     print("## Final clean return per variant\n")
     print(variant_table(runs))
+    print("\n## Clean return averaged over each run's evaluations\n")
+    print(variant_table(runs, average=True))
+    print("\n## Mechanisms (docs/recipe.md)\n")
+    print(mechanism_table(runs))
     print("\n## CaDiff: noise scale x delta (paper Table III)\n")
     print(delta_table(runs))
     if args.plots is not None:

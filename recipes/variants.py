@@ -7,6 +7,7 @@ read :func:`components` and :func:`gradient_table`.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 
 @dataclass(frozen=True)
@@ -21,7 +22,9 @@ class VariantSpec:
     asynchronous: bool = True  # ADM objective; False: plain (DMBP-style) diffusion from delta
 
 
-_NOTHING = dict(encoder=False, state_denoiser=None, reward_denoiser=False, bisim=None)
+_NOTHING: dict[str, Any] = dict(
+    encoder=False, state_denoiser=None, reward_denoiser=False, bisim=None
+)
 
 VARIANT_SPECS: dict[str, VariantSpec] = {
     "cadiff": VariantSpec(),

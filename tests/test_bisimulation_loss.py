@@ -80,7 +80,7 @@ def test_paper_loss_is_zero_for_identical_samples_and_set_keys_renames():
     x = torch.randn(B, M, D)
     out = loss(TensorDict({"a": x, "b": x.clone()}, [B]))
     assert float(out["loss_bisim_state"]) == 0.0
-    assert "loss_bisim_reward" not in out.keys()
+    assert "loss_bisim_reward" not in out.keys()  # noqa: SIM118
 
 
 @pytest.mark.parametrize(

@@ -241,3 +241,48 @@ def test_training_stops_on_a_non_finite_loss(tmp_path):
     trainer.buffer.extend(batch)
     with pytest.raises(FloatingPointError, match="loss_qvalue is nan"):
         trainer.update()
+
+
+def test_before_update_sets_theta_delta_and_whitening_from_the_latent_noise(tmp_path):
+    agent, batch = _agent_and_batch("cadiff", tmp_path)
+    est, theta = agent.noise_estimator, agent.theta
+    assert est is not None and theta.whitened and est.noise_std > 0
+    w, w_inv, std_u = est.whitening(agent.cfg.adm.whiten_reg)
+    assert theta.delta == theta.schedule.delta_for_std(std_u) > 0
+    torch.testing.assert_close(theta.whiten_map.matrix, w)
+    torch.testing.assert_close(theta.unwhiten_map.matrix, w_inv)
+    assert not torch.allclose(w, torch.eye(w.shape[0]))  # the latent noise is anisotropic
+    # the acting policy and the update share that theta (one module, one buffer)
+    assert agent.causal_state[-1] is theta and agent.adm_state_loss.denoiser is theta
+
+
+def test_evaluation_diagnostics_measure_denoising_against_the_clean_copies(tmp_path):
+    from recipes.diagnostics import denoising_quality
+
+    agent, _ = _agent_and_batch("cadiff", tmp_path)
+    cfg = agent.cfg
+    env = build_env(cfg, PENDULUM_NORM, seed=1, state_dim=agent.state_dim, action_dim=1)
+    with torch.no_grad():
+        episode = env.rollout(30, agent.policy(), break_when_any_done=True)
+    quality = denoising_quality(agent, [episode], reward_scale=3.0, history=cfg.network.history)
+    assert quality["latent_noise_true"] > 0 and 0 < quality["eps_mse_at_delta"]
+    assert quality["latent_mse_ratio"] != pytest.approx(1.0)  # theta changes the latent
+    agent.theta.set_delta(0)  # the identity: exactly the perturbed latent's error
+    with torch.no_grad():
+        episode = env.rollout(30, agent.policy(), break_when_any_done=True)
+    quality = denoising_quality(agent, [episode], reward_scale=3.0, history=cfg.network.history)
+    assert quality["latent_mse_ratio"] == pytest.approx(1.0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "extra", [["zeta_grad=bisim", "bisim.form=pairwise"], ["zeta_grad=bisim"], ["zeta_grad=critic"]]
+)
+def test_zeta_grad_settings_train_end_to_end(tmp_path, extra):
+    summary = main(tiny(tmp_path, "cadiff", *extra))
+    assert summary["frames"] == 400 and math.isfinite(summary["eval/return_clean"])
+    grads = {k: v for k, v in summary.items() if k.startswith("train/grad_zeta/")}
+    if "zeta_grad=bisim" in extra:
+        assert "train/grad_zeta/loss_qvalue" not in grads and grads  # bisim alone trains zeta
+    else:
+        assert set(grads) == {"train/grad_zeta/loss_qvalue"}

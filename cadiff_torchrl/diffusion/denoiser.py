@@ -138,11 +138,12 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         self.num_sampling_steps = num_sampling_steps
         self.guidance_weight = float(guidance_weight)
         self.generator = generator
-        self.project = project
+        self.project: nn.Module | None = project
         self.whitened = bool(whiten)
         if self.whitened:  # persistent buffers: they travel with checkpoints and worker weights
-            self.whiten_map = LinearMap(network.x_dim)
-            self.unwhiten_map = LinearMap(network.x_dim)
+            x_dim = int(cast(int, network.x_dim))
+            self.whiten_map = LinearMap(x_dim)
+            self.unwhiten_map = LinearMap(x_dim)
 
     def _resolve_delta(self, delta: int | str, noise_std: float | None) -> int:
         if delta == "auto":
@@ -188,7 +189,7 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         """Set ``W`` and ``W^-1`` (``(x_dim, x_dim)``) of a ``whiten=True`` denoiser."""
         if not self.whitened:
             raise ValueError("set_whitening needs a denoiser built with whiten=True")
-        d = self.network.x_dim
+        d = int(cast(int, self.network.x_dim))
         for name, value in (("matrix", matrix), ("inverse", inverse)):
             if value.shape != (d, d):
                 raise ValueError(f"{name} must have shape ({d}, {d}), got {tuple(value.shape)}")

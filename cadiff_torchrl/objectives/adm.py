@@ -166,8 +166,8 @@ class ADMLoss(LossModule):
             return self._randint(low, top, n, device)
         k_low = self._randint(low, k_star, n, device)
         k_all = self._randint(low, top, n, device)
-        low = torch.rand(n, generator=self.generator, device=device) < self.low_step_fraction
-        return torch.where(low, k_low, k_all)
+        pick_low = torch.rand(n, generator=self.generator, device=device) < self.low_step_fraction
+        return torch.where(pick_low, k_low, k_all)
 
     def term_a_min_step(self) -> int:
         """The smallest step term A draws: ``k0``, or ``min(delta + 1, K)`` for ``"delta"``."""

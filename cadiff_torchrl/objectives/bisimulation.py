@@ -156,7 +156,7 @@ def samples_w2(first: Tensor, second: Tensor) -> Tensor:
     return diagonal_gaussian_w2(*_summary(first), *_summary(second))
 
 
-def _check_samples(name: str, value: Tensor | None, batch: torch.Size) -> Tensor:
+def _check_samples(name: NestedKey, value: Tensor | None, batch: torch.Size) -> Tensor:
     if value is None:
         raise KeyError(f"the input tensordict needs {name!r}")
     if value.dim() < 2 or value.shape[:-2] != batch:

@@ -1,0 +1,133 @@
+"""Break each core mechanism on purpose and check that a test goes red.
+
+    python tests/mutations.py            # every mutation (a few minutes)
+    python tests/mutations.py whitening  # the ones whose name contains "whitening"
+
+Each mutation replaces one source snippet, runs the tests that should catch it, and
+restores the file. A mutation that leaves its tests green is a gap in the suite: the
+script lists those and exits 1. (Not collected by pytest: the name has no ``test_``.)
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: name -> (file, original snippet, mutated snippet, pytest selectors)
+MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
+    "latent noise response is zero": (
+        "cadiff_torchrl/bisim/latent_noise.py",
+        "return encoder(window + bump) - encoder(window)",
+        "return 0.0 * (encoder(window + bump) - encoder(window))",
+        ["tests/test_latent_noise.py"],
+    ),
+    "padding rows perturbed": (
+        "cadiff_torchrl/bisim/latent_noise.py",
+        "bump[..., :obs_dim] = noise * obs_noise_std * valid",
+        "bump[..., :obs_dim] = noise * obs_noise_std",
+        ["tests/test_latent_noise.py"],
+    ),
+    "whitening never set": (
+        "recipes/agent.py",
+        "self.theta.set_whitening(w, w_inv)",
+        "pass",
+        [
+            "tests/test_recipe.py::test_before_update_sets_theta_delta_and_whitening_from_the_latent_noise"
+        ],
+    ),
+    "delta not re-estimated": (
+        "recipes/agent.py",
+        "self.theta.set_delta(sched.delta_for_std(min(std, top)))",
+        "pass",
+        [
+            "tests/test_recipe.py::test_before_update_sets_theta_delta_and_whitening_from_the_latent_noise"
+        ],
+    ),
+    "term A ignores delta": (
+        "cadiff_torchrl/objectives/adm.py",
+        "return min(self.denoiser.delta + 1, self.denoiser.schedule.num_steps)",
+        "return 1",
+        ["tests/test_adm_loss.py"],
+    ),
+    "W2 drops the std term": (
+        "cadiff_torchrl/objectives/bisimulation.py",
+        "return diagonal_gaussian_w2(*_summary(first), *_summary(second))",
+        "return diagonal_gaussian_w2(_summary(first)[0], 0 * _summary(first)[1], "
+        "_summary(second)[0], 0 * _summary(second)[1])",
+        ["tests/test_bisimulation_loss.py"],
+    ),
+    "pairwise target drops the reward": (
+        "cadiff_torchrl/objectives/bisimulation.py",
+        "return self.c_r * (reward - reward[perm]).abs().squeeze(-1) + self.c_s * w2",
+        "return self.c_s * w2",
+        ["tests/test_bisimulation_loss.py"],
+    ),
+    "conditional samples ignore the guidance": (
+        "cadiff_torchrl/objectives/bisimulation.py",
+        "guidance = torch.cat([state, action.to(state.dtype)], dim=-1).unsqueeze(-2)",
+        "guidance = torch.cat([0 * state, action.to(state.dtype)], dim=-1).unsqueeze(-2)",
+        ["tests/test_bisimulation_loss.py"],
+    ),
+    "DDIM ignores the x0 projection": (
+        "cadiff_torchrl/diffusion/samplers.py",
+        "            if project_x0 is not None:\n                x0 = project_x0(x0)",
+        "            if False:\n                x0 = project_x0(x0)",
+        ["tests/test_bisimulation_loss.py"],
+    ),
+    "zeta_grad=bisim leaves the critic on zeta": (
+        "recipes/agent.py",
+        'critic_state = s_hat_t if self.zeta_grad != "bisim" else s_hat_t.detach()',
+        "critic_state = s_hat_t",
+        ["tests/test_recipe.py::test_each_loss_reaches_exactly_its_table_parameters"],
+    ),
+    "paper bisimulation prediction detached": (
+        "recipes/agent.py",
+        'zeta_t = s_tilde_t if self.zeta_grad != "critic" else s_tilde_t.detach()',
+        "zeta_t = s_tilde_t.detach()",
+        ["tests/test_recipe.py::test_each_loss_reaches_exactly_its_table_parameters"],
+    ),
+    "evaluation compares the perturbed latent with itself": (
+        "recipes/diagnostics.py",
+        'add("hat", (s_hat - z_clean).pow(2).sum())',
+        'add("hat", (s_tilde - z_clean).pow(2).sum())',
+        [
+            "tests/test_recipe.py::test_evaluation_diagnostics_measure_denoising_against_the_clean_copies"
+        ],
+    ),
+}
+
+
+def run(name: str, path: str, old: str, new: str, tests: list[str]) -> bool:
+    """Apply one mutation; True when a test failed (the mutation was caught)."""
+    file = ROOT / path
+    source = file.read_text()
+    if source.count(old) != 1:
+        raise SystemExit(f"{name}: snippet not found exactly once in {path}")
+    file.write_text(source.replace(old, new))
+    try:
+        cmd = [sys.executable, "-m", "pytest", "-q", "-x", *tests]
+        result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    finally:
+        file.write_text(source)
+    return result.returncode != 0
+
+
+def main() -> None:
+    pattern = sys.argv[1] if len(sys.argv) > 1 else ""
+    survivors = []
+    for name, (path, old, new, tests) in MUTATIONS.items():
+        if pattern not in name:
+            continue
+        caught = run(name, path, old, new, tests)
+        print(f"{'caught  ' if caught else 'SURVIVED'} {name}", flush=True)
+        if not caught:
+            survivors.append(name)
+    if survivors:
+        raise SystemExit(f"{len(survivors)} mutation(s) survived: {survivors}")
+
+
+if __name__ == "__main__":
+    main()
