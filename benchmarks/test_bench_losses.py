@@ -25,6 +25,7 @@ from cadiff_torchrl import (
     DBCBisimulationLoss,
     GaussianTransitionModel,
     NoiseSchedule,
+    PairwiseBisimulationLoss,
     ResidualMLPScoreNet,
     keys,
     make_encoder,
@@ -54,12 +55,18 @@ def _batch(n: int) -> TensorDict:
         {
             keys.HISTORY: window,
             keys.OBSERVATION: torch.randn(n, LATENT),
-            keys.STATE_NOISY: torch.randn(n, LATENT),
+            keys.STATE_NOISY: torch.randn(n, LATENT, requires_grad=True),
             keys.STATE: torch.randn(n, LATENT),
             keys.PREV_STATE: torch.randn(n, LATENT),
             keys.PREV_ACTION: torch.rand(n, ACT) * 2 - 1,
             keys.ACTION: torch.rand(n, ACT) * 2 - 1,
             keys.REWARD: torch.randn(n, 1),
+            keys.REWARD_DENOISED: torch.randn(n, 1),
+            "target_state": torch.randn(n, 2, LATENT),
+            "predicted_state": torch.randn(n, 2, LATENT, requires_grad=True),
+            "target_reward": torch.randn(n, 2, 1),
+            "predicted_reward": torch.randn(n, 2, 1, requires_grad=True),
+            "next_state": torch.randn(n, 2, LATENT),
             keys.NEXT: {
                 keys.HISTORY: window,
                 keys.OBSERVATION: torch.randn(n, LATENT),
@@ -96,11 +103,11 @@ def _sac() -> SACLoss:
 def _losses():
     encoder = make_encoder(OBS, ACT, latent_dim=LATENT)
     theta = _denoiser(LATENT, keys.STATE_NOISY, keys.STATE)
-    phi = _denoiser(1, keys.REWARD, keys.REWARD_DENOISED)
     return {
         "sac": _sac(),
         "adm": ADMLoss(theta),
-        "bisim_m1": BisimulationLoss(encoder, theta, phi, c_r=0.5, c_s=0.495),
+        "bisim_paper": BisimulationLoss(c_r=0.005, c_s=0.99),  # on drawn samples (M = 2)
+        "bisim_pairwise": PairwiseBisimulationLoss(c_r=0.005, c_s=0.99),
         "dbc": DBCBisimulationLoss(
             encoder,
             GaussianTransitionModel(latent_dim=LATENT, action_dim=ACT),
@@ -117,7 +124,7 @@ def _total(out: TensorDict) -> torch.Tensor:
 @pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compile"])
 @pytest.mark.parametrize("backward", [False, True], ids=["fwd", "fwd_bwd"])
 @pytest.mark.parametrize("batch", BATCHES)
-@pytest.mark.parametrize("name", ["sac", "adm", "bisim_m1", "dbc"])
+@pytest.mark.parametrize("name", ["sac", "adm", "bisim_paper", "bisim_pairwise", "dbc"])
 def test_loss(benchmark, name, batch, backward, compiled):
     loss = _losses()[name]
     td = _batch(batch)

@@ -391,28 +391,18 @@ class Agent(nn.Module):
                 **_sample_diagnostics(samples, s_next),
             }
         # the paper's form: the same noise for target and prediction (common random numbers)
-        with torch.no_grad():
-            target = conditional_samples(self.theta, s_hat_t, action, noise, num_steps=steps)
-        inputs = {
-            "target_state": target,
-            "predicted_state": conditional_samples(
-                self.theta, zeta_t, action, noise, num_steps=steps
-            ),
-        }
+        inputs = {}
+        inputs["target_state"], inputs["predicted_state"] = _target_and_prediction(
+            self.theta, s_hat_t, zeta_t, action, noise, steps
+        )
         if self.phi is not None:
-            noise_r = self._noise(zeta_t, 1)
             reward = batch.get((keys.NEXT, keys.REWARD))
-            low, high = float(reward.min()), float(reward.max())
-            clip = functools.partial(torch.clamp, min=low, max=high)  # the batch's reward range
-            with torch.no_grad():
-                inputs["target_reward"] = conditional_samples(
-                    self.phi, s_hat_t, action, noise_r, num_steps=steps, project=clip
-                )
-            inputs["predicted_reward"] = conditional_samples(
-                self.phi, zeta_t, action, noise_r, num_steps=steps, project=clip
+            clip = functools.partial(torch.clamp, min=float(reward.min()), max=float(reward.max()))
+            inputs["target_reward"], inputs["predicted_reward"] = _target_and_prediction(
+                self.phi, s_hat_t, zeta_t, action, self._noise(zeta_t, 1), steps, project=clip
             )
         res = self.bisim_loss(_td(inputs, batch.batch_size))
-        return {**res.to_dict(), **_sample_diagnostics(target, s_next)}
+        return {**res.to_dict(), **_sample_diagnostics(inputs["target_state"], s_next)}
 
     def _denoising_diagnostics(self, td_t, reward, r_hat) -> dict[str, torch.Tensor]:
         """How much theta and phi change their inputs, and the deltas in use."""
@@ -464,6 +454,21 @@ class Agent(nn.Module):
 
 def _td(entries: dict, batch_size: torch.Size) -> TensorDict:
     return TensorDict(entries, batch_size=batch_size)
+
+
+def _target_and_prediction(denoiser, target_state, zeta_t, action, noise, steps, project=None):
+    """Conditional samples guided by ``(s_hat_t, a)`` (detached target) and ``(zeta(o_t), a)``
+    (the prediction, with its graph to zeta), in one batched sampler call per DDIM step."""
+    n = target_state.shape[0]
+    both = conditional_samples(
+        denoiser,
+        torch.cat([target_state.detach(), zeta_t]),
+        torch.cat([action, action]),
+        torch.cat([noise, noise]),
+        num_steps=steps,
+        project=project,
+    )
+    return both[:n].detach(), both[n:]
 
 
 def _sample_diagnostics(samples: torch.Tensor, latents: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -65,6 +65,12 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "return self.c_s * w2",
         ["tests/test_bisimulation_loss.py"],
     ),
+    "pairwise metric pulls every pair together": (
+        "cadiff_torchrl/objectives/bisimulation.py",
+        '"loss_bisim_pairwise": (distance - target).pow(2).mean(),',
+        '"loss_bisim_pairwise": distance.pow(2).mean(),',
+        ["-m", "slow", "tests/test_recipe.py::test_pairwise_form_alone_keeps_the_encoder_spread"],
+    ),
     "conditional samples ignore the guidance": (
         "cadiff_torchrl/objectives/bisimulation.py",
         "guidance = torch.cat([state, action.to(state.dtype)], dim=-1).unsqueeze(-2)",

@@ -286,3 +286,17 @@ def test_zeta_grad_settings_train_end_to_end(tmp_path, extra):
         assert "train/grad_zeta/loss_qvalue" not in grads and grads  # bisim alone trains zeta
     else:
         assert set(grads) == {"train/grad_zeta/loss_qvalue"}
+
+
+@pytest.mark.slow
+def test_pairwise_form_alone_keeps_the_encoder_spread(tmp_path):
+    """zeta_grad=bisim, bisim.form=pairwise: the metric alone trains zeta and it does not
+    collapse (SPEC §4: a constant zeta would make the paper's terms trivially zero)."""
+    from recipes.tables import _read_scalar
+
+    extra = ["zeta_grad=bisim", "bisim.form=pairwise", "collector.total_frames=1600"]
+    summary = main(tiny(tmp_path, "cadiff", *extra, "checkpoint.every_frames=400"))
+    assert summary["frames"] == 1600
+    curve = _read_scalar(next(tmp_path.rglob("train/encoded_std.csv")))
+    first, lowest = curve[0][1], min(v for _, v in curve)
+    assert lowest >= 0.5 * first, curve

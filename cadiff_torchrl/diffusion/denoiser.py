@@ -79,6 +79,8 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         torch.Size([8, 4])
     """
 
+    delta_step: Tensor
+
     def __init__(
         self,
         *,
