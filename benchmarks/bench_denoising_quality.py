@@ -64,12 +64,14 @@ def ema(x: Tensor, beta: float) -> Tensor:
     return out
 
 
-def train(net: nn.Module, *, std: float, asynchronous: bool, steps: int) -> tuple[object, float]:
+def train(
+    net: nn.Module, *, std: float, asynchronous: bool, steps: int, adm_options: dict | None = None
+) -> tuple[object, float]:
     gen = torch.Generator().manual_seed(1)
     den = AsyncDiffusionDenoiser(
         network=net, schedule=NoiseSchedule(), delta="auto", noise_std=std, num_sampling_steps=2
     )
-    loss_fn = ADMLoss(den, asynchronous=asynchronous, generator=gen)
+    loss_fn = ADMLoss(den, asynchronous=asynchronous, generator=gen, **(adm_options or {}))
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
     start = time.perf_counter()
     for _ in range(steps):
@@ -103,7 +105,7 @@ def update_flops(den) -> int:
     return counter.get_total_flops()
 
 
-def quality_table(steps: int) -> None:
+def quality_table(steps: int, adm_options: dict | None = None) -> None:
     print(
         f"\nratio = MSE(denoised, clean) / MSE(perturbed, clean); {steps} training steps, "
         "batch 256, Adam 1e-3, DDIM 2 steps from delta=auto"
@@ -130,7 +132,8 @@ def quality_table(steps: int) -> None:
             ("ADM U-Net (8, 16)", lambda: UNet1DScoreNet(x_dim=X_DIM, guidance_dim=G_DIM), True),
         ):
             torch.manual_seed(0)
-            den, secs = train(make(), std=std, asynchronous=asyn, steps=steps)
+            options = adm_options if asyn else None  # the DMBP row keeps the plain objective
+            den, secs = train(make(), std=std, asynchronous=asyn, steps=steps, adm_options=options)
             rows.setdefault(name, []).append(f"{denoised_ratio(den, test, base):10.3f}")
             rows.setdefault(name + " s", []).append(f"{secs:.0f}")
     for name, vals in rows.items():
@@ -213,10 +216,15 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=600)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--sizes", action="store_true", help="also run the size/steps/delta sweeps")
+    parser.add_argument("--k0", default="1", help='ADMLoss k0: an int or "delta"')
+    parser.add_argument("--low-step-fraction", type=float, default=0.0)
     args = parser.parse_args()
+    k0 = args.k0 if args.k0 == "delta" else int(args.k0)
+    adm_options = {"k0": k0, "low_step_fraction": args.low_step_fraction}
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, threads={torch.get_num_threads()}, x_dim={X_DIM}")
-    quality_table(args.steps)
+    print(f"ADM options: {adm_options}")
+    quality_table(args.steps, adm_options)
     if args.sizes:
         size_sweep(args.steps)
         delta_sweep(args.steps)

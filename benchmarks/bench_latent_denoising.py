@@ -45,19 +45,19 @@ from recipes.sac_cadiff import Trainer
 
 #: variant -> ADM settings (whiten: ridge or None; delta_scale multiplies the auto delta's std)
 VARIANTS: dict[str, dict] = {
-    "default": dict(whiten=0.1, k0="delta", sampling=2),  # the recipe's defaults
-    "iso": dict(whiten=None, k0="delta", sampling=2),  # no whitening
-    "k0_1": dict(whiten=0.1, k0=1, sampling=2),  # term A on every step (paper)
-    "iso_k0_1": dict(whiten=None, k0=1, sampling=2),  # the first implementation's choices
+    "default": dict(whiten=0.1, k0=1, sampling=2),  # the recipe's defaults
+    "iso": dict(whiten=None, k0=1, sampling=2),  # no whitening: the first implementation
+    "above_delta": dict(whiten=0.1, k0="delta", sampling=2),  # term A only on k > delta
+    "iso_above_delta": dict(whiten=None, k0="delta", sampling=2),
     "low_half": dict(whiten=0.1, k0=1, sampling=2, low_step_fraction=0.5),
-    "s1": dict(whiten=0.1, k0="delta", sampling=1),
-    "s4": dict(whiten=0.1, k0="delta", sampling=4),
-    "w1": dict(whiten=0.1, k0="delta", sampling=2, guidance_weight=1.0),
-    "delta_x0.6": dict(whiten=0.1, k0="delta", sampling=2, delta_scale=0.6),
-    "delta_x1.5": dict(whiten=0.1, k0="delta", sampling=2, delta_scale=1.5),
-    "ridge1": dict(whiten=1.0, k0="delta", sampling=2),
-    "ridge0.01": dict(whiten=0.01, k0="delta", sampling=2),
-    "hidden128": dict(whiten=0.1, k0="delta", sampling=2, hidden=128),
+    "hidden128": dict(whiten=0.1, k0=1, sampling=2, hidden=128),
+    # measured with term A above delta ("ad_"): docs/diffusion.md
+    "ad_s1": dict(whiten=0.1, k0="delta", sampling=1),
+    "ad_s4": dict(whiten=0.1, k0="delta", sampling=4),
+    "ad_w1": dict(whiten=0.1, k0="delta", sampling=2, guidance_weight=1.0),
+    "ad_delta_x0.6": dict(whiten=0.1, k0="delta", sampling=2, delta_scale=0.6),
+    "ad_ridge0.01": dict(whiten=0.01, k0="delta", sampling=2),
+    "ad_hidden128": dict(whiten=0.1, k0="delta", sampling=2, hidden=128),
 }
 
 
@@ -174,7 +174,7 @@ def main() -> None:
     parser.add_argument("run", type=Path, help="a run folder with checkpoint.pt and config.yaml")
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--episodes", type=int, default=8)
-    parser.add_argument("--variants", default="default,iso,k0_1,iso_k0_1")
+    parser.add_argument("--variants", default="default,iso,above_delta,iso_above_delta")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     torch.set_num_threads(1)

@@ -59,7 +59,7 @@ class ADMConfig:
     sampling_steps: int = 2  # DDIM steps on the acting/update path
     network: str = "mlp"  # "mlp" or "unet" score network
     hidden: int = 64  # score network width (docs/diffusion.md: best quality per FLOP)
-    k0: Any = "delta"  # term A's lowest step: "delta" (delta + 1) or an int (paper: 1)
+    k0: Any = 1  # term A's lowest step: an int (paper: 1) or "delta" (delta + 1)
     low_step_fraction: float = 0.0  # share of term A's steps on k0..k* (needs an int k0)
     guidance_weight: float = 0.0  # classifier-free guidance weight w at sampling
     noise_every: int = 10  # updates between two latent-noise estimates (delta=auto)

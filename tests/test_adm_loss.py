@@ -235,9 +235,9 @@ def _steps_of(loss: ADMLoss, n: int = 40_000) -> torch.Tensor:
     return loss.term_a_steps(n, torch.device("cpu"))
 
 
-def test_term_a_starts_above_delta_by_default_and_follows_a_new_delta():
+def test_term_a_can_start_above_delta_and_follows_a_new_delta():
     den = _denoiser(delta=12)
-    loss = ADMLoss(den, generator=torch.Generator().manual_seed(0))
+    loss = ADMLoss(den, k0="delta", generator=torch.Generator().manual_seed(0))
     k = _steps_of(loss)
     assert int(k.min()) == 13 and int(k.max()) == 500
     den.set_delta(40)

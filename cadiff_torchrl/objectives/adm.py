@@ -55,13 +55,13 @@ class ADMLoss(LossModule):
             ``in_keys`` give the default keys (x = ``in_keys[0]``, guidance = the rest)
             and its ``delta``, ``data_std`` and schedule define ``x^delta``.
         asynchronous: both terms (CaDiff) or the plain objective (DMBP baseline).
-        k0: early-stopping step, term A draws ``k ~ U{k0..K}``; ``"delta"`` (default) is
-            ``delta + 1``, re-read at every call. Term A's target is built from the
-            network's own estimate ``x_hat^0``; on the steps ``k <= delta`` it then only
-            asks the network to agree with itself, and on Pendulum-P latents (and the
-            synthetic benchmark) that self-reference sharpened the denoiser step by step
-            until it made latents worse than the input (docs/diffusion.md). Above
-            ``delta`` both terms carry the perturbed data's information.
+        k0: early-stopping step, term A draws ``k ~ U{k0..K}`` (default 1, the paper);
+            ``"delta"`` is ``delta + 1``, re-read at every call. Term A's target is built
+            from the network's own estimate ``x_hat^0``, so on the steps ``k <= delta`` it
+            asks the network to agree with itself: on *unwhitened* Pendulum-P latents that
+            self-reference made the denoiser worse the longer it trained, and ``"delta"``
+            avoided it; with whitening both settings do about as well there, and on the
+            synthetic manifold ``k0 = 1`` is clearly better (docs/diffusion.md).
         guidance_dropout: probability of replacing the guidance by the null token.
         low_step_fraction: share of term A's steps drawn from the steps the reverse chain
             visits, ``U{k0..max(k0, k*)}`` (``k*`` the denoiser's start step); the rest are
@@ -108,7 +108,7 @@ class ADMLoss(LossModule):
         denoiser: AsyncDiffusionDenoiser,
         *,
         asynchronous: bool = True,
-        k0: int | Literal["delta"] = "delta",
+        k0: int | Literal["delta"] = 1,
         guidance_dropout: float = 0.5,
         low_step_fraction: float = 0.0,
         generator: torch.Generator | None = None,
