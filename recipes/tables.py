@@ -7,8 +7,8 @@ Reads every ``<run>/config.yaml`` and ``<run>/scalars/eval/return_clean.csv`` (C
 logger). Table 1: clean return per task x variant (mean ± std over seeds), final and
 averaged over the run's evaluations. Table 2: the mechanism diagnostics (docs/recipe.md).
 Table 3 (paper Table III): CaDiff's final clean return per task, noise scale x delta.
-A variant's label names a non-default bisimulation form or ``zeta_grad``
-(``cadiff[pairwise]``, ``cadiff[zeta_grad=bisim]``).
+A variant's label names a non-default bisimulation form, ``zeta_grad`` or ``adm.k0``
+(``cadiff[pairwise]``, ``cadiff[zeta_grad=bisim]``, ``cadiff[k0=delta]``).
 """
 
 from __future__ import annotations
@@ -55,6 +55,9 @@ def variant_label(cfg) -> str:
     zeta_grad = OmegaConf.select(cfg, "zeta_grad", default="both")
     if zeta_grad != "both":
         extra.append(f"zeta_grad={zeta_grad}")
+    k0 = OmegaConf.select(cfg, "adm.k0", default=1)
+    if k0 != 1 and cfg.variant not in ("sac", "sac_encoder", "dbc"):
+        extra.append(f"k0={k0}")
     return cfg.variant + (f"[{','.join(extra)}]" if extra else "")
 
 

@@ -33,3 +33,12 @@ def test_tables_average_final_returns_over_seeds(tmp_path):
     grid = delta_table(runs)
     assert grid.splitlines()[0] == "| task | 2 | 5 |"
     assert "-400.0 ± 141.4 (n=2)" in grid and "-200.0 (n=1)" in grid
+
+
+def test_labels_name_non_default_form_zeta_grad_and_k0():
+    from recipes.tables import variant_label
+
+    assert variant_label(make_config("pendulum", ["variant=cadiff"])) == "cadiff"
+    cfg = make_config("pendulum", ["bisim.form=pairwise", "zeta_grad=bisim", "adm.k0=delta"])
+    assert variant_label(cfg) == "cadiff[pairwise,zeta_grad=bisim,k0=delta]"
+    assert variant_label(make_config("pendulum", ["variant=sac", "bisim.form=pairwise"])) == "sac"
