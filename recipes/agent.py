@@ -20,6 +20,7 @@ from __future__ import annotations
 import copy
 import functools
 from contextlib import nullcontext
+from typing import cast
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -27,7 +28,7 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequ
 from torch import nn
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.modules.distributions import NormalParamExtractor
-from torchrl.objectives import SACLoss
+from torchrl.objectives import LossModule, SACLoss
 
 from cadiff_torchrl import (
     ADMLoss,
@@ -99,7 +100,7 @@ class Agent(nn.Module):
         self.adm_state_loss = self._adm_loss(self.theta)
         self.adm_reward_loss = self._adm_loss(self.phi)
         self.bisim_loss = self._make_bisim_loss(cfg)
-        self.encoder_target: nn.Module | None = None
+        self.encoder_target: TensorDictModuleBase | None = None
         if self.parts.bisim == "pairwise":
             assert self.encoder is not None
             self.encoder_target = copy.deepcopy(self.encoder).requires_grad_(False)
@@ -191,7 +192,7 @@ class Agent(nn.Module):
             low_step_fraction=self.cfg.adm.low_step_fraction,
         )
 
-    def _make_bisim_loss(self, cfg) -> nn.Module | None:
+    def _make_bisim_loss(self, cfg) -> LossModule | None:
         gamma = cfg.optim.gamma
         if self.parts.bisim == "paper":
             return BisimulationLoss(
@@ -250,7 +251,7 @@ class Agent(nn.Module):
             return
         assert self.encoder is not None and self.theta is not None
         std = self.noise_estimator.update(
-            self.encoder.module, batch.get(keys.HISTORY), obs_dim=self.obs_dim
+            cast(nn.Module, self.encoder.module), batch.get(keys.HISTORY), obs_dim=self.obs_dim
         )
         if self.theta.whitened:
             w, w_inv, std = self.noise_estimator.whitening(self.cfg.adm.whiten_reg)
@@ -265,7 +266,7 @@ class Agent(nn.Module):
         if self.encoder_target is None:
             return
         assert self.encoder is not None
-        target = list(self.encoder_target.parameters())
+        target: list[torch.Tensor] = list(self.encoder_target.parameters())
         online = [p.detach() for p in self.encoder.parameters()]
         torch._foreach_lerp_(target, online, self.cfg.bisim.target_tau)
 
@@ -363,6 +364,7 @@ class Agent(nn.Module):
     def _bisim(self, batch, td_next, s_hat_t, zeta_t, r_hat) -> dict[str, torch.Tensor]:
         """The bisimulation loss entries and their diagnostics."""
         action, steps = batch.get(keys.ACTION), self.cfg.bisim.generation_steps
+        assert self.bisim_loss is not None and self.encoder is not None
         if self.parts.bisim == "dbc":
             td = batch.select(*self.bisim_loss.in_keys)
             td.set(keys.STATE_NOISY, zeta_t)  # DBC reuses both encodings (not run again)
