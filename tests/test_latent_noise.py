@@ -101,3 +101,10 @@ def test_estimator_state_survives_a_state_dict_round_trip():
 def test_bad_arguments_raise(kwargs, match):
     with pytest.raises(ValueError, match=match):
         LatentNoiseEstimator(**kwargs)
+
+
+def test_an_encoder_that_ignores_the_observations_gives_identity_whitening():
+    est = LatentNoiseEstimator(latent_dim=D, obs_noise_std=0.1)
+    est.update(lambda w: torch.zeros(*w.shape[:-2], D), _windows(64), obs_dim=OBS)
+    w, w_inv, std_u = est.whitening(reg=0.1)
+    assert std_u == 0.0 and torch.equal(w, torch.eye(D)) and torch.equal(w_inv, torch.eye(D))

@@ -147,6 +147,9 @@ class LatentNoiseEstimator(nn.Module):
         cov = self.noise_cov.double()
         d = cov.shape[0]
         sigma2 = cov.trace() / d
+        if not float(sigma2) > 0:  # no noise reaches the latent (or no estimate yet)
+            eye = torch.eye(d).to(self.noise_cov)
+            return eye, eye.clone(), 0.0
         eig, vec = torch.linalg.eigh(cov + reg * sigma2 * torch.eye(d, dtype=cov.dtype))
         scale = (sigma2 * (1.0 + reg) / eig.clamp_min(1e-300)).sqrt()
         w = vec @ torch.diag(scale) @ vec.T
