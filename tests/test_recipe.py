@@ -244,7 +244,7 @@ def test_training_stops_on_a_non_finite_loss(tmp_path):
 
 
 def test_before_update_sets_theta_delta_and_whitening_from_the_latent_noise(tmp_path):
-    agent, batch = _agent_and_batch("cadiff", tmp_path)
+    agent, _ = _agent_and_batch("cadiff", tmp_path)
     est, theta = agent.noise_estimator, agent.theta
     assert est is not None and theta.whitened and est.noise_std > 0
     w, w_inv, std_u = est.whitening(agent.cfg.adm.whiten_reg)
@@ -265,7 +265,7 @@ def test_evaluation_diagnostics_measure_denoising_against_the_clean_copies(tmp_p
     with torch.no_grad():
         episode = env.rollout(30, agent.policy(), break_when_any_done=True)
     quality = denoising_quality(agent, [episode], reward_scale=3.0, history=cfg.network.history)
-    assert quality["latent_noise_true"] > 0 and 0 < quality["eps_mse_at_delta"]
+    assert quality["latent_noise_true"] > 0 and quality["eps_mse_at_delta"] > 0
     assert quality["latent_mse_ratio"] != pytest.approx(1.0)  # theta changes the latent
     agent.theta.set_delta(0)  # the identity: exactly the perturbed latent's error
     with torch.no_grad():
