@@ -162,7 +162,7 @@ class ADMLoss(LossModule):
         ``U{k0..K}`` (SPEC §2 "Where training mass goes")."""
         top, k_star = self.denoiser.schedule.num_steps, self.denoiser.start_step
         low = self.term_a_min_step()
-        if k_star < low:  # no visited step above k0 (k0="delta", or delta = 0)
+        if self.low_step_fraction == 0.0 or k_star < low:  # the paper's uniform draw
             return self._randint(low, top, n, device)
         k_low = self._randint(low, k_star, n, device)
         k_all = self._randint(low, top, n, device)
