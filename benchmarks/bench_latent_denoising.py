@@ -38,6 +38,7 @@ from cadiff_torchrl import (
     ResidualMLPScoreNet,
     history_from_trajectory,
     keys,
+    latent_noise_response,
 )
 from recipes.builders import build_env
 from recipes.config import Config
@@ -58,7 +59,37 @@ VARIANTS: dict[str, dict] = {
     "ad_delta_x0.6": dict(whiten=0.1, k0="delta", sampling=2, delta_scale=0.6),
     "ad_ridge0.01": dict(whiten=0.01, k0="delta", sampling=2),
     "ad_hidden128": dict(whiten=0.1, k0="delta", sampling=2, hidden=128),
+    # one-call posterior mean from term B's score ("tw_"): docs/diffusion.md
+    "tw_a": dict(whiten=0.1, k0=1, sampler="tweedie"),  # term A kept
+    "tw_b": dict(whiten=0.1, k0=1, sampler="tweedie", term_a_weight=0.0),
+    "tw_a_o10": dict(whiten=0.1, k0=1, sampler="tweedie", offset=10),
+    "tw_a_o20": dict(whiten=0.1, k0=1, sampler="tweedie", offset=20),
+    "tw_a_o40": dict(whiten=0.1, k0=1, sampler="tweedie", offset=40),
+    "tw_b_o20": dict(whiten=0.1, k0=1, sampler="tweedie", term_a_weight=0.0, offset=20),
+    # unconditional (w = -1: the null-token branch alone; the guidance shares the noise)
+    "uncond": dict(whiten=0.1, k0=1, sampling=2, guidance_weight=-1.0),
+    "ad_s1_uncond": dict(whiten=0.1, k0="delta", sampling=1, guidance_weight=-1.0),
+    "tw_b_uncond": dict(
+        whiten=0.1, k0=1, sampler="tweedie", term_a_weight=0.0, guidance_weight=-1.0
+    ),
+    "tw_a_uncond": dict(whiten=0.1, k0=1, sampler="tweedie", guidance_weight=-1.0),
 }
+
+
+def adm_options(spec: dict) -> tuple[dict, dict]:
+    """(denoiser kwargs, ADMLoss kwargs) of a variant spec."""
+    den = dict(
+        sampler=spec.get("sampler", "ddim"),
+        num_sampling_steps=spec.get("sampling", 2),
+        score_offset=spec.get("offset", 1),
+        guidance_weight=spec.get("guidance_weight", 0.0),
+    )
+    loss = dict(
+        k0=spec["k0"],
+        low_step_fraction=spec.get("low_step_fraction", 0.0),
+        term_a_weight=spec.get("term_a_weight", 1.0),
+    )
+    return den, loss
 
 
 def load(run: Path) -> Trainer:
@@ -73,8 +104,11 @@ def load(run: Path) -> Trainer:
 def held_out(trainer: Trainer, episodes: int) -> dict[str, torch.Tensor]:
     """Latents of deterministic episodes on an unseen env seed: perturbed, clean, guidance."""
     agent, cfg = trainer.agent, trainer.cfg
-    env = build_env(cfg, trainer.norm, seed=12345, state_dim=agent.state_dim, action_dim=1)
-    parts: dict[str, list[torch.Tensor]] = {"tilde": [], "clean": [], "prev": [], "action": []}
+    env = build_env(
+        cfg, trainer.norm, seed=12345, state_dim=agent.state_dim, action_dim=agent.action_dim
+    )
+    names = ("tilde", "clean", "prev", "action", "next_action", "reward", "reward_clean", "window")
+    parts: dict[str, list[torch.Tensor]] = {k: [] for k in names}
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(episodes):
             td = env.rollout(cfg.eval.max_steps, agent.policy(), break_when_any_done=True)
@@ -88,8 +122,43 @@ def held_out(trainer: Trainer, episodes: int) -> dict[str, torch.Tensor]:
             parts["clean"].append(agent.encoder.module(clean))
             parts["prev"].append(torch.cat([torch.zeros_like(tilde[:1]), tilde[:-1]]))
             parts["action"].append(td[keys.PREV_ACTION])
+            parts["next_action"].append(td[keys.ACTION])
+            parts["window"].append(td[keys.HISTORY])
+            parts["reward"].append(td[keys.NEXT, keys.REWARD])
+            parts["reward_clean"].append(td[keys.NEXT, keys.REWARD_CLEAN])
     env.close()
-    return {k: torch.cat(v) for k, v in parts.items()}
+    out = {k: torch.cat(v) for k, v in parts.items()}
+    out["reward_clean"] = out["reward_clean"] / trainer.norm.reward_scale  # normalised units
+    return out
+
+
+def supervised_oracle(inputs: torch.Tensor, target: torch.Tensor, base: torch.Tensor, steps: int):
+    """Held-out MSE ratio of an MLP trained *with clean targets* on the first 3/4 of the
+    rows and scored on the last 1/4: what a denoiser with these inputs can reach, at best
+    (up to capacity and data), against ``base`` (the undenoised per-row squared error)."""
+    n = inputs.shape[0]
+    cut = (3 * n) // 4
+    mu, sd = inputs[:cut].mean(0), inputs[:cut].std(0).clamp_min(1e-6)
+    x = (inputs - mu) / sd
+    net = nn.Sequential(
+        nn.Linear(x.shape[-1], 256),
+        nn.SiLU(),
+        nn.Linear(256, 256),
+        nn.SiLU(),
+        nn.Linear(256, target.shape[-1]),
+    )
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    best = float("inf")
+    for step in range(1, steps + 1):
+        idx = torch.randint(0, cut, (256,))
+        opt.zero_grad()
+        (net(x[idx]) - target[idx]).pow(2).mean().backward()
+        opt.step()
+        if step % 250 == 0:
+            with torch.no_grad():
+                err = (net(x[cut:]) - target[cut:]).pow(2).mean() / base[cut:].mean()
+            best = min(best, float(err))
+    return best
 
 
 def report_noise(trainer: Trainer, data: dict[str, torch.Tensor]) -> None:
@@ -108,6 +177,17 @@ def report_noise(trainer: Trainer, data: dict[str, torch.Tensor]) -> None:
     )
     shift = (noise[1:] * noise[:-1]).sum(-1) / (noise[1:].norm(dim=-1) * noise[:-1].norm(dim=-1))
     print(f"cosine of the noise at t and t+1 {shift.mean():.3f}")
+    # a bias, not zero-mean noise: the part of s_tilde - zeta(clean) that the clean latent
+    # predicts (the encoder never saw clean windows); no denoiser of s_tilde alone removes it
+    c1 = torch.cat([data["clean"], torch.ones_like(data["clean"][:, :1])], -1)
+    cut = (3 * len(c1)) // 4  # fit on the first 3/4 of the rows, score on the rest
+    fitted = c1[cut:] @ torch.linalg.lstsq(c1[:cut], noise[:cut]).solution
+    explained = 1 - (noise[cut:] - fitted).pow(2).sum() / noise[cut:].pow(2).sum()
+    mean_share = noise.mean(0).pow(2).sum() / noise.pow(2).sum(-1).mean()
+    print(
+        f"{len(c1)} held-out rows; noise mean's share of its energy {mean_share:.3f}; share "
+        f"of the noise a linear function of zeta(clean) explains (held-out 1/4) {explained:.3f}"
+    )
     x = torch.cat(
         [data["tilde"], data["prev"], data["action"], torch.ones_like(data["action"])], -1
     )
@@ -116,8 +196,29 @@ def report_noise(trainer: Trainer, data: dict[str, torch.Tensor]) -> None:
     print(f"supervised linear denoiser (in-sample) MSE ratio {ratio:.3f}")
 
 
+def report_oracles(data: dict[str, torch.Tensor], steps: int) -> None:
+    """Held-out supervised MLPs (clean targets): theta's and phi's inputs -> clean value."""
+    base = (data["tilde"] - data["clean"]).pow(2).mean(-1)
+    x = torch.cat([data["tilde"], data["prev"], data["action"]], -1)
+    print(
+        f"supervised MLP oracle, latent (held-out 1/4) MSE ratio "
+        f"{supervised_oracle(x, data['clean'], base, steps):.3f}",
+        flush=True,
+    )
+    base_r = (data["reward"] - data["reward_clean"]).pow(2).mean(-1)
+    xr = torch.cat([data["reward"], data["tilde"], data["next_action"]], -1)
+    print(
+        f"supervised MLP oracle, reward (held-out 1/4) MSE ratio "
+        f"{supervised_oracle(xr, data['reward_clean'], base_r, steps):.3f}; "
+        f"without the noisy reward "
+        f"{supervised_oracle(xr[:, 1:], data['reward_clean'], base_r, steps):.3f}",
+        flush=True,
+    )
+
+
 def train_variant(trainer: Trainer, data, name: str, steps: int, seed: int) -> None:
     spec, agent = VARIANTS[name], trainer.agent
+    den_kwargs, loss_kwargs = adm_options(spec)
     torch.manual_seed(seed)
     d = agent.state_dim
     est = LatentNoiseEstimator(
@@ -133,18 +234,19 @@ def train_variant(trainer: Trainer, data, name: str, steps: int, seed: int) -> N
     delta = schedule.delta_for_std(std * spec.get("delta_scale", 1.0))
     den = AsyncDiffusionDenoiser(
         network=ResidualMLPScoreNet(
-            x_dim=d, guidance_dim=d + 1, hidden_dim=spec.get("hidden", trainer.cfg.adm.hidden)
+            x_dim=d,
+            guidance_dim=d + agent.action_dim,
+            hidden_dim=spec.get("hidden", trainer.cfg.adm.hidden),
         ),
         schedule=schedule,
         delta=delta,
-        num_sampling_steps=spec["sampling"],
-        guidance_weight=spec.get("guidance_weight", 0.0),
         project=nn.LayerNorm(d, elementwise_affine=False),
         whiten=w is not None,
+        **den_kwargs,
     )
     if w is not None:
         den.set_whitening(w, w_inv)
-    loss = ADMLoss(den, k0=spec["k0"], low_step_fraction=spec.get("low_step_fraction", 0.0))
+    loss = ADMLoss(den, **loss_kwargs)
     opt = torch.optim.Adam(den.network.parameters(), lr=trainer.cfg.optim.lr)
     base = (data["tilde"] - data["clean"]).pow(2).mean()
     guidance = torch.cat([data["prev"], data["action"]], -1)
@@ -169,12 +271,125 @@ def train_variant(trainer: Trainer, data, name: str, steps: int, seed: int) -> N
     print(f"{name:>11} (delta {delta}): M1 ratio after " + ", ".join(ratios), flush=True)
 
 
+def train_noisier2noise(trainer: Trainer, data, steps: int, seed: int, draws: int = 8) -> None:
+    """Not ADM: a denoiser trained on re-perturbed pairs (Noisier2Noise, Moran et al. 2020).
+
+    Input ``zeta(h + sigma eps)`` (the observed window perturbed once more with the known
+    observation-noise std), target ``zeta(h)``, guidance (previous latent, action); no clean
+    data. At test ``x_hat = mean over draws of 2 g(zeta(h + sigma eps)) - zeta(h + sigma eps)``
+    (the correction for equal extra noise); also printed: ``g(zeta(h))`` applied directly."""
+    agent = trainer.agent
+    torch.manual_seed(seed)
+    enc = agent.encoder.module
+    sigma = agent.noise_estimator.obs_noise_std
+    d, obs_dim = agent.state_dim, agent.obs_dim
+    net = nn.Sequential(
+        nn.Linear(2 * d + agent.action_dim, 256),
+        nn.SiLU(),
+        nn.Linear(256, 256),
+        nn.SiLU(),
+        nn.Linear(256, d),
+    )
+    opt = torch.optim.Adam(net.parameters(), lr=trainer.cfg.optim.lr)
+
+    def g(z, guide):
+        return z + net(torch.cat([z, guide], -1))
+
+    def perturbed(window):
+        noise = torch.randn(*window.shape[:-1], obs_dim)
+        return latent_noise_response(enc, window, sigma, noise) + enc(window)
+
+    base = (data["tilde"] - data["clean"]).pow(2).mean()
+    guide_test = torch.cat([data["prev"], data["action"]], -1)
+    out = []
+    for step in range(1, steps + 1):
+        b = trainer.buffer.sample(256)
+        with torch.no_grad():
+            y = enc(b[keys.NEXT, keys.HISTORY])
+            z = perturbed(b[keys.NEXT, keys.HISTORY])
+            guide = torch.cat([enc(b[keys.HISTORY]), b[keys.ACTION]], -1)
+        opt.zero_grad()
+        (g(z, guide) - y).pow(2).mean().backward()
+        opt.step()
+        if step % max(1, steps // 4) == 0:
+            with torch.no_grad():
+                direct = g(data["tilde"], guide_test)
+                zs = [perturbed(data["window"]) for _ in range(draws)]
+                corrected = torch.stack([2 * g(z, guide_test) - z for z in zs]).mean(0)
+            r1 = (direct - data["clean"]).pow(2).mean() / base
+            r2 = (corrected - data["clean"]).pow(2).mean() / base
+            out.append(f"{step}: direct {r1:.3f} corrected {r2:.3f}")
+    print("noisier2noise: M1 ratio after " + ", ".join(out), flush=True)
+
+
+#: reward variant -> ADM settings for a fresh phi (delta from the known reward noise)
+REWARD_VARIANTS: dict[str, dict] = {
+    "r_default": dict(k0=1, sampling=2),  # the recipe's defaults
+    "r_s1": dict(k0=1, sampling=1),
+    "r_above_delta": dict(k0="delta", sampling=1),
+    "r_hidden128": dict(k0=1, sampling=1, hidden=128),
+    "r_tw_a": dict(k0=1, sampler="tweedie"),
+    "r_tw_b": dict(k0=1, sampler="tweedie", term_a_weight=0.0),
+    "r_tw_a_o10": dict(k0=1, sampler="tweedie", offset=10),
+    "r_tw_a_o20": dict(k0=1, sampler="tweedie", offset=20),
+}
+
+
+def train_reward_variant(trainer: Trainer, data, name: str, steps: int, seed: int) -> None:
+    """A fresh phi trained by ``ADMLoss`` on the buffer's rewards, guided by the frozen
+    encoder's latent and the action; M2 ratio on the held-out episodes."""
+    spec, agent, cfg = REWARD_VARIANTS[name], trainer.agent, trainer.cfg
+    den_kwargs, loss_kwargs = adm_options(spec)
+    torch.manual_seed(seed)
+    schedule = NoiseSchedule(num_steps=cfg.adm.num_steps)
+    delta = schedule.delta_for_std(cfg.env.reward_noise / trainer.norm.reward_scale)
+    den = AsyncDiffusionDenoiser(
+        network=ResidualMLPScoreNet(
+            x_dim=1,
+            guidance_dim=agent.state_dim + agent.action_dim,
+            hidden_dim=spec.get("hidden", cfg.adm.hidden),
+        ),
+        schedule=schedule,
+        in_key=keys.REWARD,
+        delta=delta,
+        **den_kwargs,
+    )
+    loss = ADMLoss(den, **loss_kwargs)
+    opt = torch.optim.Adam(den.network.parameters(), lr=cfg.optim.lr)
+    base = (data["reward"] - data["reward_clean"]).pow(2).mean()
+    guidance = torch.cat([data["tilde"], data["next_action"]], -1)
+    ratios = []
+    for step in range(1, steps + 1):
+        b = trainer.buffer.sample(256)
+        with torch.no_grad():
+            z = agent.encoder.module(b[keys.HISTORY])
+        td = TensorDict(
+            {
+                keys.REWARD: b[keys.NEXT, keys.REWARD],
+                keys.PREV_STATE: z,
+                keys.PREV_ACTION: b[keys.ACTION],
+            },
+            [256],
+        )
+        opt.zero_grad()
+        loss(td)["loss_adm"].backward()
+        opt.step()
+        if step % max(1, steps // 4) == 0:
+            with torch.no_grad():
+                out = den.denoise(data["reward"], guidance)
+            ratios.append(f"{step}: {(out - data['reward_clean']).pow(2).mean() / base:.3f}")
+    print(f"{name:>11} (delta {delta}): M2 ratio after " + ", ".join(ratios), flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path, help="a run folder with checkpoint.pt and config.yaml")
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--episodes", type=int, default=8)
     parser.add_argument("--variants", default="default,iso,above_delta,iso_above_delta")
+    parser.add_argument("--reward-variants", default="", help=f"from {sorted(REWARD_VARIANTS)}")
+    parser.add_argument("--oracle-steps", type=int, default=0, help="0: skip the oracles")
+    parser.add_argument("--noisier2noise", action="store_true")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -183,7 +398,17 @@ def main() -> None:
         raise SystemExit("the run's agent has no latent theta with delta=auto")
     data = held_out(trainer, args.episodes)
     report_noise(trainer, data)
-    for name in args.variants.split(","):
+    if args.noisier2noise:
+        train_noisier2noise(trainer, data, args.steps, args.seed)
+    if args.oracle_steps:
+        report_oracles(data, args.oracle_steps)
+    for name in filter(None, args.reward_variants.split(",")):
+        if name not in REWARD_VARIANTS:
+            raise SystemExit(
+                f"unknown reward variant {name!r}; choose from {sorted(REWARD_VARIANTS)}"
+            )
+        train_reward_variant(trainer, data, name, args.steps, args.seed)
+    for name in filter(None, args.variants.split(",")):
         if name not in VARIANTS:
             raise SystemExit(f"unknown variant {name!r}; choose from {sorted(VARIANTS)}")
         train_variant(trainer, data, name, args.steps, args.seed)

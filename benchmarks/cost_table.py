@@ -228,7 +228,9 @@ def header(args, cfg) -> dict[str, str | int]:
         "encoder": f"GRU {cfg.network.encoder_hidden}, window {cfg.network.history}, "
         f"latent {cfg.network.latent_dim}",
         "ADM": f"{cfg.adm.network} hidden {cfg.adm.hidden}, K {cfg.adm.num_steps}, "
-        f"delta {cfg.adm.delta}, {cfg.adm.sampling_steps} DDIM steps",
+        f"delta {cfg.adm.delta}, sampler {cfg.adm.sampler} "
+        f"({cfg.adm.sampling_steps} DDIM steps if ddim), "
+        f"{cfg.bisim.generation_steps} generation steps",
         "bisimulation samples M": cfg.bisim.num_samples,
         "compile": str(args.compile),
         "timing": f"median of {args.updates} updates, best of {args.repeats} interleaved rounds",

@@ -138,6 +138,7 @@ class Agent(nn.Module):
             guidance_keys=(keys.PREV_STATE, keys.PREV_ACTION),
             out_key=out_key,
             delta=delta,
+            sampler=adm.sampler,
             num_sampling_steps=adm.sampling_steps,
             guidance_weight=adm.guidance_weight,
             project=project,
@@ -190,6 +191,7 @@ class Agent(nn.Module):
             asynchronous=self.parts.asynchronous,
             k0=self.cfg.adm.k0,
             low_step_fraction=self.cfg.adm.low_step_fraction,
+            term_a_weight=self.cfg.adm.term_a_weight,
         )
 
     def _make_bisim_loss(self, cfg) -> LossModule | None:
@@ -383,7 +385,14 @@ class Agent(nn.Module):
             with torch.no_grad():
                 hist = batch.select(*self.encoder_target.in_keys)
                 s_bar = self.encoder_target(hist).get(keys.STATE_NOISY)
-                samples = conditional_samples(self.theta, s_bar, action, noise, num_steps=steps)
+                samples = conditional_samples(
+                    self.theta,
+                    s_bar,
+                    action,
+                    noise,
+                    num_steps=steps,
+                    end_step=self._end(self.theta),
+                )
             entries = {keys.STATE_NOISY: zeta_t, keys.REWARD_DENOISED: r_hat, "next_state": samples}
             res = self.bisim_loss(_td(entries, batch.batch_size))
             diag = {k: res.get(k) for k in ("bisim_distance", "latent_distance")}
@@ -395,16 +404,28 @@ class Agent(nn.Module):
         # the paper's form: the same noise for target and prediction (common random numbers)
         inputs = {}
         inputs["target_state"], inputs["predicted_state"] = _target_and_prediction(
-            self.theta, s_hat_t, zeta_t, action, noise, steps
+            self.theta, s_hat_t, zeta_t, action, noise, steps, end_step=self._end(self.theta)
         )
         if self.phi is not None:
             reward = batch.get((keys.NEXT, keys.REWARD))
             clip = functools.partial(torch.clamp, min=float(reward.min()), max=float(reward.max()))
             inputs["target_reward"], inputs["predicted_reward"] = _target_and_prediction(
-                self.phi, s_hat_t, zeta_t, action, self._noise(zeta_t, 1), steps, project=clip
+                self.phi,
+                s_hat_t,
+                zeta_t,
+                action,
+                self._noise(zeta_t, 1),
+                steps,
+                project=clip,
+                end_step=self._end(self.phi),
             )
         res = self.bisim_loss(_td(inputs, batch.batch_size))
         return {**res.to_dict(), **_sample_diagnostics(inputs["target_state"], s_next)}
+
+    def _end(self, denoiser: AsyncDiffusionDenoiser) -> int:
+        """Where conditional samples stop: ``delta`` when term A is off (the network is then
+        trained only above it), else 0."""
+        return denoiser.delta if self.cfg.adm.term_a_weight == 0 else 0
 
     def _denoising_diagnostics(self, td_t, reward, r_hat) -> dict[str, torch.Tensor]:
         """How much theta and phi change their inputs, and the deltas in use."""
@@ -458,7 +479,9 @@ def _td(entries: dict, batch_size: torch.Size) -> TensorDict:
     return TensorDict(entries, batch_size=batch_size)
 
 
-def _target_and_prediction(denoiser, target_state, zeta_t, action, noise, steps, project=None):
+def _target_and_prediction(
+    denoiser, target_state, zeta_t, action, noise, steps, project=None, end_step=0
+):
     """Conditional samples guided by ``(s_hat_t, a)`` (detached target) and ``(zeta(o_t), a)``
     (the prediction, with its graph to zeta), in one batched sampler call per DDIM step."""
     n = target_state.shape[0]
@@ -469,6 +492,7 @@ def _target_and_prediction(denoiser, target_state, zeta_t, action, noise, steps,
         torch.cat([noise, noise]),
         num_steps=steps,
         project=project,
+        end_step=end_step,
     )
     return both[:n].detach(), both[n:]
 

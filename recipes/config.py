@@ -56,11 +56,13 @@ class ADMConfig:
     num_steps: int = 500  # diffusion steps K (paper: 500, linear schedule)
     delta: Any = "auto"  # theta's noise intensity: an int or "auto" (latent noise estimate)
     reward_delta: Any = "auto"  # phi's: an int or "auto" (reward_noise / reward scale)
+    sampler: str = "tweedie"  # "tweedie" (posterior mean, one call) or "ddim" (sampling_steps)
     sampling_steps: int = 2  # DDIM steps on the acting/update path
     network: str = "mlp"  # "mlp" or "unet" score network
     hidden: int = 64  # score network width (docs/diffusion.md: best quality per FLOP)
     k0: Any = 1  # term A's lowest step: an int (paper: 1) or "delta" (delta + 1)
     low_step_fraction: float = 0.0  # share of term A's steps on k0..k* (needs an int k0)
+    term_a_weight: float = 1.0  # term A's weight in the ADM loss (1: paper; 0: term B only)
     guidance_weight: float = 0.0  # classifier-free guidance weight w at sampling
     noise_every: int = 10  # updates between two latent-noise estimates (delta=auto)
     noise_momentum: float = 0.05  # EMA weight of a new latent-noise estimate
@@ -74,7 +76,7 @@ class BisimConfig:
     c_r: float = 0.005  # reward weight (Theorem 1: c_r + c_s < 1)
     c_s: float = 0.99  # next-state weight (Theorem 1: c_s >= optim.gamma)
     num_samples: int = 2  # M conditional samples per distribution
-    generation_steps: int = 3  # DDIM steps of a conditional sample, from x^K
+    generation_steps: int = 2  # DDIM steps of a conditional sample, from x^K
     weight: Any = "auto"  # multiplier of the bisimulation losses; "auto": 1 (paper form) or
     # network.latent_dim (pairwise: its RMS-unit squared error times d = Euclidean units)
     target_tau: float = 0.005  # soft-update rate of the pairwise form's target encoder
@@ -209,6 +211,7 @@ _FLOAT_RANGE = {
     "optim.max_grad_norm": (0.0, math.inf, False, False),
     "bisim.target_tau": (0.0, 1.0, False, True),
     "adm.low_step_fraction": (0.0, 1.0, True, True),
+    "adm.term_a_weight": (0.0, math.inf, True, False),
     "adm.guidance_weight": (0.0, math.inf, True, False),
     "adm.noise_momentum": (0.0, 1.0, False, True),
     "adm.whiten_reg": (0.0, math.inf, False, False),
@@ -216,6 +219,7 @@ _FLOAT_RANGE = {
 _CHOICES = {
     "env.pomdp": (None, "P", "V"),
     "adm.network": ("mlp", "unet"),
+    "adm.sampler": ("ddim", "tweedie"),
     "bisim.form": ("paper", "pairwise"),
     "zeta_grad": ("both", "critic", "bisim"),
     "collector.distributed_launcher": ("mp", "submitit"),

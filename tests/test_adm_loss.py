@@ -145,6 +145,23 @@ def test_term_b_prediction_weight_is_in_unit_interval_and_vanishes_near_delta():
     assert expected < 0.25  # the unweighted eps-target eps'/c would be > 4x unit noise
 
 
+def test_term_a_weight_scales_term_a_and_zero_drops_its_network_calls():
+    calls = []
+    den = _denoiser()
+    den.network.register_forward_hook(lambda m, i, o: calls.append(o.shape[0]))
+    full = ADMLoss(den, generator=torch.Generator().manual_seed(0))(_td(8))
+    assert calls == [8, 16]  # eps_hat at delta, then terms A and B in one call
+    calls.clear()
+    half = ADMLoss(den, term_a_weight=0.5, generator=torch.Generator().manual_seed(0))(_td(8))
+    torch.testing.assert_close(half["loss_adm"], 0.5 * half["adm_term_a"] + half["adm_term_b"])
+    calls.clear()
+    only_b = ADMLoss(den, term_a_weight=0.0, generator=torch.Generator().manual_seed(0))(_td(8))
+    assert calls == [8]  # term B alone: no stop-gradient estimate, no term A rows
+    assert only_b["adm_term_a"] == 0
+    torch.testing.assert_close(only_b["loss_adm"], only_b["adm_term_b"])
+    assert full["adm_term_a"] > 0
+
+
 @pytest.mark.parametrize("bad", [float("nan"), float("inf")])
 def test_non_finite_inputs_raise(bad):
     td = _td(8)
@@ -167,6 +184,8 @@ def test_guidance_dimension_mismatch_raises():
         ({"k0": "auto"}, "k0"),
         ({"guidance_dropout": 1.5}, "guidance_dropout"),
         ({"low_step_fraction": -0.1}, "low_step_fraction"),
+        ({"term_a_weight": -1.0}, "term_a_weight"),
+        ({"term_a_weight": float("inf")}, "term_a_weight"),
     ],
 )
 def test_bad_constructor_arguments_raise(kwargs, match):
@@ -183,7 +202,9 @@ def test_non_denoiser_raises_type_error():
 MU, S0, DELTA = 0.4, 0.6, 40
 
 
-def _fit_1d_gaussian(*, asynchronous: bool, k0: int, steps: int = 500) -> nn.Module:
+def _fit_1d_gaussian(
+    *, asynchronous: bool, k0: int, steps: int = 500, term_a_weight: float = 1.0
+) -> nn.Module:
     """Train on perturbed 1-D data ``x = x0 + std eps`` with ``x0 ~ N(MU, S0^2)``."""
     torch.manual_seed(0)
     sched = NoiseSchedule()
@@ -191,7 +212,9 @@ def _fit_1d_gaussian(*, asynchronous: bool, k0: int, steps: int = 500) -> nn.Mod
     gen = torch.Generator().manual_seed(0)
     net = ResidualMLPScoreNet(x_dim=1, guidance_dim=0, hidden_dim=64)
     den = AsyncDiffusionDenoiser(network=net, schedule=sched, guidance_keys=(), delta=DELTA)
-    loss_fn = ADMLoss(den, asynchronous=asynchronous, k0=k0, generator=gen)
+    loss_fn = ADMLoss(
+        den, asynchronous=asynchronous, k0=k0, term_a_weight=term_a_weight, generator=gen
+    )
     opt = torch.optim.Adam(net.parameters(), lr=2e-3)
     lr_decay = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
     for _ in range(steps):
@@ -228,6 +251,30 @@ def test_plain_objective_learns_the_perturbed_data_marginal_score(one_thread):
     net = _fit_1d_gaussian(asynchronous=False, k0=1)
     for k in (45, 150, 300):
         assert _max_eps_error(net, k, S0**2 + std2) < 0.06, k
+
+
+def test_term_b_alone_gives_tweedie_the_gaussian_posterior_mean(one_thread):
+    # No clean data and no self-generated target: term B's score of the perturbed data,
+    # read 20 steps above delta, must give E[x0 | x] = MU + S0^2 / (S0^2 + std^2) (x - MU).
+    # (Read one step above delta it over-shrinks: 0.29 instead of 0.22 at the range's ends,
+    # where term B's weight c_k^2 vanishes; docs/diffusion.md.)
+    net = _fit_1d_gaussian(asynchronous=True, k0=1, term_a_weight=0.0)
+    sched = NoiseSchedule()
+    den = AsyncDiffusionDenoiser(
+        network=net,
+        schedule=sched,
+        guidance_keys=(),
+        delta=DELTA,
+        sampler="tweedie",
+        score_offset=20,
+    )
+    std2 = sched.noise_to_signal(DELTA) ** 2
+    x = MU + math.sqrt(S0**2 + std2) * torch.linspace(-2, 2, 41).unsqueeze(-1)
+    with torch.no_grad():
+        out = den.denoise(x, None)
+    expected = MU + S0**2 / (S0**2 + std2) * (x - MU)
+    error, shrinkage = (out - expected).abs().max().item(), (x - expected).abs().max().item()
+    assert error < shrinkage / 4, (error, shrinkage)  # measured 0.018 vs 0.22
 
 
 # ------------------------------------------------------ where training mass goes

@@ -102,6 +102,8 @@ def test_ddpm_and_sdedit_same_seed_identical_different_seed_different():
         ({"delta": 1.5}, "delta"),
         ({"delta": 20, "start_step": 10}, "start_step"),
         ({"sampler": "euler"}, "sampler"),
+        ({"score_offset": -1}, "score_offset"),
+        ({"score_offset": 1.5}, "score_offset"),
         ({"num_sampling_steps": 0}, "num_sampling_steps"),
         ({"data_std": 0.0}, "data_std"),
         ({"in_key": keys.OBSERVATION_CLEAN}, "clean"),
@@ -209,3 +211,42 @@ def test_auto_delta_lies_in_best_range_of_a_sweep(one_thread):
     best = min(ratios.values())
     # "best range": sweep values within 25 % of the best ratio
     assert ratios[auto] <= 1.25 * best, ratios
+
+
+# ------------------------------------------------------------ tweedie sampler
+class _Recorder(nn.Module):
+    def __init__(self, net: nn.Module) -> None:
+        super().__init__()
+        self.net, self.x_dim, self.guidance_dim, self.steps = net, net.x_dim, net.guidance_dim, []
+
+    def forward(self, x, k, guidance=None, drop=None):
+        self.steps.extend(torch.as_tensor(k).reshape(-1).tolist())
+        return self.net(x, k, guidance, drop)
+
+
+def test_tweedie_sampler_reads_the_score_once_at_delta_plus_offset():
+    net = _Recorder(ResidualMLPScoreNet(x_dim=4, guidance_dim=6, hidden_dim=16))
+    den = _denoiser(net, delta=10, sampler="tweedie", score_offset=3)
+    td = _td(5)
+    x, g = td[keys.STATE_NOISY], torch.cat([td[keys.PREV_STATE], td[keys.PREV_ACTION]], -1)
+    out = den.denoise(x, g)
+    assert net.steps == [13]  # one call, at delta + score_offset
+    sched = den.schedule
+    eps = net.net(den.to_diffusion(x), torch.full((), 13), g)
+    scale = (1 - sched.abar64[10]) / math.sqrt(1 - sched.abar64[13])
+    expected = (den.to_diffusion(x) - scale * eps) / math.sqrt(sched.abar64[10])
+    torch.testing.assert_close(out, expected, rtol=1e-4, atol=1e-5)
+    den.set_delta(499)
+    assert den.score_step == 500  # capped at K
+
+
+def test_generate_with_an_end_step_never_evaluates_at_or_below_it():
+    net = _Recorder(ResidualMLPScoreNet(x_dim=4, guidance_dim=6, hidden_dim=16))
+    g, den = torch.randn(3, 6), _denoiser(net, delta=60)
+    den.generate(g, torch.randn(3, 4), num_steps=3, end_step=60)
+    assert net.steps == [500, 353, 207]
+    net.steps.clear()
+    den.generate(g, torch.randn(3, 4), num_steps=3)  # the full chain, down to 0
+    assert net.steps == [500, 333, 167]
+    with pytest.raises(ValueError, match="end_step"):
+        den.generate(g, torch.randn(3, 4), num_steps=3, end_step=501)

@@ -58,6 +58,8 @@ def tiny(tmp_path: Path, variant: str, *extra: str, preset: str = "pendulum"):
         ("bisim.form=foo", "bisim.form"),
         ("zeta_grad=encoder", "zeta_grad"),
         ("adm.whiten_reg=0", "adm.whiten_reg"),
+        ("adm.sampler=euler", "adm.sampler"),
+        ("adm.term_a_weight=-1", "adm.term_a_weight"),
         ("checkpoint.every_frames=150", "checkpoint.every_frames"),
         ("stop_after_frames=300", "stop_after_frames"),
         ("env.norm_frames=1", "env.norm_frames"),
@@ -123,6 +125,21 @@ def test_each_loss_reaches_exactly_its_table_parameters(variant, form, zeta_grad
     agent, batch = _agent_and_batch(
         variant, tmp_path, f"bisim.form={form}", f"zeta_grad={zeta_grad}"
     )
+    _check_gradient_table(agent, batch, variant, zeta_grad)
+
+
+@pytest.mark.parametrize("form", ["paper", "pairwise"])
+def test_tweedie_sampler_with_term_b_alone_keeps_the_gradient_table(form, tmp_path):
+    agent, batch = _agent_and_batch(
+        "cadiff", tmp_path, f"bisim.form={form}", "adm.sampler=tweedie", "adm.term_a_weight=0"
+    )
+    assert agent.theta.sampler == agent.phi.sampler == "tweedie"
+    assert agent.adm_state_loss.term_a_weight == 0.0
+    assert agent._end(agent.theta) == agent.theta.delta > 0  # samples stop above delta
+    _check_gradient_table(agent, batch, "cadiff", "both")
+
+
+def _check_gradient_table(agent, batch, variant: str, zeta_grad: str) -> None:
     table = gradient_table(zeta_grad)
     groups = agent.module_groups()
     losses = agent.losses(batch)

@@ -14,6 +14,7 @@ from cadiff_torchrl.diffusion.samplers import (
     diffuse_forward,
     guided_eps,
     sampling_timesteps,
+    tweedie_denoise,
 )
 from cadiff_torchrl.diffusion.schedule import NoiseSchedule
 
@@ -176,3 +177,56 @@ def test_diffuse_forward_is_identity_at_delta_and_matches_kernel_otherwise(sched
     torch.testing.assert_close(
         diffuse_forward(sched, x, 10, 60, noise=noise), sched.add_noise_from(x, 10, noise, 60)
     )
+
+
+class StepRecorder(nn.Module):
+    """Wraps a network and records the steps it is evaluated at."""
+
+    def __init__(self, net: nn.Module) -> None:
+        super().__init__()
+        self.net, self.x_dim, self.guidance_dim, self.steps = net, net.x_dim, net.guidance_dim, []
+
+    def forward(self, x, k, guidance=None, drop=None):
+        self.steps.extend(torch.as_tensor(k).reshape(-1).tolist())
+        return self.net(x, k, guidance, drop)
+
+
+def _posterior_mean(sched: NoiseSchedule, x: Tensor, delta: int) -> Tensor:
+    ab = sched.abar64[delta]
+    return MU + SIGMA**2 * math.sqrt(ab) * (x - math.sqrt(ab) * MU) / (ab * SIGMA**2 + 1 - ab)
+
+
+def test_tweedie_with_oracle_score_is_the_posterior_mean(sched):
+    oracle, delta = GaussianOracle(sched), 40
+    x = _marginal_samples(sched, delta, 16, torch.Generator().manual_seed(0))
+    exact = tweedie_denoise(oracle, sched, x, None, delta=delta, score_step=delta)
+    torch.testing.assert_close(exact, _posterior_mean(sched, x, delta), rtol=1e-4, atol=1e-5)
+    # one step above delta: the score of a slightly wider marginal, close but not equal
+    above = tweedie_denoise(oracle, sched, x, None, delta=delta, score_step=delta + 1)
+    gap = (above - exact).abs().max().item()
+    assert 0 < gap < 0.01
+    far = tweedie_denoise(oracle, sched, x, None, delta=delta, score_step=delta + 200)
+    assert (far - exact).abs().max().item() > 10 * gap
+    with pytest.raises(ValueError, match="score_step"):
+        tweedie_denoise(oracle, sched, x, None, delta=delta, score_step=delta - 1)
+
+
+def test_ddim_end_step_evaluates_only_above_it_and_returns_the_last_x0_estimate(sched):
+    assert sampling_timesteps(500, 3, 57) == [500, 352, 205, 57]
+    assert sampling_timesteps(60, 10, 57) == [60, 59, 58, 57]
+    assert sampling_timesteps(57, 3, 57) == [57]
+    rec = StepRecorder(GaussianOracle(sched))
+    x = torch.randn(8, 1, generator=torch.Generator().manual_seed(1))
+    out = ddim_sample(rec, sched, x, None, start_step=500, num_steps=3, end_step=57)
+    assert rec.steps == [500, 352, 205]
+    # by hand: DDIM 500 -> 352 -> 205, then the x0 estimate at 205 (no step to 0)
+    oracle, abar, y = GaussianOracle(sched), sched.abar64, x
+    for k, k_prev in ((500, 352), (352, 205)):
+        eps = oracle(y, torch.full((), k))
+        x0 = (y - math.sqrt(1 - abar[k]) * eps) / math.sqrt(abar[k])
+        y = math.sqrt(abar[k_prev]) * x0 + math.sqrt(1 - abar[k_prev]) * eps
+    eps = oracle(y, torch.full((), 205))
+    expected = (y - math.sqrt(1 - abar[205]) * eps) / math.sqrt(abar[205])
+    torch.testing.assert_close(out, expected, rtol=1e-4, atol=1e-5)
+    full = ddim_sample(oracle, sched, x, None, start_step=500, num_steps=3)
+    assert not torch.allclose(out, full)  # without end_step the chain runs on to 0

@@ -14,12 +14,17 @@ from torch import Tensor, nn
 
 from cadiff_torchrl import keys
 from cadiff_torchrl.checks import check_finite
-from cadiff_torchrl.diffusion.samplers import ddim_sample, ddpm_sample, diffuse_forward
+from cadiff_torchrl.diffusion.samplers import (
+    ddim_sample,
+    ddpm_sample,
+    diffuse_forward,
+    tweedie_denoise,
+)
 from cadiff_torchrl.diffusion.schedule import NoiseSchedule
 
 __all__ = ["AsyncDiffusionDenoiser"]
 
-SamplerName = Literal["ddim", "ddpm"]
+SamplerName = Literal["ddim", "ddpm", "tweedie"]
 
 
 class LinearMap(nn.Module):
@@ -43,7 +48,10 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
     ``x^delta = sqrt(abar_delta) * x / data_std``: then ``x = x^0 + std * eps`` with
     ``std = sqrt((1 - abar_delta) / abar_delta)``, which is exactly SPEC's "auto" rule.
     The chain optionally first jumps to ``k* >= delta`` (SDEdit), then runs DDIM or
-    DDPM to step 0; the result is mapped back by ``* data_std``.
+    DDPM to step 0; the result is mapped back by ``* data_std``. The ``"tweedie"`` sampler
+    instead takes the posterior mean ``E[x^0 | x^delta]`` in one network call, from the score
+    of the perturbed data read at ``delta + score_offset`` (the score term B learns from the
+    perturbed inputs; docs/diffusion.md).
 
     Args:
         network: noise predictor ``net(x, k, guidance=None, drop=None) -> eps`` with
@@ -56,7 +64,9 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         delta: noise intensity, an int in ``[0, K]`` or ``"auto"`` (needs ``noise_std``).
         noise_std: known perturbation std, used by ``delta="auto"``.
         data_std: std the input is normalised by.
-        sampler: ``"ddim"`` (deterministic, default) or ``"ddpm"`` (ancestral).
+        sampler: ``"ddim"`` (deterministic, default), ``"ddpm"`` (ancestral) or
+            ``"tweedie"`` (one-call posterior mean; ignores ``start_step`` and
+            ``num_sampling_steps``).
         num_sampling_steps: network evaluations of the reverse chain (capped at ``k*``).
         start_step: ``k* >= delta``; default ``delta``.
         guidance_weight: classifier-free guidance weight ``w`` (0: purely conditional).
@@ -67,6 +77,8 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         whiten: denoise ``u = W x`` instead of ``x``, with ``W`` set by :meth:`set_whitening`
             (identity until then): the remedy for anisotropic perturbations (ADM assumes
             isotropic noise; docs/diffusion.md).
+        score_offset: the ``"tweedie"`` sampler reads the score at ``delta + score_offset``
+            (default 1: term B's lowest step).
 
     Example:
         >>> from tensordict import TensorDict
@@ -99,6 +111,7 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         generator: torch.Generator | None = None,
         project: nn.Module | None = None,
         whiten: bool = False,
+        score_offset: int = 1,
     ) -> None:
         super().__init__()
         if not isinstance(schedule, NoiseSchedule):
@@ -118,8 +131,11 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
                 f"network.guidance_dim={network.guidance_dim} but guidance_keys={guidance_keys}; "
                 "an unconditional network needs guidance_keys=() and vice versa."
             )
-        if sampler not in ("ddim", "ddpm"):
-            raise ValueError(f"sampler must be 'ddim' or 'ddpm', got {sampler!r}.")
+        if sampler not in ("ddim", "ddpm", "tweedie"):
+            raise ValueError(f"sampler must be 'ddim', 'ddpm' or 'tweedie', got {sampler!r}.")
+        if isinstance(score_offset, bool) or not isinstance(score_offset, int) or score_offset < 0:
+            raise ValueError(f"score_offset must be an int >= 0, got {score_offset!r}.")
+        self.score_offset = score_offset
         self.network = network
         self.schedule = schedule
         self.in_keys = all_keys
@@ -172,6 +188,11 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
     def set_delta(self, delta: int) -> None:
         """Change ``delta`` (e.g. to a re-estimated perturbation scale), an int in ``[0, K]``."""
         self.delta_step.fill_(self.schedule.check_step(delta, "delta"))
+
+    @property
+    def score_step(self) -> int:
+        """Where the ``"tweedie"`` sampler reads the score: ``min(delta + score_offset, K)``."""
+        return min(self.delta + self.score_offset, self.schedule.num_steps)
 
     @property
     def start_step(self) -> int:
@@ -267,7 +288,19 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         g = None if guidance is None else guidance.reshape(n, guidance.shape[-1])
         with torch.set_grad_enabled(requires_grad):
             x_start = diffuse_forward(self.schedule, xd, delta, k_star, generator=gen)
-        if self.sampler == "ddim":
+        if self.sampler == "tweedie":
+            x0 = tweedie_denoise(
+                self.network,
+                self.schedule,
+                xd,
+                g,
+                delta=delta,
+                score_step=self.score_step,
+                guidance_weight=self.guidance_weight,
+                requires_grad=requires_grad,
+                project_x0=self._diffusion_projection(),
+            )
+        elif self.sampler == "ddim":
             x0 = ddim_sample(
                 self.network,
                 self.schedule,
@@ -301,6 +334,7 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         num_steps: int,
         requires_grad: bool = False,
         project: Callable[[Tensor], Tensor] | None = None,
+        end_step: int = 0,
     ) -> Tensor:
         """Samples of the conditional model ``p(x | y)``: the reverse process from ``x^K``.
 
@@ -312,11 +346,14 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         Args:
             guidance: ``(*batch, guidance_dim)`` or None for an unconditional network.
             noise: ``x^K``, standard normal, ``(*batch, x_dim)``.
-            num_steps: DDIM network evaluations from ``K`` to 0.
+            num_steps: DDIM network evaluations from ``K`` to ``end_step``.
             requires_grad: differentiable w.r.t. the guidance (and parameters, unless
                 frozen by the caller).
             project: maps an ``x^0`` estimate (data units) onto the data's support at each
                 step (default: the denoiser's ``project``).
+            end_step: evaluate the network only above this step and return the last ``x^0``
+                estimate (``delta`` for a network trained only above it, i.e. by
+                ``ADMLoss(term_a_weight=0)``); 0: the full chain.
 
         Returns:
             Samples in data units, ``(*batch, x_dim)``.
@@ -335,6 +372,7 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
             guidance_weight=self.guidance_weight,
             requires_grad=requires_grad,
             project_x0=self._diffusion_projection(project),
+            end_step=self.schedule.check_step(end_step, "end_step"),
         )
         return self.from_diffusion(x0).reshape(*batch, d)
 

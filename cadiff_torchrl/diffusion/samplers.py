@@ -19,7 +19,14 @@ from torch import Tensor
 
 from cadiff_torchrl.diffusion.schedule import NoiseSchedule
 
-__all__ = ["ddim_sample", "ddpm_sample", "diffuse_forward", "guided_eps", "sampling_timesteps"]
+__all__ = [
+    "ddim_sample",
+    "ddpm_sample",
+    "diffuse_forward",
+    "guided_eps",
+    "sampling_timesteps",
+    "tweedie_denoise",
+]
 
 
 class ScoreNetwork(Protocol):
@@ -31,22 +38,25 @@ class ScoreNetwork(Protocol):
     ) -> Tensor: ...
 
 
-def sampling_timesteps(start_step: int, num_steps: int) -> list[int]:
-    """Evenly spaced, strictly decreasing steps ``[start_step, ..., 0]``.
+def sampling_timesteps(start_step: int, num_steps: int, end_step: int = 0) -> list[int]:
+    """Evenly spaced, strictly decreasing steps ``[start_step, ..., end_step]``.
 
     Args:
         start_step: ``k*``, the step the chain starts from (>= 0).
-        num_steps: number of network evaluations (>= 1); capped at ``start_step``.
+        num_steps: number of network evaluations (>= 1); capped at ``start_step - end_step``.
+        end_step: the last step (default 0); the network is evaluated only above it.
 
     Returns:
-        List of ``min(num_steps, start_step) + 1`` ints (``[0]`` when ``start_step == 0``).
+        List of ``min(num_steps, start_step - end_step) + 1`` ints (``[end_step]`` when
+        ``start_step <= end_step``).
     """
     if isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 1:
         raise ValueError(f"num_sampling_steps must be an int >= 1, got {num_steps!r}.")
-    if start_step == 0:
-        return [0]
-    n = min(num_steps, start_step)
-    return [round(start_step * (n - i) / n) for i in range(n + 1)]
+    span = start_step - end_step
+    if span <= 0:
+        return [end_step]
+    n = min(num_steps, span)
+    return [end_step + round(span * (n - i) / n) for i in range(n + 1)]
 
 
 def guided_eps(
@@ -117,6 +127,7 @@ def ddim_sample(
     guidance_weight: float = 0.0,
     requires_grad: bool = False,
     project_x0: Callable[[Tensor], Tensor] | None = None,
+    end_step: int = 0,
 ) -> Tensor:
     """Deterministic DDIM chain ``k* -> 0`` (Song et al. 2021, eq. 12 with eta = 0).
 
@@ -133,11 +144,13 @@ def ddim_sample(
             ``clip_sample`` generalised); ``eps`` is then recomputed from the projected
             ``x^0``. Near ``k = K`` the estimate divides by ``sqrt(abar_K)`` (0.006 at the
             paper's schedule), so without it a small ``eps`` error becomes a huge ``x^0``.
+        end_step: evaluate the network only above this step and return the last ``x^0``
+            estimate (for a network trained only above ``delta``); 0: the full chain.
 
     Returns:
         ``x^0``, shape ``(n, dim)``.
     """
-    ts = sampling_timesteps(schedule.check_step(start_step, "start_step"), num_steps)
+    ts = sampling_timesteps(schedule.check_step(start_step, "start_step"), num_steps, end_step)
     abar = schedule.abar64
     x = x_start
     with torch.set_grad_enabled(requires_grad):
@@ -147,8 +160,57 @@ def ddim_sample(
             if project_x0 is not None:
                 x0 = project_x0(x0)
                 eps = (x - math.sqrt(abar[k]) * x0) / math.sqrt(1.0 - abar[k])
+            if k_prev == end_step > 0:
+                return x0
             x = math.sqrt(abar[k_prev]) * x0 + math.sqrt(1.0 - abar[k_prev]) * eps
     return x
+
+
+def tweedie_denoise(
+    network: ScoreNetwork,
+    schedule: NoiseSchedule,
+    x_delta: Tensor,
+    guidance: Tensor | None,
+    *,
+    delta: int,
+    score_step: int,
+    guidance_weight: float = 0.0,
+    requires_grad: bool = False,
+    project_x0: Callable[[Tensor], Tensor] | None = None,
+) -> Tensor:
+    """One-call posterior mean of ``x^0`` given ``x^delta`` (Tweedie's formula).
+
+    ``E[x^0 | x^delta] = (x^delta + (1 - abar_delta) grad log p_delta(x^delta)) /
+    sqrt(abar_delta)``, with the score of the *perturbed* data's density read from the
+    network at ``score_step >= delta`` (``score = -eps / sqrt(1 - abar_k)``). Term B of
+    :class:`~cadiff_torchrl.objectives.adm.ADMLoss` trains exactly that score from the
+    perturbed inputs themselves (no self-generated target), so this needs no model of the
+    clean data below ``delta`` (Noise2Score, Kim & Ye 2021). ``score_step = delta + 1`` reads
+    it one step above ``delta`` (term B's lowest step).
+
+    Args:
+        network: noise predictor.
+        schedule: the noise schedule.
+        x_delta: ``x^delta``, shape ``(n, dim)``.
+        guidance: ``(n, g)`` or None.
+        delta: the step ``x_delta`` is read as.
+        score_step: where the score is read (``>= delta``).
+        guidance_weight: classifier-free guidance weight ``w``.
+        requires_grad: build an autograd graph.
+        project_x0: maps the ``x^0`` estimate onto the data's support.
+
+    Returns:
+        ``x^0``, shape ``(n, dim)``.
+    """
+    k = schedule.check_step(score_step, "score_step")
+    if k < delta:
+        raise ValueError(f"score_step must be >= delta={delta}, got {score_step}.")
+    abar = schedule.abar64
+    with torch.set_grad_enabled(requires_grad):
+        eps = guided_eps(network, x_delta, k, guidance, guidance_weight)
+        scale = (1.0 - abar[delta]) / math.sqrt(1.0 - abar[k])
+        x0 = (x_delta - scale * eps) / math.sqrt(abar[delta])
+        return project_x0(x0) if project_x0 is not None else x0
 
 
 def ddpm_sample(

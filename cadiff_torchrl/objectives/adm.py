@@ -24,6 +24,7 @@ used: term B's kernel from step 0, i.e. the perturbed input is treated as clean 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -69,6 +70,9 @@ class ADMLoss(LossModule):
             every ``k``) is unchanged; 0 (default) is the uniform draw of the paper. It needs
             an int ``k0 <= k*`` to act; measured, it made denoising worse
             (docs/diffusion.md), so it stays off.
+        term_a_weight: weight of term A in ``loss_adm`` (1: the paper). 0 drops it and its
+            extra network call: term B alone learns the score of the perturbed data at every
+            ``k > delta``, which is all the ``"tweedie"`` sampler reads (docs/diffusion.md).
         generator: RNG for steps, noise and the dropout mask (None: global RNG).
 
     Input keys (``set_keys(x=..., guidance=[...])``): ``x`` of shape
@@ -111,6 +115,7 @@ class ADMLoss(LossModule):
         k0: int | Literal["delta"] = 1,
         guidance_dropout: float = 0.5,
         low_step_fraction: float = 0.0,
+        term_a_weight: float = 1.0,
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
@@ -127,7 +132,10 @@ class ADMLoss(LossModule):
             raise ValueError(f"guidance_dropout must be in [0, 1], got {guidance_dropout!r}.")
         if not 0.0 <= float(low_step_fraction) <= 1.0:
             raise ValueError(f"low_step_fraction must be in [0, 1], got {low_step_fraction!r}.")
+        if not 0.0 <= float(term_a_weight) < math.inf:
+            raise ValueError(f"term_a_weight must be >= 0, got {term_a_weight!r}.")
         self.low_step_fraction = float(low_step_fraction)
+        self.term_a_weight = float(term_a_weight)
         self.denoiser = denoiser
         self.asynchronous = bool(asynchronous)
         self.k0 = k0
@@ -235,6 +243,11 @@ class ADMLoss(LossModule):
             err_a = (den.network(xa, ka, g, drop) - eps_a).pow(2)
             term_a, term_b = err_a.mean(), x.new_zeros(())
             low_mse = self._low_step_mse(err_a.detach(), ka)
+        elif self.term_a_weight == 0.0:  # term B alone: no self-generated target
+            xb, kb, cb, eps_b = self._term_b_inputs(den.to_diffusion(x), den.delta)
+            term_b = (cb * den.network(xb, kb, g, drop) - eps_b).pow(2).mean()
+            term_a = x.new_zeros(())
+            low_mse = x.new_zeros(())
         else:
             x_delta = den.to_diffusion(x)
             xa, ka, eps_a = self._term_a_inputs(x_delta, g)
@@ -248,7 +261,7 @@ class ADMLoss(LossModule):
             term_a = err_a.mean()  # eq. 8, from x_hat^0
             term_b = (cb * pred[n:] - eps_b).pow(2).mean()  # eq. 10, sigma_{k|delta}^2-weighted
             low_mse = self._low_step_mse(err_a.detach(), ka)
-        loss = term_a + term_b
+        loss = self.term_a_weight * term_a + term_b
         return TensorDict(
             {
                 "loss_adm": loss,

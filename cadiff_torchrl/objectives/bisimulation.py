@@ -118,6 +118,7 @@ def conditional_samples(
     *,
     num_steps: int,
     project: Callable[[Tensor], Tensor] | None = None,
+    end_step: int = 0,
 ) -> Tensor:
     """``M`` samples of the denoiser's conditional model given ``(state, action)``.
 
@@ -133,6 +134,8 @@ def conditional_samples(
             distributions a loss compares (common random numbers).
         num_steps: DDIM steps from ``K``.
         project: ``x^0`` projection for this call (default: the denoiser's own).
+        end_step: evaluate the network only above this step (``delta`` for a network that
+            ``ADMLoss(term_a_weight=0)`` trains only above ``delta``); 0: the full chain.
 
     Returns:
         ``(*batch, M, x_dim)``.
@@ -142,7 +145,12 @@ def conditional_samples(
     guidance = guidance.expand(*guidance.shape[:-2], m, guidance.shape[-1])
     with frozen_parameters(denoiser.network):
         return denoiser.generate(
-            guidance, noise, num_steps=num_steps, requires_grad=state.requires_grad, project=project
+            guidance,
+            noise,
+            num_steps=num_steps,
+            requires_grad=state.requires_grad,
+            project=project,
+            end_step=end_step,
         )
 
 
