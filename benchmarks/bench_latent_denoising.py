@@ -36,6 +36,7 @@ from cadiff_torchrl import (
     LatentNoiseEstimator,
     NoiseSchedule,
     ResidualMLPScoreNet,
+    conditional_samples,
     history_from_trajectory,
     keys,
     latent_noise_response,
@@ -322,6 +323,24 @@ def train_noisier2noise(trainer: Trainer, data, steps: int, seed: int, draws: in
     print("noisier2noise: M1 ratio after " + ", ".join(out), flush=True)
 
 
+@torch.no_grad()
+def report_generation(trainer: Trainer, rows: int = 1024) -> None:
+    """Do the checkpoint's theta samples lie on the data, per DDIM generation step count?
+    Spread ratio to the observed next latents and MSE of a sample to the observed next
+    latent, on buffer transitions (guidance: the latent and the action)."""
+    agent = trainer.agent
+    b = trainer.buffer.sample(rows)
+    z, z_next = agent.encoder.module(b[keys.HISTORY]), agent.encoder.module(b["next", keys.HISTORY])
+    for steps in (1, 2, 3, 5):
+        noise = torch.randn(rows, 2, agent.state_dim, generator=torch.Generator().manual_seed(0))
+        s = conditional_samples(agent.theta, z, b[keys.ACTION], noise, num_steps=steps)[:, 0]
+        spread = s.std(0).mean() / z_next.std(0).mean()
+        print(
+            f"generation, {steps} DDIM steps: spread ratio {spread:.3f}, "
+            f"MSE to the observed next latent {(s - z_next).pow(2).mean():.3f}"
+        )
+
+
 #: reward variant -> ADM settings for a fresh phi (delta from the known reward noise)
 REWARD_VARIANTS: dict[str, dict] = {
     "r_default": dict(k0=1, sampling=2),  # the recipe's defaults
@@ -390,6 +409,7 @@ def main() -> None:
     parser.add_argument("--reward-variants", default="", help=f"from {sorted(REWARD_VARIANTS)}")
     parser.add_argument("--oracle-steps", type=int, default=0, help="0: skip the oracles")
     parser.add_argument("--noisier2noise", action="store_true")
+    parser.add_argument("--generation", action="store_true", help="theta's sample quality")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -398,6 +418,8 @@ def main() -> None:
         raise SystemExit("the run's agent has no latent theta with delta=auto")
     data = held_out(trainer, args.episodes)
     report_noise(trainer, data)
+    if args.generation:
+        report_generation(trainer)
     if args.noisier2noise:
         train_noisier2noise(trainer, data, args.steps, args.seed)
     if args.oracle_steps:
