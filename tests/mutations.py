@@ -103,11 +103,56 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
             "tests/test_recipe.py::test_evaluation_diagnostics_measure_denoising_against_the_clean_copies"
         ],
     ),
+    "CarryForward writes zeros": (
+        "cadiff_torchrl/envs/carry.py",
+        "next_tensordict.set(self.out_keys[0], value.detach().to(self.dtype))",
+        "next_tensordict.set(self.out_keys[0], self._zeros(next_tensordict))",
+        ["tests/test_carry.py"],
+    ),
+    "storable keeps the clean copies": (
+        "recipes/builders.py",
+        "return data.exclude(*EPHEMERAL_KEYS, *[(keys.NEXT, k) for k in EPHEMERAL_KEYS], *clean)",
+        "return data.exclude(*EPHEMERAL_KEYS, *[(keys.NEXT, k) for k in EPHEMERAL_KEYS])",
+        ["tests/test_carry.py"],
+    ),
+    "update ignores the stored prev_state_denoised": (
+        "recipes/agent.py",
+        "        inputs = td.select(*self._causal_in_keys())\n",
+        "        inputs = td.select(*self._causal_in_keys())\n"
+        "        if keys.PREV_STATE in inputs.keys():\n"
+        "            inputs.set(keys.PREV_STATE, torch.zeros_like(inputs.get(keys.PREV_STATE)))\n",
+        ["tests/test_carry.py"],
+    ),
+    "tweedie reads no score": (
+        "cadiff_torchrl/diffusion/samplers.py",
+        "x0 = (x_delta - scale * eps) / math.sqrt(abar[delta])",
+        "x0 = x_delta / math.sqrt(abar[delta])",
+        ["tests/test_samplers.py", "tests/test_denoiser.py"],
+    ),
+    "tweedie ignores score_offset": (
+        "cadiff_torchrl/diffusion/denoiser.py",
+        "return min(self.delta + self.score_offset, self.schedule.num_steps)",
+        "return self.delta",
+        ["tests/test_denoiser.py"],
+    ),
+    "term_a_weight ignored": (
+        "cadiff_torchrl/objectives/adm.py",
+        "loss = self.term_a_weight * term_a + term_b",
+        "loss = term_a + term_b",
+        ["tests/test_adm_loss.py"],
+    ),
+    "generation end_step ignored": (
+        "cadiff_torchrl/diffusion/samplers.py",
+        "            if k_prev == end_step > 0:\n                return x0\n",
+        "",
+        ["tests/test_samplers.py", "tests/test_denoiser.py"],
+    ),
 }
 
 
 def run(name: str, path: str, old: str, new: str, tests: list[str]) -> bool:
-    """Apply one mutation; True when a test failed (the mutation was caught)."""
+    """Apply one mutation; True when a test failed (the mutation was caught). A pytest run
+    that could not collect or run (exit code >= 2) stops the script: it would hide a gap."""
     file = ROOT / path
     source = file.read_text()
     if source.count(old) != 1:
@@ -118,7 +163,9 @@ def run(name: str, path: str, old: str, new: str, tests: list[str]) -> bool:
         result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     finally:
         file.write_text(source)
-    return result.returncode != 0
+    if result.returncode not in (0, 1):  # 2+: collection error, usage error, no tests
+        raise SystemExit(f"{name}: pytest exited {result.returncode}\n{result.stdout[-2000:]}")
+    return result.returncode == 1  # a test failed
 
 
 def main() -> None:

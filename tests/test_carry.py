@@ -1,0 +1,76 @@
+"""CarryForward and the guidance it stores: acting and updating must see the same s_hat_t."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from test_recipe import PENDULUM_NORM, _agent_and_batch, tiny
+from torchrl.envs import GymEnv, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from cadiff_torchrl import keys
+from cadiff_torchrl.envs.carry import CarryForward
+from recipes.builders import build_env, storable
+
+
+def test_carry_forward_copies_step_t_into_step_t_plus_1_and_zeros_at_reset():
+    env = TransformedEnv(GymEnv("Pendulum-v1"), CarryForward("action", "prev_action", shape=(1,)))
+    check_env_specs(env)
+    env.set_seed(0)
+    td = env.rollout(6)
+    assert (td["prev_action"][0] == 0).all()  # reset
+    torch.testing.assert_close(td["next", "prev_action"], td["action"])
+    torch.testing.assert_close(td[1:]["prev_action"], td[:-1]["action"])
+    assert td["action"].abs().sum() > 0  # a real, non-zero action was carried
+
+
+def test_carry_forward_writes_zeros_only_where_the_source_is_absent():
+    env = TransformedEnv(GymEnv("Pendulum-v1"), CarryForward("s_hat", "prev_s_hat", shape=(3,)))
+    td = env.reset()
+    td.set("action", torch.ones(1))
+    td.set("s_hat", torch.arange(3.0))
+    out = env.step(td)
+    torch.testing.assert_close(out["next", "prev_s_hat"], torch.arange(3.0))
+    td2 = env.reset().set("action", torch.ones(1))  # no s_hat written (a random policy)
+    assert (env.step(td2)["next", "prev_s_hat"] == 0).all()
+
+
+@pytest.mark.parametrize("variant", ["cadiff", "no_bisim"])
+def test_stored_guidance_is_the_previous_s_hat_and_the_update_recomputes_s_hat(
+    tmp_path: Path, variant: str
+):
+    agent, _ = _agent_and_batch(variant, tmp_path)  # theta with a trained-like start
+    cfg = tiny(tmp_path, variant)
+    env = build_env(cfg, PENDULUM_NORM, seed=1, state_dim=agent.state_dim, action_dim=1)
+    with torch.no_grad():
+        td = env.rollout(30, agent.policy(), break_when_any_done=False)
+    s_hat = td[keys.STATE]
+    assert (td[keys.PREV_STATE][0] == 0).all()
+    torch.testing.assert_close(td[1:][keys.PREV_STATE], s_hat[:-1])  # the previous step's
+    torch.testing.assert_close(td[1:][keys.PREV_ACTION], td[:-1][keys.ACTION])
+    assert s_hat[:-1].abs().sum() > 0
+    # the update's s_hat_t (from the stored window and guidance) is the acting-time one
+    batch = storable(td)
+    with torch.no_grad():
+        recomputed = agent._causal(batch).get(keys.STATE)
+    torch.testing.assert_close(recomputed, s_hat.reshape(recomputed.shape))
+    # and it depends on that guidance: zero it and s_hat moves
+    batch.set(keys.PREV_STATE, torch.zeros_like(batch.get(keys.PREV_STATE)))
+    with torch.no_grad():
+        without = agent._causal(batch).get(keys.STATE)
+    assert (without - recomputed).abs().max() > 1e-3
+
+
+def test_the_buffer_never_holds_a_clean_key(tmp_path: Path):
+    agent, batch = _agent_and_batch("cadiff", tmp_path)
+    stored = [k for k in batch.keys(True, True) if keys.is_clean_key(k)]
+    assert stored == []
+    cfg = tiny(tmp_path, "cadiff")
+    env = build_env(cfg, PENDULUM_NORM, seed=0, state_dim=agent.state_dim, action_dim=1)
+    with torch.no_grad():
+        data = env.rollout(5, agent.policy())
+    # the env does produce them: storable() is what drops them
+    assert keys.OBSERVATION_CLEAN in data
+    assert (keys.NEXT, keys.REWARD_CLEAN) in data.keys(True)
