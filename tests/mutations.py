@@ -103,6 +103,12 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
             "tests/test_recipe.py::test_evaluation_diagnostics_measure_denoising_against_the_clean_copies"
         ],
     ),
+    "evaluation reports the perturbed return as the clean one": (
+        "recipes/sac_cadiff.py",
+        'clean.append(float(td[keys.NEXT, "episode_reward_clean"][-1].sum()))',
+        'clean.append(float(td[keys.NEXT, "episode_reward"][-1].sum()))',
+        ["tests/test_evaluate.py"],
+    ),
     "CarryForward writes zeros": (
         "cadiff_torchrl/envs/carry.py",
         "next_tensordict.set(self.out_keys[0], value.detach().to(self.dtype))",
