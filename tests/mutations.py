@@ -81,7 +81,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "cadiff_torchrl/diffusion/samplers.py",
         "            if project_x0 is not None:\n                x0 = project_x0(x0)",
         "            if False:\n                x0 = project_x0(x0)",
-        ["tests/test_bisimulation_loss.py"],
+        ["tests/test_samplers.py", "tests/test_bisimulation_loss.py"],
     ),
     "zeta_grad=bisim leaves the critic on zeta": (
         "recipes/agent.py",
@@ -165,7 +165,8 @@ def run(name: str, path: str, old: str, new: str, tests: list[str]) -> bool:
         raise SystemExit(f"{name}: snippet not found exactly once in {path}")
     file.write_text(source.replace(old, new))
     try:
-        cmd = [sys.executable, "-m", "pytest", "-q", "-x", *tests]
+        # slow (learning) tests included: some mechanisms only show in what is learned
+        cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-m", "slow or not slow", *tests]
         result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     finally:
         file.write_text(source)

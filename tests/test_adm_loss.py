@@ -238,6 +238,7 @@ def _max_eps_error(net: nn.Module, k: int, var0: float) -> float:
     return (eps - eps_true).abs().max().item()
 
 
+@pytest.mark.slow  # learning
 def test_term_b_learns_the_clean_data_marginal_score_from_perturbed_data(one_thread):
     # k0 = K confines term A to k = K, so k in (delta, K) is fitted by term B alone. Since
     # std^2 = (1 - abar_delta) / abar_delta, the target is the marginal of CLEAN N(MU, S0^2).

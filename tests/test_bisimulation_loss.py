@@ -242,6 +242,7 @@ def _data_range(x0: torch.Tensor) -> torch.Tensor:
     return x0.clamp(-3.0, 3.0)  # the data lie in [-2.9, 2.9]
 
 
+@pytest.mark.slow  # learning: 1,500 training steps (about 50 s on one core)
 @pytest.mark.parametrize("y", [-0.5, 0.5])
 def test_conditional_samples_match_a_known_conditional_gaussian(conditional_gaussian, y: float):
     noise = torch.randn(1, 4000, 2, generator=torch.Generator().manual_seed(1))
@@ -256,8 +257,8 @@ def test_conditional_samples_match_a_known_conditional_gaussian(conditional_gaus
     assert samples.std(0).sub(0.3).abs().max() < 0.1
 
 
-def test_conditional_samples_differentiate_the_guidance_not_the_weights(conditional_gaussian):
-    den = conditional_gaussian
+def test_conditional_samples_differentiate_the_guidance_not_the_weights():
+    den = _trained_conditional_gaussian(steps=20)  # any weights that read the guidance
     state = torch.zeros(8, 1, requires_grad=True)
     samples = conditional_samples(den, state, torch.zeros(8, 1), torch.randn(8, 2, 2), num_steps=3)
     samples.sum().backward()

@@ -193,6 +193,7 @@ def test_mlp_adm_halves_the_perturbation_mse_at_std_half(one_thread):
     assert ratio <= 0.5  # measured about 0.19
 
 
+@pytest.mark.slow  # learning
 def test_unet_adm_halves_the_perturbation_mse_at_std_half(one_thread):
     torch.manual_seed(0)
     net = UNet1DScoreNet(x_dim=X_DIM, guidance_dim=S_DIM + A_DIM, channels=(8, 16))
@@ -200,6 +201,7 @@ def test_unet_adm_halves_the_perturbation_mse_at_std_half(one_thread):
     assert ratio <= 0.5
 
 
+@pytest.mark.slow  # learning
 def test_auto_delta_lies_in_best_range_of_a_sweep(one_thread):
     # measured (300 steps): 15: 0.90, 35: 0.62, 55: 0.24, auto=73: 0.19, 95: 0.39, 120: 0.83
     ratios = {}

@@ -230,3 +230,24 @@ def test_ddim_end_step_evaluates_only_above_it_and_returns_the_last_x0_estimate(
     torch.testing.assert_close(out, expected, rtol=1e-4, atol=1e-5)
     full = ddim_sample(oracle, sched, x, None, start_step=500, num_steps=3)
     assert not torch.allclose(out, full)  # without end_step the chain runs on to 0
+
+
+def test_ddim_projects_every_x0_estimate_and_lands_on_the_projected_support(sched):
+    oracle, x = (
+        GaussianOracle(sched),
+        torch.randn(256, 1, generator=torch.Generator().manual_seed(2)),
+    )
+    free = ddim_sample(oracle, sched, x, None, start_step=500, num_steps=3)
+    assert ((free < 0.65) | (free > 0.75)).float().mean() > 0.3  # most samples leave the box
+    box = ddim_sample(
+        oracle,
+        sched,
+        x,
+        None,
+        start_step=500,
+        num_steps=3,
+        project_x0=lambda x0: x0.clamp(0.65, 0.75),
+    )
+    # the last step lands on a projected x0 (abar_0 = 1)
+    assert box.min() >= 0.65 - 1e-6 and box.max() <= 0.75 + 1e-6
+    assert box.std() > 0.01  # not collapsed to one value
