@@ -27,6 +27,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
+from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SoftUpdate
 from tqdm import tqdm
@@ -175,16 +176,20 @@ class Trainer:
         return {**{k: float(v.detach()) for k, v in losses.items()}, **grads}
 
     # ------------------------------------------------------------------ eval
-    def evaluate(self) -> dict[str, float]:
-        """Deterministic episodes on an env with its own seed: clean and perturbed returns."""
-        cfg = self.cfg
-        env = build_env(
-            cfg,
+    def eval_env(self) -> EnvBase:
+        """The evaluation env at the current frame count (its own seed, clean copies kept)."""
+        return build_env(
+            self.cfg,
             self.norm,
-            seed=derive_seed(cfg.seed, "eval", self.frames),
+            seed=derive_seed(self.cfg.seed, "eval", self.frames),
             state_dim=self.agent.state_dim,
             action_dim=self.identity["action_dim"],
         )
+
+    def evaluate(self) -> dict[str, float]:
+        """Deterministic episodes on an env with its own seed: clean and perturbed returns."""
+        cfg = self.cfg
+        env = self.eval_env()
         policy = self.agent.policy()
         clean, perturbed, episodes = [], [], []
         with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():

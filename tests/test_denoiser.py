@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 from tensordict import TensorDict
+from test_samplers import StepRecorder
 from torch import nn
 
 from cadiff_torchrl import keys
@@ -216,18 +217,8 @@ def test_auto_delta_lies_in_best_range_of_a_sweep(one_thread):
 
 
 # ------------------------------------------------------------ tweedie sampler
-class _Recorder(nn.Module):
-    def __init__(self, net: nn.Module) -> None:
-        super().__init__()
-        self.net, self.x_dim, self.guidance_dim, self.steps = net, net.x_dim, net.guidance_dim, []
-
-    def forward(self, x, k, guidance=None, drop=None):
-        self.steps.extend(torch.as_tensor(k).reshape(-1).tolist())
-        return self.net(x, k, guidance, drop)
-
-
 def test_tweedie_sampler_reads_the_score_once_at_delta_plus_offset():
-    net = _Recorder(ResidualMLPScoreNet(x_dim=4, guidance_dim=6, hidden_dim=16))
+    net = StepRecorder(ResidualMLPScoreNet(x_dim=4, guidance_dim=6, hidden_dim=16))
     den = _denoiser(net, delta=10, sampler="tweedie", score_offset=3)
     td = _td(5)
     x, g = td[keys.STATE_NOISY], torch.cat([td[keys.PREV_STATE], td[keys.PREV_ACTION]], -1)
@@ -243,7 +234,7 @@ def test_tweedie_sampler_reads_the_score_once_at_delta_plus_offset():
 
 
 def test_generate_with_an_end_step_never_evaluates_at_or_below_it():
-    net = _Recorder(ResidualMLPScoreNet(x_dim=4, guidance_dim=6, hidden_dim=16))
+    net = StepRecorder(ResidualMLPScoreNet(x_dim=4, guidance_dim=6, hidden_dim=16))
     g, den = torch.randn(3, 6), _denoiser(net, delta=60)
     den.generate(g, torch.randn(3, 4), num_steps=3, end_step=60)
     assert net.steps == [500, 353, 207]

@@ -9,7 +9,6 @@ from test_recipe import tiny
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from cadiff_torchrl import keys
-from recipes.builders import build_env, derive_seed
 from recipes.sac_cadiff import Trainer
 
 
@@ -19,14 +18,8 @@ def test_clean_return_is_the_sum_of_clean_rewards_and_differs_from_the_perturbed
     cfg = tiny(tmp_path, "sac", "eval.episodes=1", "eval.max_steps=40", "env.reward_noise=0.5")
     trainer = Trainer(cfg)
     report = trainer.evaluate()
-    # the same episode again: evaluate() seeds its env from (seed, "eval", frames)
-    env = build_env(
-        cfg,
-        trainer.norm,
-        seed=derive_seed(cfg.seed, "eval", trainer.frames),
-        state_dim=trainer.agent.state_dim,
-        action_dim=trainer.identity["action_dim"],
-    )
+    # the same episode again: evaluate() rolls out this env (seeded from the frame count)
+    env = trainer.eval_env()
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         td = env.rollout(cfg.eval.max_steps, trainer.agent.policy(), break_when_any_done=True)
     clean = float(td[keys.NEXT, keys.REWARD_CLEAN].sum())
