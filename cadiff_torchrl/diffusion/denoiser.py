@@ -286,9 +286,7 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         n = batch.numel()
         xd = self.to_diffusion(x.reshape(n, x.shape[-1]), delta)
         g = None if guidance is None else guidance.reshape(n, guidance.shape[-1])
-        with torch.set_grad_enabled(requires_grad):
-            x_start = diffuse_forward(self.schedule, xd, delta, k_star, generator=gen)
-        if self.sampler == "tweedie":
+        if self.sampler == "tweedie":  # one call at delta: no SDEdit jump, no chain
             x0 = tweedie_denoise(
                 self.network,
                 self.schedule,
@@ -300,7 +298,10 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
                 requires_grad=requires_grad,
                 project_x0=self._diffusion_projection(),
             )
-        elif self.sampler == "ddim":
+            return self.from_diffusion(x0).reshape(*batch, x.shape[-1])
+        with torch.set_grad_enabled(requires_grad):
+            x_start = diffuse_forward(self.schedule, xd, delta, k_star, generator=gen)
+        if self.sampler == "ddim":
             x0 = ddim_sample(
                 self.network,
                 self.schedule,
