@@ -8,7 +8,7 @@ Measures, on this machine's CPU:
      (cos, sin + Gaussian noise) by zeta + a linear head after a short supervised fit,
      on held-out episodes. H = 1 is the Markov (no-history) reference.
 
-Run: /work/venv/bin/python benchmarks/bench_encoder.py [--noise 0.1] [--fit-steps 800]
+Run: python benchmarks/bench_encoder.py [--noise 0.1] [--fit-steps 800]
 Prints measured numbers only.
 """
 

@@ -182,11 +182,15 @@ def module_call_ms(trainer: Trainer, name: str, n: int, device: str) -> float:
         elif name == "actor":
             td = batch.select().set(agent.policy_key, torch.randn(rows, d_s, device=dev))
             out = agent.actor.module[0](td)["loc"]
-        else:  # both Q nets, through SACLoss's vmapped call
+        else:  # both Q nets: SACLoss's stacked parameters, loaded with the public to_module
             loss = agent.sac_loss
             td = batch.select().set(agent.policy_key, torch.randn(rows, d_s, device=dev))
             td.set(keys.ACTION, torch.rand(rows, d_a, device=dev) * 2 - 1)
-            out = loss._vmap_qnetworkN0(td, loss.qvalue_network_params)["state_action_value"]
+            values = []
+            for params in loss.qvalue_network_params.unbind(0):
+                with params.to_module(loss.qvalue_network):
+                    values.append(loss.qvalue_network(td.clone(False))["state_action_value"])
+            out = torch.stack(values)
         out.sum().backward()
 
     ms = median_ms(run, n, device)
