@@ -1,4 +1,4 @@
-"""Default tensordict keys, defined once and used everywhere (SPEC §1, §4)."""
+"""Default tensordict keys, defined once and used everywhere (docs/method.md §1, §4)."""
 
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ HISTORY = "observation_history"
 def is_clean_key(key: NestedKey) -> bool:
     """Whether ``key`` (a str or any nested tuple key) names a clean copy.
 
-    No policy, encoder, denoiser or loss may read a clean key (SPEC §1).
+    No policy, encoder, denoiser or loss may read a clean key (docs/method.md §1).
     """
     leaf = unravel_key_to_tuple(key)[-1]
     return leaf.endswith(CLEAN_SUFFIX)

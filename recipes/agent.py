@@ -1,6 +1,6 @@
 """The CaDiff agent and its baselines: modules, acting policy and the per-update losses.
 
-SPEC §4. One module, ``causal_state`` = encoder ▸ theta (whichever exist), maps a history
+docs/method.md §4. One module, ``causal_state`` = encoder ▸ theta (whichever exist), maps a history
 window and the guidance ``(s_hat_{t-1}, a_{t-1})`` to ``s_tilde_t`` and ``s_hat_t``. It is
 applied identically when acting and, in an update, to the batch root (guided by the stored
 acting-time ``prev_state_denoised`` / ``prev_action`` written by

@@ -24,7 +24,7 @@ from recipes.variants import components
 
 @dataclass(frozen=True)
 class Normalisation:
-    """Running-normalisation statistics fitted once on random-policy frames (SPEC §2 "Units")."""
+    """Running-normalisation statistics fitted once on random-policy frames (docs/method.md §2)."""
 
     obs_loc: tuple[float, ...]
     obs_scale: tuple[float, ...]
@@ -64,7 +64,7 @@ def build_env(cfg, norm: Normalisation, *, seed: int, state_dim: int, action_dim
 
     make_env -> observation/reward normalisation -> [history window] -> [carried guidance].
     The clean observation copy is normalised too, so that evaluation diagnostics compare
-    like with like (no training code reads it, SPEC §1).
+    like with like (no training code reads it, docs/method.md §1).
     """
     parts = components(cfg.variant, cfg.bisim.form)
     env = _perturbed_env(cfg, seed, device=cfg.device)
@@ -179,7 +179,7 @@ EPHEMERAL_KEYS = (keys.STATE, keys.STATE_NOISY, "loc", "scale", "collector")
 
 def storable(data: TensorDictBase) -> TensorDictBase:
     """Flatten a collector batch to transitions; drop what the update recomputes and the
-    clean copies (evaluation only: no training code may read them, SPEC §1)."""
+    clean copies (evaluation only: no training code may read them, docs/method.md §1)."""
     data = data.reshape(-1)
     clean = [k for k in data.keys(True, True) if keys.is_clean_key(k)]
     return data.exclude(*EPHEMERAL_KEYS, *[(keys.NEXT, k) for k in EPHEMERAL_KEYS], *clean)

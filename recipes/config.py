@@ -1,6 +1,6 @@
 """Typed config of ``recipes/sac_cadiff.py`` (hydra structured configs), presets and checks.
 
-Defaults: the paper's hyperparameters (SPEC §5, Table II) on HopperBulletEnv-v0-P with
+Defaults: the paper's hyperparameters (docs/method.md §5, Table II) on HopperBulletEnv-v0-P with
 noise 0.5, on a frame budget that finishes on a laptop CPU. Presets (``preset=...``):
 ``paper`` (600k iterations, replay 1e6) and ``pendulum`` (fast CPU sanity task).
 """

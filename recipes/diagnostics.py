@@ -1,6 +1,6 @@
 """Does each CaDiff part do work? Measurements on evaluation episodes (clean copies allowed).
 
-Evaluation envs keep the clean copies (SPEC §1), so on the trained agent's own held-out
+Evaluation envs keep the clean copies (docs/method.md §1), so on the trained agent's own held-out
 episodes we can measure what training cannot see:
 
 * latent denoising (issue M1): ``MSE(s_hat, zeta(clean window)) / MSE(s_tilde, zeta(clean

@@ -1,4 +1,4 @@
-"""Train SAC on the denoised causal state of a perturbed POMDP (CaDiff, SPEC §4-5).
+"""Train SAC on the denoised causal state of a perturbed POMDP (CaDiff, docs/method.md §4-5).
 
     python recipes/sac_cadiff.py                                  # default: Hopper-P, noise 0.5
     python recipes/sac_cadiff.py preset=pendulum variant=sac       # fast CPU sanity run

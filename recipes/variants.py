@@ -1,4 +1,4 @@
-"""What each ``variant=`` switches on (SPEC §4 "Variants") and which parameters each loss trains.
+"""What each ``variant=`` switches on (docs/method.md §4) and which parameters each loss trains.
 
 The one place a variant is given meaning: builders, the agent and the gradient-flow test
 read :func:`components` and :func:`gradient_table`.
@@ -98,7 +98,7 @@ def components(variant: str, form: str) -> Components:
     )
 
 
-#: SPEC §4 gradient table for ``zeta_grad=both``: loss entry -> the module groups it reaches.
+#: The gradient table (docs/method.md §4) for ``zeta_grad=both``: loss -> the groups it reaches.
 GRADIENT_TABLE: dict[str, frozenset[str]] = {
     "loss_qvalue": frozenset({"qvalue", "encoder"}),
     "loss_actor": frozenset({"actor"}),

@@ -1,4 +1,4 @@
-"""CaDiff bisimulation losses (SPEC §3): the paper's form, the pairwise form, their samples."""
+"""CaDiff bisimulation losses (docs/method.md §3): paper and pairwise forms, their samples."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""DBCBisimulationLoss (SPEC §3 DBC baseline)."""
+"""DBCBisimulationLoss (docs/method.md §3 DBC baseline)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Tests for the recurrent encoder zeta and its history window (SPEC §3, issue 4 item 2)."""
+"""Tests for the recurrent encoder zeta and its history window (docs/method.md §3)."""
 
 from __future__ import annotations
 

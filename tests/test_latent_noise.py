@@ -1,4 +1,4 @@
-"""Latent-noise estimate and whitening (SPEC §2 "Units", revised)."""
+"""Latent-noise estimate and whitening (docs/method.md §2)."""
 
 from __future__ import annotations
 

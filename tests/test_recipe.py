@@ -308,7 +308,7 @@ def test_zeta_grad_settings_train_end_to_end(tmp_path, extra):
 @pytest.mark.slow
 def test_pairwise_form_alone_keeps_the_encoder_spread(tmp_path):
     """zeta_grad=bisim, bisim.form=pairwise: the metric alone trains zeta and it does not
-    collapse (SPEC §4: a constant zeta would make the paper's terms trivially zero)."""
+    collapse (docs/method.md §4: a constant zeta would make the paper's terms trivially zero)."""
     from recipes.tables import _read_scalar
 
     extra = ["zeta_grad=bisim", "bisim.form=pairwise", "collector.total_frames=1600"]

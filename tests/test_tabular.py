@@ -1,4 +1,4 @@
-"""Exact bisimulation metric on finite MDPs and Theorem 1 (SPEC §3)."""
+"""Exact bisimulation metric on finite MDPs and Theorem 1 (docs/method.md §3)."""
 
 from __future__ import annotations
 

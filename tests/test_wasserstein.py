@@ -1,4 +1,4 @@
-"""Closed-form and empirical Wasserstein distances (SPEC §3)."""
+"""Closed-form and empirical Wasserstein distances (docs/method.md §3)."""
 
 from __future__ import annotations
 

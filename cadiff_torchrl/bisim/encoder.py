@@ -1,10 +1,10 @@
-"""Recurrent encoder ``zeta``: a GRU over a fixed history window (SPEC §3 "Encoder zeta").
+"""Recurrent encoder ``zeta``: a GRU over a fixed history window (docs/method.md §3).
 
 ``zeta`` maps the window of the last ``H`` (observation, previous action) rows (built by
 :class:`~cadiff_torchrl.bisim.history.HistoryWindow`) to the noised causal state
 ``s_tilde_t`` (paper §IV: "an RNN zeta(o_t) approximates P(s_tilde_t | o_t)"). The output
 head is layer-normalised without affine parameters, so ``s_tilde`` has per-sample mean 0
-and RMS 1: the normalised units the ADM expects (SPEC §2 "Units").
+and RMS 1: the normalised units the ADM expects (docs/method.md §2).
 
 Design choice (window + transforms rather than a collector-carried ``GRUModule`` state)
 and its measured cost and effect: ``docs/encoder.md``.
@@ -90,7 +90,7 @@ class WindowGRUEncoder(nn.Module):
         self.hidden = hidden
         self.gru = nn.GRU(self.row_dim, hidden, num_layers=num_layers, batch_first=True)
         self.head = nn.Linear(hidden, latent_dim)
-        # Fixed units for the ADM (SPEC §2 "Units"): no learnable scale to drift.
+        # Fixed units for the ADM (docs/method.md §2): no learnable scale to drift.
         self.norm = nn.LayerNorm(latent_dim, elementwise_affine=False)
 
     def _check(self, window: torch.Tensor) -> None:

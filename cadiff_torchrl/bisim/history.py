@@ -1,4 +1,4 @@
-"""Fixed window of the last ``H`` (observation, previous action) pairs (SPEC §3 "Encoder zeta").
+"""Fixed window of the last ``H`` (observation, previous action) pairs (docs/method.md §3).
 
 The P²OMDP is not Markov in ``o_t``, so the encoder reads a history. Here the history
 is a window built by an env transform and stored with every step, so a replay buffer

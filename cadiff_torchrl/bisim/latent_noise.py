@@ -1,4 +1,4 @@
-"""How much observation noise the encoder passes into the latent (SPEC §2 "Units", revised).
+"""How much observation noise the encoder passes into the latent (docs/method.md §2).
 
 theta denoises ``s_tilde = zeta(window)``, so its ``delta`` must match the perturbation *in
 latent units*, not the observation noise std. At training time there is no clean window,

@@ -1,4 +1,4 @@
-"""Exact bisimulation metric, ``V*`` and ``V^pi`` on finite MDPs (SPEC §3, paper eq. (11)).
+"""Exact bisimulation metric, ``V*`` and ``V^pi`` on finite MDPs (docs/method.md §3, eq. 11).
 
 Conventions (numpy, float64):
 

@@ -1,4 +1,4 @@
-"""Wasserstein distances used by the bisimulation metric (SPEC §3, paper eq. (2-Wasserstein)).
+"""Wasserstein distances of the bisimulation metric (docs/method.md §3).
 
 All functions are differentiable and give finite gradients at equal arguments: square roots
 go through :func:`safe_sqrt` (value ``sqrt(max(x, 0))``, gradient ``0`` at ``x = 0``, a valid
@@ -126,7 +126,7 @@ def gaussian_w2(mean1: Tensor, cov1: Tensor, mean2: Tensor, cov2: Tensor) -> Ten
 def diagonal_gaussian_w2_squared(
     mean1: Tensor, std1: Tensor, mean2: Tensor, std2: Tensor
 ) -> Tensor:
-    """Squared W2 between diagonal Gaussians: ``|m1 - m2|^2 + |s1 - s2|^2`` (SPEC §3).
+    """Squared W2 between diagonal Gaussians: ``|m1 - m2|^2 + |s1 - s2|^2`` (docs/method.md §3).
 
     Args:
         mean1: ``(*batch, d)``.

@@ -1,4 +1,4 @@
-"""``AsyncDiffusionDenoiser``: denoise a perturbed tensordict entry given guidance (SPEC §2)."""
+"""``AsyncDiffusionDenoiser``: denoise a perturbed entry given guidance (docs/method.md §2)."""
 
 from __future__ import annotations
 
@@ -46,7 +46,8 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
     The perturbed input ``x`` (normalised by ``data_std``) is read as the clean value
     after ``delta`` forward steps. In the variance-preserving parameterisation this is
     ``x^delta = sqrt(abar_delta) * x / data_std``: then ``x = x^0 + std * eps`` with
-    ``std = sqrt((1 - abar_delta) / abar_delta)``, which is exactly SPEC's "auto" rule.
+    ``std = sqrt((1 - abar_delta) / abar_delta)``, which is exactly the "auto" rule
+    (docs/method.md §2).
     The chain optionally first jumps to ``k* >= delta`` (SDEdit), then runs DDIM or
     DDPM to step 0; the result is mapped back by ``* data_std``. The ``"tweedie"`` sampler
     instead takes the posterior mean ``E[x^0 | x^delta]`` in one network call, from the score
@@ -280,7 +281,7 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         self.check_inputs(x, guidance)
         delta, k_star = self.delta, self.start_step  # read the buffer once
         if delta == 0 and k_star == 0:
-            return x  # SPEC §2: delta = 0 is the identity
+            return x  # docs/method.md §2: delta = 0 is the identity
         gen = self.generator if generator is None else generator
         batch = x.shape[:-1]
         n = batch.numel()
@@ -340,7 +341,7 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         """Samples of the conditional model ``p(x | y)``: the reverse process from ``x^K``.
 
         Unlike :meth:`denoise` this reads no observed value: it is the model's *prediction*
-        of ``x`` given the guidance alone (SPEC §3, the bisimulation distributions). The
+        of ``x`` given the guidance alone (docs/method.md §3, the bisimulation distributions). The
         deterministic DDIM chain maps each noise row to one sample, so passing the same
         ``noise`` for two guidances couples their samples (common random numbers).
 

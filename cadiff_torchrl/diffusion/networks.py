@@ -1,4 +1,4 @@
-"""Noise-prediction networks ``eps_theta(x^k, tau * y, k)`` (SPEC §2, paper eqs. 8-10).
+"""Noise-prediction networks ``eps_theta(x^k, tau * y, k)`` (docs/method.md §2, paper eqs. 8-10).
 
 Both networks are plain ``nn.Module``s with the same call signature
 ``net(x, k, guidance=None, drop=None) -> eps`` and attributes ``x_dim`` and

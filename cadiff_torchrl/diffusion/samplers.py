@@ -1,4 +1,4 @@
-"""Reverse chains from a perturbed input at step ``k*`` down to 0 (SPEC §2, sampling).
+"""Reverse chains from a perturbed input at step ``k*`` down to 0 (docs/method.md §2, sampling).
 
 One algorithm per function (diffusers style): :func:`ddim_sample` (deterministic,
 Song et al. 2021, eta = 0) and :func:`ddpm_sample` (ancestral, Ho et al. 2020, on a
@@ -62,7 +62,7 @@ def sampling_timesteps(start_step: int, num_steps: int, end_step: int = 0) -> li
 def guided_eps(
     network: ScoreNetwork, x: Tensor, k: int, guidance: Tensor | None, guidance_weight: float
 ) -> Tensor:
-    """Classifier-free guided noise ``(1 + w) eps(x, y, k) - w eps(x, null, k)`` (SPEC §2).
+    """Classifier-free guided noise ``(1 + w) eps(x, y, k) - w eps(x, null, k)`` (method.md §2).
 
     Args:
         network: noise predictor.

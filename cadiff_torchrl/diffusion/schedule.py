@@ -1,4 +1,4 @@
-"""Diffusion noise schedule (SPEC §2): betas, cumulative products, forward kernels.
+"""Diffusion noise schedule (docs/method.md §2): betas, cumulative products, forward kernels.
 
 Convention: integer step ``k`` in ``{0, ..., K}``, 0 least noisy. Step 0 is the clean
 data (``abar_0 = 1``), so every per-step buffer has ``K + 1`` entries indexed by ``k``
@@ -136,7 +136,7 @@ class NoiseSchedule(nn.Module):
     def add_noise(self, x0: Tensor, noise: Tensor, k: Tensor | int) -> Tensor:
         """Sample ``q(x^k | x^0)`` with injected noise.
 
-        ``x^k = sqrt(abar_k) x^0 + sqrt(1 - abar_k) noise`` (SPEC §2 forward kernel).
+        ``x^k = sqrt(abar_k) x^0 + sqrt(1 - abar_k) noise`` (docs/method.md §2 forward kernel).
 
         Args:
             x0: clean input, shape ``(*batch, dim)``.
@@ -161,13 +161,13 @@ class NoiseSchedule(nn.Module):
             ``(sqrt(abar_k / abar_j), sqrt(1 - abar_k / abar_j))``, float32 tensors.
         """
         abar = self.alphas_cumprod.double()
-        ratio = abar[k] / abar[j]  # SPEC §2, q(x^k | x^j)
+        ratio = abar[k] / abar[j]  # docs/method.md §2, q(x^k | x^j)
         return ratio.sqrt().float(), (1.0 - ratio).clamp(min=0.0).sqrt().float()
 
     def add_noise_from(
         self, x_j: Tensor, j: Tensor | int, noise: Tensor, k: Tensor | int
     ) -> Tensor:
-        """Sample ``q(x^k | x^j)`` for ``k >= j`` with injected noise (SPEC §2).
+        """Sample ``q(x^k | x^j)`` for ``k >= j`` with injected noise (docs/method.md §2).
 
         Args:
             x_j: input at step ``j``, shape ``(*batch, dim)``.
@@ -214,7 +214,9 @@ class NoiseSchedule(nn.Module):
         return math.sqrt((1.0 - a) / a)
 
     def delta_for_std(self, std: float, data_std: float = 1.0) -> int:
-        """SPEC §2 "auto" rule: smallest ``delta`` with ``sqrt((1-abar)/abar) >= std / data_std``.
+        """The "auto" rule: the smallest ``delta`` with ``sqrt((1-abar)/abar) >= std / data_std``.
+
+        docs/method.md §2.
 
         Args:
             std: perturbation std (>= 0, finite).

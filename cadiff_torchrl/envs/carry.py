@@ -1,6 +1,6 @@
 """Carry a value of step ``t`` into step ``t + 1`` (the ADM guidance ``(s_hat_{t-1}, a_{t-1})``).
 
-SPEC §4: at acting time theta denoises ``s_tilde_t`` guided by the previous denoised
+docs/method.md §4: at acting time theta denoises ``s_tilde_t`` guided by the previous denoised
 state and action. The policy writes ``s_hat_t`` (and the env receives ``a_t``); this
 transform copies them into the next step's tensordict as ``prev_*`` entries, zeros at
 reset, so that the replay buffer stores each transition's guidance with it.

@@ -1,4 +1,4 @@
-"""``make_env``: a Gymnasium/PyBullet task as a perturbed POMDP (SPEC §1)."""
+"""``make_env``: a Gymnasium/PyBullet task as a perturbed POMDP (docs/method.md §1)."""
 
 from __future__ import annotations
 

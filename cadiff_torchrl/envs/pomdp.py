@@ -1,4 +1,4 @@
-"""POMDP presets: which observation indices the "-P" and "-V" tasks keep (SPEC §1).
+"""POMDP presets: which observation indices the "-P" and "-V" tasks keep (docs/method.md §1).
 
 Indices come from pomdp-baselines (Ni et al. 2022). The PyBullet locomotion
 observation is ``[z - z0, sin(angle_to_target), cos(angle_to_target), 0.3*vx, vy, vz,

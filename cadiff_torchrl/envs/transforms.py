@@ -1,4 +1,4 @@
-"""Perturbation and masking transforms that turn an MDP into a P²OMDP (SPEC §1).
+"""Perturbation and masking transforms that turn an MDP into a P²OMDP (docs/method.md §1).
 
 Order inside an env: mask -> clean copies -> noise (see :func:`cadiff_torchrl.make_env`).
 All transforms also work appended to a replay buffer (``forward`` path) and inside
@@ -126,7 +126,7 @@ class _AdditiveNoise(Transform):
 
 
 class GaussianNoise(_AdditiveNoise):
-    """Gaussian perturbation ``x <- x + std * eps``, ``eps ~ N(0, I)`` (SPEC §1 step 4).
+    """Gaussian perturbation ``x <- x + std * eps``, ``eps ~ N(0, I)`` (docs/method.md §1 step 4).
 
     Drawn fresh at every reset and step. Applied to ``"reward"`` it perturbs the next
     tensordict's reward. Without a ``generator`` the global torch RNG is used, as in
@@ -199,7 +199,7 @@ def _validated_keep(keep: Sequence[int]) -> tuple[int, ...]:
 
 
 class ObservationMask(ObservationTransform):
-    """Keeps the listed indices of the last observation dim, in the given order (SPEC §1 step 2).
+    """Keeps the listed indices of the last observation dim, in the given order (method.md §1).
 
     The observation spec shrinks accordingly; box bounds are sliced, not lost.
 

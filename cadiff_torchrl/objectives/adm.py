@@ -1,4 +1,4 @@
-"""``ADMLoss``: the asynchronous diffusion objective (SPEC §2, paper eqs. 8-10).
+"""``ADMLoss``: the asynchronous diffusion objective (docs/method.md §2, paper eqs. 8-10).
 
 Parameterisation: the network predicts the noise ``eps`` relative to ``x^0``
 (``score = -eps / sqrt(1 - abar_k)``).
@@ -167,7 +167,7 @@ class ADMLoss(LossModule):
 
     def term_a_steps(self, n: int, device: torch.device) -> Tensor:
         """Term A's ``n`` steps: a ``low_step_fraction`` mixture of ``U{k0..max(k0, k*)}`` and
-        ``U{k0..K}`` (SPEC §2 "Where training mass goes")."""
+        ``U{k0..K}`` (docs/method.md §2)."""
         top, k_star = self.denoiser.schedule.num_steps, self.denoiser.start_step
         low = self.term_a_min_step()
         if self.low_step_fraction == 0.0 or k_star < low:  # the paper's uniform draw
@@ -202,7 +202,7 @@ class ADMLoss(LossModule):
         sched = self.denoiser.schedule
         k = self._randint(src_step + 1, sched.num_steps, x_src.shape[0], x_src.device)
         eps = self._randn(x_src)
-        x_k = sched.add_noise_from(x_src, src_step, eps, k)  # q(x^k | x^delta), SPEC §2
+        x_k = sched.add_noise_from(x_src, src_step, eps, k)  # q(x^k | x^delta), docs/method.md §2
         _, sigma_kd = sched.transition_coefficients(src_step, k)
         c_k = sigma_kd / sched.sqrt_one_minus_alphas_cumprod[k]  # sigma_{k|delta} / sigma_k
         return x_k, k, c_k.unsqueeze(-1), eps

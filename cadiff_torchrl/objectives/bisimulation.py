@@ -1,4 +1,4 @@
-"""CaDiff bisimulation losses (SPEC §3, §4; paper Definition 3, eq. (12), Theorem 1).
+"""CaDiff bisimulation losses (docs/method.md §3, §4; paper Definition 3, eq. (12), Theorem 1).
 
 Two forms, both taking what they compare as inputs (the caller draws the samples):
 
@@ -12,7 +12,7 @@ Two forms, both taking what they compare as inputs (the caller draws the samples
   metric (DBC's construction with CaDiff's denoised reward and diffusion predictions).
 
 Samples have shape ``(*batch, M, d)``; a distribution is summarised by the diagonal Gaussian
-of its ``M`` samples (``|m1 - m2|^2 + |s1 - s2|^2``, SPEC §3).
+of its ``M`` samples (``|m1 - m2|^2 + |s1 - s2|^2``, docs/method.md §3).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""DBC baseline: Deep Bisimulation for Control (Zhang et al. 2021), SPEC §3.
+"""DBC baseline: Deep Bisimulation for Control (Zhang et al. 2021), docs/method.md §3.
 
 On pairs ``(i, j)`` of a permuted batch,
 ``L_bisim = (|z_i - z_j|_1 - |r_i - r_j| - gamma W2(P_hat(.|z_i, a_i), P_hat(.|z_j, a_j)))^2``,
@@ -82,7 +82,7 @@ class GaussianTransitionModel(nn.Module):
 
 
 class DBCBisimulationLoss(LossModule):
-    """DBC losses ``loss_bisim``, ``loss_transition``, ``loss_reward`` (SPEC §3 baseline).
+    """DBC losses ``loss_bisim``, ``loss_transition``, ``loss_reward`` (docs/method.md §3 baseline).
 
     Args:
         encoder: writes ``tensor_keys.encoded`` from its in_keys; run on the root (``o_t``) and,
@@ -197,7 +197,7 @@ class DBCBisimulationLoss(LossModule):
             mu, sigma = self.transition_model(z.detach(), action)
             r_dist = (reward - reward[perm]).abs().sum(-1)
             w2 = diagonal_gaussian_w2(mu, sigma, mu[perm], sigma[perm])
-            target = r_dist + self.gamma * w2  # SPEC §3 DBC target
+            target = r_dist + self.gamma * w2  # docs/method.md §3 DBC target
         return (z_dist - target).pow(2).mean(), z_dist, target
 
     def _encodings(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
