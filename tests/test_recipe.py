@@ -13,7 +13,7 @@ from recipes.agent import Agent
 from recipes.builders import Normalisation, build_env, storable
 from recipes.config import ConfigError
 from recipes.sac_cadiff import Trainer, main, make_config
-from recipes.variants import VARIANT_SPECS, gradient_table
+from recipes.variants import VARIANT_SPECS, components, gradient_table
 
 VARIANTS = tuple(VARIANT_SPECS)
 
@@ -188,12 +188,20 @@ def test_losses_leave_the_batch_unchanged(tmp_path):
 def test_every_variant_trains_logs_and_evaluates(tmp_path, variant, preset):
     summary = main(tiny(tmp_path, variant, preset=preset))
     assert summary["frames"] == 400
-    losses = {k: v for k, v in summary.items() if k.startswith("train/loss")}
-    assert losses and all(math.isfinite(v) for v in losses.values())
-    assert math.isfinite(summary["eval/return_clean"])
-    assert math.isfinite(summary["eval/return_perturbed"])
-    csvs = list(tmp_path.rglob("*.csv"))
-    assert any("return_clean" in p.name for p in csvs), csvs
+    # exactly the losses the variant is made of, each finite
+    parts = components(variant, "paper")
+    expected = {"loss_qvalue", "loss_actor", "loss_alpha", *parts.bisim_terms}
+    expected |= {"loss_adm_state"} if parts.theta is not None else set()
+    expected |= {"loss_adm_reward"} if parts.phi else set()
+    losses = {k.removeprefix("train/"): v for k, v in summary.items() if k.startswith("train/loss")}
+    assert set(losses) == expected, (variant, sorted(losses))
+    assert all(math.isfinite(v) for v in losses.values())
+    # the summary's returns are the last logged evaluation, clean and perturbed apart
+    for key in ("return_clean", "return_perturbed"):
+        (csv,) = tmp_path.rglob(f"eval/{key}.csv")
+        last = float(csv.read_text().strip().splitlines()[-1].split(",")[1])
+        assert math.isclose(summary[f"eval/{key}"], last, rel_tol=1e-6), key
+    assert summary["eval/return_clean"] != summary["eval/return_perturbed"]
 
 
 @pytest.mark.slow
