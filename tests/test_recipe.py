@@ -325,3 +325,21 @@ def test_pairwise_form_alone_keeps_the_encoder_spread(tmp_path):
     curve = _read_scalar(next(tmp_path.rglob("train/encoded_std.csv")))
     first, lowest = curve[0][1], min(v for _, v in curve)
     assert lowest >= 0.5 * first, curve
+
+
+@pytest.mark.slow
+def test_recurrent_encoder_learns_pendulum_p_where_plain_sac_does_not(tmp_path):
+    """The README's Pendulum-P finding at 9k frames (seed 0, the committed M4 runs):
+    sac_encoder -265, sac -985 (random policy about -1,200). Same seed, same result on this
+    machine (a slow test above checks determinism), so the margins are generous."""
+    returns = {}
+    for variant in ("sac_encoder", "sac"):
+        overrides = [
+            f"variant={variant}",
+            f"logger.log_dir={tmp_path / variant}",
+            "collector.total_frames=9000",
+            "logger.progress_bar=false",
+        ]
+        returns[variant] = main(make_config("pendulum", overrides))["eval/return_clean"]
+    assert returns["sac_encoder"] > -600, returns
+    assert returns["sac"] < -800, returns
