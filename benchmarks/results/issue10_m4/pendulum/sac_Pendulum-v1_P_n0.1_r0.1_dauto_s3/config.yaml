@@ -1,0 +1,72 @@
+variant: sac
+zeta_grad: both
+seed: 3
+device: cpu
+compile: false
+threads: 1
+resume: null
+stop_after_frames: null
+env:
+  name: Pendulum-v1
+  pomdp: P
+  obs_noise: 0.1
+  reward_noise: 0.1
+  norm_frames: 1000
+collector:
+  total_frames: 24000
+  init_random_frames: 1000
+  frames_per_batch: 200
+  num_workers: 1
+  distributed: false
+  distributed_launcher: mp
+buffer:
+  size: 100000
+  batch_size: 256
+  memmap: false
+  scratch_dir: null
+network:
+  hidden: 256
+  encoder_hidden: 64
+  latent_dim: 16
+  history: 8
+adm:
+  num_steps: 500
+  delta: auto
+  reward_delta: auto
+  sampling_steps: 2
+  network: mlp
+  hidden: 64
+  k0: 1
+  low_step_fraction: 0.0
+  guidance_weight: 0.0
+  noise_every: 10
+  noise_momentum: 0.05
+  whiten: true
+  whiten_reg: 0.1
+bisim:
+  form: paper
+  c_r: 0.005
+  c_s: 0.99
+  num_samples: 2
+  generation_steps: 3
+  weight: auto
+  target_tau: 0.005
+optim:
+  lr: 0.0003
+  gamma: 0.99
+  tau: 0.005
+  target_entropy: auto
+  utd_ratio: 1.0
+  max_grad_norm: 10.0
+eval:
+  every_frames: 3000
+  episodes: 5
+  max_steps: 200
+logger:
+  backend: csv
+  log_dir: /work/m4/runs
+  exp_name: null
+  progress_bar: false
+checkpoint:
+  every_frames: 5000
+  save_buffer: true
