@@ -247,29 +247,48 @@ def train_variant(trainer: Trainer, data, name: str, steps: int, seed: int) -> N
     )
     if w is not None:
         den.set_whitening(w, w_inv)
-    loss = ADMLoss(den, **loss_kwargs)
-    opt = torch.optim.Adam(den.network.parameters(), lr=trainer.cfg.optim.lr)
-    base = (data["tilde"] - data["clean"]).pow(2).mean()
-    guidance = torch.cat([data["prev"], data["action"]], -1)
-    ratios = []
-    for step in range(1, steps + 1):
-        b = trainer.buffer.sample(256)
-        with torch.no_grad():
-            z, z_next = (
-                agent.encoder.module(b[keys.HISTORY]),
-                agent.encoder.module(b["next", keys.HISTORY]),
-            )
-        td = TensorDict(
+
+    @torch.no_grad()
+    def batch(b: TensorDict) -> TensorDict:
+        z, z_next = (
+            agent.encoder.module(b[keys.HISTORY]),
+            agent.encoder.module(b["next", keys.HISTORY]),
+        )
+        return TensorDict(
             {keys.STATE_NOISY: z_next, keys.PREV_STATE: z, keys.PREV_ACTION: b[keys.ACTION]}, [256]
         )
+
+    guidance = torch.cat([data["prev"], data["action"]], -1)
+    ratios = fit_and_score(
+        trainer,
+        den,
+        ADMLoss(den, **loss_kwargs),
+        batch,
+        steps,
+        data["tilde"],
+        guidance,
+        data["clean"],
+    )
+    print(f"{name:>11} (delta {delta}): M1 ratio after " + ", ".join(ratios), flush=True)
+
+
+def fit_and_score(trainer, den, loss, batch, steps, x, guidance, clean) -> list[str]:
+    """Train ``den`` by ``loss`` on ``batch(buffer sample of 256)`` for ``steps`` Adam steps;
+    the MSE ratio of ``den.denoise(x, guidance)`` to ``clean`` (against ``x``'s) at each
+    quarter of the steps."""
+    opt = torch.optim.Adam(den.network.parameters(), lr=trainer.cfg.optim.lr)
+    base = (x - clean).pow(2).mean()
+    ratios = []
+    for step in range(1, steps + 1):
+        td = batch(trainer.buffer.sample(256))
         opt.zero_grad()
         loss(td)["loss_adm"].backward()
         opt.step()
         if step % max(1, steps // 4) == 0:
             with torch.no_grad():
-                out = den.denoise(data["tilde"], guidance)
-            ratios.append(f"{step}: {(out - data['clean']).pow(2).mean() / base:.3f}")
-    print(f"{name:>11} (delta {delta}): M1 ratio after " + ", ".join(ratios), flush=True)
+                out = den.denoise(x, guidance)
+            ratios.append(f"{step}: {(out - clean).pow(2).mean() / base:.3f}")
+    return ratios
 
 
 def train_noisier2noise(trainer: Trainer, data, steps: int, seed: int, draws: int = 8) -> None:
@@ -373,16 +392,11 @@ def train_reward_variant(trainer: Trainer, data, name: str, steps: int, seed: in
         delta=delta,
         **den_kwargs,
     )
-    loss = ADMLoss(den, **loss_kwargs)
-    opt = torch.optim.Adam(den.network.parameters(), lr=cfg.optim.lr)
-    base = (data["reward"] - data["reward_clean"]).pow(2).mean()
-    guidance = torch.cat([data["tilde"], data["next_action"]], -1)
-    ratios = []
-    for step in range(1, steps + 1):
-        b = trainer.buffer.sample(256)
-        with torch.no_grad():
-            z = agent.encoder.module(b[keys.HISTORY])
-        td = TensorDict(
+
+    @torch.no_grad()
+    def batch(b: TensorDict) -> TensorDict:
+        z = agent.encoder.module(b[keys.HISTORY])
+        return TensorDict(
             {
                 keys.REWARD: b[keys.NEXT, keys.REWARD],
                 keys.PREV_STATE: z,
@@ -390,13 +404,18 @@ def train_reward_variant(trainer: Trainer, data, name: str, steps: int, seed: in
             },
             [256],
         )
-        opt.zero_grad()
-        loss(td)["loss_adm"].backward()
-        opt.step()
-        if step % max(1, steps // 4) == 0:
-            with torch.no_grad():
-                out = den.denoise(data["reward"], guidance)
-            ratios.append(f"{step}: {(out - data['reward_clean']).pow(2).mean() / base:.3f}")
+
+    guidance = torch.cat([data["tilde"], data["next_action"]], -1)
+    ratios = fit_and_score(
+        trainer,
+        den,
+        ADMLoss(den, **loss_kwargs),
+        batch,
+        steps,
+        data["reward"],
+        guidance,
+        data["reward_clean"],
+    )
     print(f"{name:>11} (delta {delta}): M2 ratio after " + ", ".join(ratios), flush=True)
 
 

@@ -233,21 +233,20 @@ class ADMLoss(LossModule):
         x, g = self._read(tensordict)
         n = x.shape[0]
         drop = torch.rand(n, generator=self.generator, device=x.device) < self.guidance_dropout
-        if not self.asynchronous:
-            xb, kb, cb, eps_b = self._term_b_inputs(den.to_diffusion(x, 0), 0)
-            term_b = (cb * den.network(xb, kb, g, drop) - eps_b).pow(2).mean()  # plain DDPM
+        top = den.schedule.num_steps
+        if not self.asynchronous or (self.term_a_weight == 0.0 and den.delta < top):
+            # term B alone: from step 0 (plain DDPM, the perturbed input read as clean data)
+            # or from delta (no self-generated target)
+            src = den.delta if self.asynchronous else 0
+            xb, kb, cb, eps_b = self._term_b_inputs(den.to_diffusion(x, src), src)
+            term_b = (cb * den.network(xb, kb, g, drop) - eps_b).pow(2).mean()
             term_a = x.new_zeros(())
             low_mse = x.new_zeros(())  # no term A
-        elif den.delta >= den.schedule.num_steps:  # empty k-range for term B
+        elif den.delta >= top:  # empty k-range for term B
             xa, ka, eps_a = self._term_a_inputs(den.to_diffusion(x), g)
             err_a = (den.network(xa, ka, g, drop) - eps_a).pow(2)
             term_a, term_b = err_a.mean(), x.new_zeros(())
             low_mse = self._low_step_mse(err_a.detach(), ka)
-        elif self.term_a_weight == 0.0:  # term B alone: no self-generated target
-            xb, kb, cb, eps_b = self._term_b_inputs(den.to_diffusion(x), den.delta)
-            term_b = (cb * den.network(xb, kb, g, drop) - eps_b).pow(2).mean()
-            term_a = x.new_zeros(())
-            low_mse = x.new_zeros(())
         else:
             x_delta = den.to_diffusion(x)
             xa, ka, eps_a = self._term_a_inputs(x_delta, g)
