@@ -26,9 +26,9 @@ from torchrl.data import Bounded
 from torchrl.modules import MLP, NormalParamExtractor, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss
 
-from cadiff_torchrl.diffusion.denoiser import AsyncDiffusionDenoiser
-from cadiff_torchrl.diffusion.networks import ResidualMLPScoreNet, UNet1DScoreNet
 from cadiff_torchrl.diffusion.schedule import NoiseSchedule
+from cadiff_torchrl.modules.denoiser import AsyncDiffusionDenoiser
+from cadiff_torchrl.modules.score_networks import ResidualMLPScoreNet, UNet1DScoreNet
 from cadiff_torchrl.objectives.adm import ADMLoss
 
 OBS, ACT = 10, 3

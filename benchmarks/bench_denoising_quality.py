@@ -23,9 +23,9 @@ from tensordict import TensorDict
 from torch import Tensor, nn
 from torch.utils.flop_counter import FlopCounterMode
 
-from cadiff_torchrl.diffusion.denoiser import AsyncDiffusionDenoiser
-from cadiff_torchrl.diffusion.networks import ResidualMLPScoreNet, UNet1DScoreNet
 from cadiff_torchrl.diffusion.schedule import NoiseSchedule
+from cadiff_torchrl.modules.denoiser import AsyncDiffusionDenoiser
+from cadiff_torchrl.modules.score_networks import ResidualMLPScoreNet, UNet1DScoreNet
 from cadiff_torchrl.objectives.adm import ADMLoss
 
 X_DIM, G_DIM, T_LEN = 12, 3, 50

@@ -29,8 +29,8 @@ from torchrl.envs.transforms import LastAction
 from torchrl.modules import GRUModule, set_recurrent_mode
 
 from cadiff_torchrl import keys, make_env
-from cadiff_torchrl.bisim.encoder import encode_transitions, encoder_transforms, make_encoder
-from cadiff_torchrl.bisim.history import history_from_trajectory
+from cadiff_torchrl.envs.history import encoder_transforms, history_from_trajectory
+from cadiff_torchrl.modules.encoder import encode_transitions, make_encoder
 
 OBS, ACT, HIDDEN, LATENT, EP_LEN = 2, 1, 64, 16, 200
 

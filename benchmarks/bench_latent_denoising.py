@@ -105,9 +105,7 @@ def load(run: Path) -> Trainer:
 def held_out(trainer: Trainer, episodes: int) -> dict[str, torch.Tensor]:
     """Latents of deterministic episodes on an unseen env seed: perturbed, clean, guidance."""
     agent, cfg = trainer.agent, trainer.cfg
-    env = build_env(
-        cfg, trainer.norm, seed=12345, state_dim=agent.state_dim, action_dim=agent.action_dim
-    )
+    env = build_env(cfg, trainer.stats, seed=12345)
     names = ("tilde", "clean", "prev", "action", "next_action", "reward", "reward_clean", "window")
     parts: dict[str, list[torch.Tensor]] = {k: [] for k in names}
     with set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -129,7 +127,7 @@ def held_out(trainer: Trainer, episodes: int) -> dict[str, torch.Tensor]:
             parts["reward_clean"].append(td[keys.NEXT, keys.REWARD_CLEAN])
     env.close()
     out = {k: torch.cat(v) for k, v in parts.items()}
-    out["reward_clean"] = out["reward_clean"] / trainer.norm.reward_scale  # normalised units
+    out["reward_clean"] = out["reward_clean"] / trainer.stats.reward_scale  # normalised units
     return out
 
 
@@ -164,7 +162,7 @@ def supervised_oracle(inputs: torch.Tensor, target: torch.Tensor, base: torch.Te
 
 def report_noise(trainer: Trainer, data: dict[str, torch.Tensor]) -> None:
     noise = data["tilde"] - data["clean"]
-    est = trainer.agent.noise_estimator
+    est = trainer.agent.frontend.noise_estimator
     print(f"true latent noise RMS/dim {noise.pow(2).mean().sqrt():.4f}", end="")
     if est is not None:
         print(f"; estimate {est.noise_std:.4f}; estimate's top-3 share {est.top_share(3):.3f}")
@@ -223,7 +221,7 @@ def train_variant(trainer: Trainer, data, name: str, steps: int, seed: int) -> N
     torch.manual_seed(seed)
     d = agent.state_dim
     est = LatentNoiseEstimator(
-        latent_dim=d, obs_noise_std=agent.noise_estimator.obs_noise_std.tolist()
+        latent_dim=d, obs_noise_std=agent.frontend.noise_estimator.obs_noise_std.tolist()
     )
     batch = trainer.buffer.sample(4096)
     est.update(agent.encoder.module, batch[keys.HISTORY], obs_dim=agent.obs_dim)
@@ -301,7 +299,7 @@ def train_noisier2noise(trainer: Trainer, data, steps: int, seed: int, draws: in
     agent = trainer.agent
     torch.manual_seed(seed)
     enc = agent.encoder.module
-    sigma = agent.noise_estimator.obs_noise_std
+    sigma = agent.frontend.noise_estimator.obs_noise_std
     d, obs_dim = agent.state_dim, agent.obs_dim
     net = nn.Sequential(
         nn.Linear(2 * d + agent.action_dim, 256),
@@ -380,7 +378,7 @@ def train_reward_variant(trainer: Trainer, data, name: str, steps: int, seed: in
     den_kwargs, loss_kwargs = adm_options(spec)
     torch.manual_seed(seed)
     schedule = NoiseSchedule(num_steps=cfg.adm.num_steps)
-    delta = schedule.delta_for_std(cfg.env.reward_noise / trainer.norm.reward_scale)
+    delta = schedule.delta_for_std(cfg.env.reward_noise / trainer.stats.reward_scale)
     den = AsyncDiffusionDenoiser(
         network=ResidualMLPScoreNet(
             x_dim=1,
@@ -433,7 +431,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     trainer = load(args.run)
-    if trainer.agent.noise_estimator is None:
+    if trainer.agent.frontend.noise_estimator is None:
         raise SystemExit("the run's agent has no latent theta with delta=auto")
     data = held_out(trainer, args.episodes)
     report_noise(trainer, data)

@@ -62,13 +62,7 @@ def make_trainer(variant: str, args, log_dir: str) -> Trainer:
         ],
     )
     trainer = Trainer(cfg)
-    env = build_env(
-        cfg,
-        trainer.norm,
-        seed=0,
-        state_dim=trainer.agent.state_dim,
-        action_dim=trainer.identity["action_dim"],
-    )
+    env = build_env(cfg, trainer.stats, seed=0)
     with torch.no_grad():
         data = env.rollout(
             max(600, 2 * args.batch), trainer.agent.policy(), break_when_any_done=False
@@ -147,7 +141,8 @@ def losses_backward(trainer: Trainer, batch_size: int | None = None) -> None:
     """Eager forward + backward of every loss on one sampled batch; gradients discarded."""
     batch = trainer.buffer.sample(batch_size).to(trainer.cfg.device)
     losses = trainer.agent.losses(batch)
-    sum(v for k, v in losses.items() if k.startswith("loss_")).backward()
+    names = [k for k in losses.keys() if k.startswith("loss_")]  # noqa: SIM118
+    trainer.agent.backward(losses, trainer.agent.loss_weights(names))  # as the update does
     trainer.optimizer.zero_grad(set_to_none=True)
 
 
@@ -183,7 +178,7 @@ def module_call_ms(trainer: Trainer, name: str, n: int, device: str) -> float:
             td = batch.select().set(agent.policy_key, torch.randn(rows, d_s, device=dev))
             out = agent.actor.module[0](td)["loc"]
         else:  # both Q nets: SACLoss's stacked parameters, loaded with the public to_module
-            loss = agent.sac_loss
+            loss = agent.rl_loss
             td = batch.select().set(agent.policy_key, torch.randn(rows, d_s, device=dev))
             td.set(keys.ACTION, torch.rand(rows, d_a, device=dev) * 2 - 1)
             values = []
@@ -296,7 +291,7 @@ def call_counts(trainer: Trainer) -> dict[str, int]:
         name: group[0] if isinstance(group, list) else group  # the score network's calls
         for name, group in named_modules(trainer).items()
     }
-    watched["qvalue"] = trainer.agent.sac_loss.qvalue_network
+    watched["qvalue"] = trainer.agent.rl_loss.qvalue_network
     counts = dict.fromkeys(watched, 0)
     handles = [
         m.register_forward_hook(lambda *_, n=n: counts.__setitem__(n, counts[n] + 1))

@@ -72,8 +72,8 @@ class ModuleFlops(TorchDispatchMode):
 
         def post(mod, args, output) -> None:
             leave()
-            if isinstance(output, TensorDictBase):
-                output = list(output.values(True, True))
+            if isinstance(output, TensorDictBase):  # its own outputs, not the entries it read
+                output = [output.get(k) for k in mod.out_keys]
             outs = _grad_tensors(output)
             if outs:  # backward enters the module when the grads of all its outputs exist
                 self._handles.append(register_multi_grad_hook(outs, enter))

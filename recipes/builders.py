@@ -14,26 +14,51 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
-from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs import EnvBase, ObservationNorm, RewardScaling, TransformedEnv
+from torchrl.data import Bounded, LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import EnvBase
 from torchrl.record.loggers import Logger, get_logger
 
-from cadiff_torchrl import CarryForward, encoder_transforms, keys, make_env
+from cadiff_torchrl import keys, make_env
 from recipes.variants import components
 
 
 @dataclass(frozen=True)
-class Normalisation:
-    """Running-normalisation statistics fitted once on random-policy frames (docs/method.md §2)."""
+class EnvStats:
+    """What the recipe reads from the task once, on random-policy frames: the running
+    normalisation (docs/method.md §2) and the action bounds. Stored in checkpoints, so a
+    resumed run normalises exactly as the original and nothing builds an env to read sizes."""
 
     obs_loc: tuple[float, ...]
     obs_scale: tuple[float, ...]
     reward_scale: float
+    action_low: tuple[float, ...]
+    action_high: tuple[float, ...]
+
+    @property
+    def obs_dim(self) -> int:
+        return len(self.obs_loc)
+
+    @property
+    def action_dim(self) -> int:
+        return len(self.action_low)
+
+    def action_spec(self, device: str = "cpu") -> Bounded:
+        return Bounded(
+            low=torch.tensor(self.action_low),
+            high=torch.tensor(self.action_high),
+            shape=(self.action_dim,),
+            device=device,
+        )
 
 
-def _perturbed_env(cfg, seed: int, **kwargs) -> TransformedEnv:
+def state_dim(cfg, obs_dim: int) -> int:
+    """Width of the state the policy reads: the latent with an encoder, else the observation."""
+    return cfg.network.latent_dim if components(cfg.variant, cfg.bisim.form).encoder else obs_dim
+
+
+def _perturbed_env(cfg, seed: int, **kwargs) -> EnvBase:
     """``make_env`` with the task and perturbation of ``cfg.env``."""
-    env = make_env(
+    return make_env(
         cfg.env.name,
         pomdp=cfg.env.pomdp,
         obs_noise=cfg.env.obs_noise,
@@ -41,48 +66,40 @@ def _perturbed_env(cfg, seed: int, **kwargs) -> TransformedEnv:
         seed=seed,
         **kwargs,
     )
-    assert isinstance(env, TransformedEnv)
-    return env
 
 
-def fit_normalisation(cfg, seed: int) -> Normalisation:
-    """Observation mean/std and reward std of ``cfg.env.norm_frames`` random (perturbed) frames."""
+def fit_env_stats(cfg, seed: int) -> EnvStats:
+    """Observation mean/std and reward std of ``cfg.env.norm_frames`` random (perturbed)
+    frames, and the action bounds."""
     env = _perturbed_env(cfg, seed, clean_copies=False)
     td = env.rollout(cfg.env.norm_frames, break_when_any_done=False)
+    space = env.action_spec.space
     env.close()
     obs = td.get(keys.OBSERVATION).double()
     reward_std = float(td.get((keys.NEXT, keys.REWARD)).double().std().clamp_min(1e-3))
-    return Normalisation(
+    return EnvStats(
         obs_loc=tuple(obs.mean(0).tolist()),
         obs_scale=tuple(obs.std(0).clamp_min(1e-3).tolist()),
         reward_scale=reward_std,
+        action_low=tuple(space.low.reshape(-1).tolist()),
+        action_high=tuple(space.high.reshape(-1).tolist()),
     )
 
 
-def build_env(cfg, norm: Normalisation, *, seed: int, state_dim: int, action_dim: int) -> EnvBase:
-    """The perturbed POMDP of ``cfg.env`` plus what the variant's policy reads.
-
-    make_env -> observation/reward normalisation -> [history window] -> [carried guidance].
-    The clean observation copy is normalised too, so that evaluation diagnostics compare
-    like with like (no training code reads it, docs/method.md §1).
-    """
+def build_env(cfg, stats: EnvStats, *, seed: int) -> EnvBase:
+    """The perturbed POMDP of ``cfg.env`` with everything the variant's policy reads:
+    ``make_env``'s one transform stack, normalised by ``stats``, with the history window
+    (an encoder) and the carried ADM guidance (theta). The clean copies are kept and
+    normalised too (evaluation only; no training code reads them, docs/method.md §1)."""
     parts = components(cfg.variant, cfg.bisim.form)
-    env = _perturbed_env(cfg, seed, device=cfg.device)
-    env.append_transform(
-        ObservationNorm(
-            loc=torch.tensor(norm.obs_loc, dtype=torch.float32),
-            scale=torch.tensor(norm.obs_scale, dtype=torch.float32),
-            in_keys=[keys.OBSERVATION, keys.OBSERVATION_CLEAN],
-            standard_normal=True,
-        )
+    return _perturbed_env(
+        cfg,
+        seed,
+        device=cfg.device,
+        normalisation=(stats.obs_loc, stats.obs_scale, stats.reward_scale),
+        history=cfg.network.history if parts.encoder else None,
+        guidance_dim=state_dim(cfg, stats.obs_dim) if parts.theta is not None else None,
     )
-    env.append_transform(RewardScaling(loc=0.0, scale=norm.reward_scale, standard_normal=True))
-    if parts.encoder:
-        env = encoder_transforms(env, history=cfg.network.history)
-    if parts.theta is not None:
-        env.append_transform(CarryForward(keys.ACTION, keys.PREV_ACTION, shape=(action_dim,)))
-        env.append_transform(CarryForward(keys.STATE, keys.PREV_STATE, shape=(state_dim,)))
-    return env
 
 
 _SEED_PURPOSES = {"normalisation": 1, "segment": 2, "eval": 3, "worker": 4}
@@ -99,15 +116,17 @@ def derive_seed(seed: int, purpose: str, index: int = 0) -> int:
 
 
 def default_exp_name(cfg) -> str:
-    """The run folder: ``<variant>[_<form>][_z<zeta_grad>]_<env>_<pomdp>_n<noise>`` then
-    ``_r<reward noise>_d<delta>_s<seed>`` (form and zeta_grad only where not the defaults).
+    """The run folder: ``<variant>[_<algo>][_<form>][_z<zeta_grad>]_<env>_<pomdp>_n<noise>``
+    then ``_r<reward noise>_d<delta>_s<seed>`` (algo, form and zeta_grad only where not the
+    defaults).
 
-    Noise, delta, a non-default bisimulation form and ``zeta_grad`` are in the name so that
-    sweeps over them don't collide.
+    Noise, delta, a non-default algo, bisimulation form and ``zeta_grad`` are in the name so
+    that sweeps over them don't collide.
     """
     env = cfg.env
     tags = "".join(
         [
+            f"_{cfg.algo}" if cfg.algo != "sac" else "",
             f"_{cfg.bisim.form}" if cfg.bisim.form != "paper" else "",
             f"_z{cfg.zeta_grad}" if cfg.zeta_grad != "both" else "",
         ]
@@ -118,11 +137,9 @@ def default_exp_name(cfg) -> str:
     )
 
 
-def env_factory(cfg, norm: Normalisation, *, seed: int, state_dim: int, action_dim: int):
+def env_factory(cfg, stats: EnvStats, seed: int):
     """A picklable zero-argument factory (collector workers build their own env)."""
-    return functools.partial(
-        build_env, cfg, norm, seed=seed, state_dim=state_dim, action_dim=action_dim
-    )
+    return functools.partial(build_env, cfg, stats, seed=seed)
 
 
 def build_collector(cfg, make_factory, policy, *, seed: int, frames: int, init_random_frames: int):

@@ -90,6 +90,7 @@ class OptimConfig:
     target_entropy: Any = "auto"  # "auto" (-action_dim) or a float (paper prints 0.2)
     utd_ratio: float = 1.0  # gradient updates per collected frame
     max_grad_norm: float = 10.0
+    policy_delay: Any = "auto"  # updates per actor/target update; "auto": 2 for td3, else 1
 
 
 @dataclass
@@ -116,6 +117,7 @@ class CheckpointConfig:
 @dataclass
 class Config:
     variant: str = "cadiff"  # one of recipes.variants.VARIANT_SPECS
+    algo: str = "sac"  # the TorchRL loss behind the front-end: "sac", "td3" or "crossq"
     zeta_grad: str = "both"  # what trains zeta: "both", "critic" or "bisim" (paper Alg. 1)
     seed: int = 0
     device: str = "cpu"  # "cpu" or "cuda"
@@ -222,6 +224,7 @@ _CHOICES = {
     "adm.sampler": ("ddim", "tweedie"),
     "bisim.form": ("paper", "pairwise"),
     "zeta_grad": ("both", "critic", "bisim"),
+    "algo": ("sac", "td3", "crossq"),
     "collector.distributed_launcher": ("mp", "submitit"),
     "logger.backend": ("csv", "tensorboard", "wandb"),
 }
@@ -326,6 +329,12 @@ def validate(cfg: Any) -> None:
         check_bisimulation_weights(cfg.bisim.c_r, cfg.bisim.c_s, cfg.optim.gamma)
     except ValueError as err:
         raise ConfigError(f"bisim.c_r/c_s: {err}") from None
+    delay = cfg.optim.policy_delay
+    _require(
+        delay == "auto" or (isinstance(delay, int) and not isinstance(delay, bool) and delay >= 1),
+        "optim.policy_delay",
+        f"expected 'auto' or an int >= 1, got {delay!r}",
+    )
     target = cfg.optim.target_entropy
     _require(
         target == "auto" or isinstance(target, int | float),

@@ -85,3 +85,31 @@ def _eps_error_at_delta(theta, z_clean: torch.Tensor, td: TensorDictBase) -> tor
     guidance = torch.cat([td.get(keys.PREV_STATE), td.get(keys.PREV_ACTION).to(x0.dtype)], -1)
     pred = theta.network(x_k, torch.full((), delta, device=x0.device), guidance)
     return (pred - eps).pow(2).sum()
+
+
+def zeta_gradients(agent, losses: TensorDictBase, weights: dict[str, float]) -> dict[str, float]:
+    """Norm of the gradient each (weighted) loss sends into zeta, and each one's cosine
+    with the critic's (``grad_zeta/<loss>``, ``grad_zeta_cos/<loss>``). Keeps the graph."""
+    if agent.encoder is None:
+        return {}
+    params = [p for p in agent.encoder.parameters() if p.requires_grad]
+    grads: dict[str, torch.Tensor] = {}
+    for name, weight in weights.items():
+        if "encoder" not in agent.table.get(name, frozenset()):
+            continue
+        g = torch.autograd.grad(
+            losses.get(name) * weight, params, retain_graph=True, allow_unused=True
+        )
+        grads[name] = torch.cat(
+            [
+                (gi if gi is not None else torch.zeros_like(p)).reshape(-1)
+                for gi, p in zip(g, params, strict=True)
+            ]
+        )
+    out = {f"grad_zeta/{k}": float(v.norm()) for k, v in grads.items()}
+    critic = grads.get("loss_qvalue")
+    for name, flat in grads.items():
+        if critic is not None and name != "loss_qvalue":
+            denom = float(critic.norm() * flat.norm())
+            out[f"grad_zeta_cos/{name}"] = float(critic @ flat) / denom if denom > 0 else 0.0
+    return out

@@ -29,14 +29,13 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.objectives import SoftUpdate
 from tqdm import tqdm
 
 from cadiff_torchrl import keys
 from recipes import checkpoint
 from recipes.agent import Agent
 from recipes.builders import (
-    Normalisation,
+    EnvStats,
     build_collector,
     build_env,
     build_logger,
@@ -45,12 +44,12 @@ from recipes.builders import (
     default_exp_name,
     derive_seed,
     env_factory,
-    fit_normalisation,
+    fit_env_stats,
     seed_everything,
     storable,
 )
 from recipes.config import PRESETS, Config, register_configs, validate
-from recipes.diagnostics import denoising_quality
+from recipes.diagnostics import denoising_quality, zeta_gradients
 
 
 def make_config(preset: str = "default", overrides: list[str] | None = None) -> DictConfig:
@@ -73,37 +72,31 @@ class Trainer:
         self.ckpt_path = self.exp_dir / "checkpoint.pt"
         resume_state = checkpoint.read(cfg.resume) if cfg.resume else None
         if resume_state is not None:
-            self.norm = Normalisation(**resume_state["norm"])
+            self.stats = EnvStats(**resume_state["env_stats"])
         else:
-            self.norm = fit_normalisation(cfg, derive_seed(cfg.seed, "normalisation"))
-        probe = build_env(cfg, self.norm, seed=cfg.seed, state_dim=1, action_dim=1)
-        obs_dim = probe.observation_spec[keys.OBSERVATION].shape[-1]
-        action_spec = probe.action_spec
-        probe.close()
-        self.agent = Agent(
-            cfg,
-            obs_dim=obs_dim,
-            action_dim=action_spec.shape[-1],
-            action_spec=action_spec,
-            norm=self.norm,
-        )
+            self.stats = fit_env_stats(cfg, derive_seed(cfg.seed, "normalisation"))
+        self.agent = Agent(cfg, self.stats)
         self.agent.to(cfg.device)
         self.optimizer = build_optimizer(self.agent, cfg.optim.lr)
-        self.target_updater = SoftUpdate(self.agent.sac_loss, tau=cfg.optim.tau)
         self.buffer = build_replay_buffer(cfg)
         self.loss_fn = torch.compile(self.agent.losses) if cfg.compile else self.agent.losses
         self.identity = {
             "variant": cfg.variant,
+            "algo": cfg.algo,
             "env": cfg.env.name,
             "pomdp": cfg.env.pomdp,
-            "obs_dim": obs_dim,
-            "action_dim": action_spec.shape[-1],
+            "obs_dim": self.stats.obs_dim,
+            "action_dim": self.stats.action_dim,
             "state_dim": self.agent.state_dim,
             "obs_noise": float(cfg.env.obs_noise),
             "reward_noise": float(cfg.env.reward_noise),
             "delta": str(cfg.adm.delta),
             "history": int(cfg.network.history),
         }
+        # TorchRL's TD3 recipe updates the actor and the targets every other update
+        self.policy_delay = cfg.optim.policy_delay
+        if self.policy_delay == "auto":
+            self.policy_delay = 2 if cfg.algo == "td3" else 1
         self.frames = self.updates = self.segment = 0
         self.update_credit = 0.0
         self.last_eval_frame = 0
@@ -130,7 +123,7 @@ class Trainer:
             "update_credit": self.update_credit,
             "rng_torch": torch.get_rng_state(),
             "rng_cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
-            "norm": asdict(self.norm),
+            "env_stats": asdict(self.stats),
         }
 
     def _restore(self, state: dict[str, Any]) -> None:
@@ -151,40 +144,37 @@ class Trainer:
     # ------------------------------------------------------------------ update
     def update(self, diagnose: bool = False) -> dict[str, float]:
         """One gradient step; with ``diagnose``, also the gradient each loss sends into zeta."""
+        agent = self.agent
         batch = self.buffer.sample().to(self.cfg.device)
-        self.agent.before_update(batch, self.updates)
+        agent.before_update(batch, self.updates)
         losses = self.loss_fn(batch)
-        total = torch.zeros((), device=batch.device)
-        weights = self.agent.loss_weights([n for n in losses.keys() if n.startswith("loss_")])  # noqa: SIM118
         for name, value in losses.items():
             if not torch.isfinite(value):
                 raise FloatingPointError(
                     f"{name} is {value.item()} at frame {self.frames}: stopping"
                 )
-            if name in weights:
-                total = total + weights[name] * value
-        grads = self.agent.zeta_gradients(losses, weights) if diagnose else {}
+        names = [n for n in losses.keys() if n.startswith("loss_")]  # noqa: SIM118
+        update_actor = self.updates % self.policy_delay == 0  # TD3: every other update
+        if not update_actor:
+            names.remove("loss_actor")
+        weights = agent.loss_weights(names)
+        grads = zeta_gradients(agent, losses, weights) if diagnose else {}
         self.optimizer.zero_grad(set_to_none=True)
-        total.backward()
+        agent.backward(losses, weights)
         for group in self.optimizer.param_groups:  # per module group: a large critic
             # gradient must not shrink the actor's, the ADM's or the encoder's steps
             torch.nn.utils.clip_grad_norm_(group["params"], self.cfg.optim.max_grad_norm)
         self.optimizer.step()
-        self.target_updater.step()
-        self.agent.after_update()
+        if agent.target_updater is not None and update_actor:
+            agent.target_updater.step()
+        agent.after_update()
         self.updates += 1
         return {**{k: float(v.detach()) for k, v in losses.items()}, **grads}
 
     # ------------------------------------------------------------------ eval
     def eval_env(self) -> EnvBase:
         """The evaluation env at the current frame count (its own seed, clean copies kept)."""
-        return build_env(
-            self.cfg,
-            self.norm,
-            seed=derive_seed(self.cfg.seed, "eval", self.frames),
-            state_dim=self.agent.state_dim,
-            action_dim=self.identity["action_dim"],
-        )
+        return build_env(self.cfg, self.stats, seed=derive_seed(self.cfg.seed, "eval", self.frames))
 
     def evaluate(self) -> dict[str, float]:
         """Deterministic episodes on an env with its own seed: clean and perturbed returns."""
@@ -202,7 +192,7 @@ class Trainer:
         quality = denoising_quality(
             self.agent,
             episodes,
-            reward_scale=self.norm.reward_scale,
+            reward_scale=self.stats.reward_scale,
             history=cfg.network.history,
         )
         return {
@@ -262,16 +252,9 @@ class Trainer:
     def _run_segment(self, pbar, metrics: dict[str, float]) -> bool:
         cfg = self.cfg
         seed = derive_seed(cfg.seed, "segment", self.segment)
-        make_factory = functools.partial(
-            env_factory,
-            cfg,
-            self.norm,
-            state_dim=self.agent.state_dim,
-            action_dim=self.identity["action_dim"],
-        )
         collector = build_collector(
             cfg,
-            lambda s: make_factory(seed=s),
+            functools.partial(env_factory, cfg, self.stats),
             self.agent.policy(),
             seed=seed,
             frames=self.segment_frames(),

@@ -19,19 +19,19 @@ ROOT = Path(__file__).resolve().parents[1]
 #: name -> (file, original snippet, mutated snippet, pytest selectors)
 MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     "latent noise response is zero": (
-        "cadiff_torchrl/bisim/latent_noise.py",
+        "cadiff_torchrl/modules/latent_noise.py",
         "return encoder(window + bump) - encoder(window)",
         "return 0.0 * (encoder(window + bump) - encoder(window))",
         ["tests/test_latent_noise.py"],
     ),
     "padding rows perturbed": (
-        "cadiff_torchrl/bisim/latent_noise.py",
+        "cadiff_torchrl/modules/latent_noise.py",
         "bump[..., :obs_dim] = noise * obs_noise_std * valid",
         "bump[..., :obs_dim] = noise * obs_noise_std",
         ["tests/test_latent_noise.py"],
     ),
     "whitening never set": (
-        "recipes/agent.py",
+        "cadiff_torchrl/frontend.py",
         "self.theta.set_whitening(w, w_inv)",
         "pass",
         [
@@ -39,7 +39,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         ],
     ),
     "delta not re-estimated": (
-        "recipes/agent.py",
+        "cadiff_torchrl/frontend.py",
         "self.theta.set_delta(sched.delta_for_std(min(std, top)))",
         "pass",
         [
@@ -84,13 +84,13 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         ["tests/test_samplers.py", "tests/test_bisimulation_loss.py"],
     ),
     "zeta_grad=bisim leaves the critic on zeta": (
-        "recipes/agent.py",
-        'critic_state = s_hat_t if self.zeta_grad != "bisim" else s_hat_t.detach()',
-        "critic_state = s_hat_t",
+        "cadiff_torchrl/frontend.py",
+        'rl_state = s_hat_t if self.zeta_grad != "bisim" else s_hat_t.detach()',
+        "rl_state = s_hat_t",
         ["tests/test_recipe.py::test_each_loss_reaches_exactly_its_table_parameters"],
     ),
     "paper bisimulation prediction detached": (
-        "recipes/agent.py",
+        "cadiff_torchrl/frontend.py",
         'zeta_t = s_tilde_t if self.zeta_grad != "critic" else s_tilde_t.detach()',
         "zeta_t = s_tilde_t.detach()",
         ["tests/test_recipe.py::test_each_loss_reaches_exactly_its_table_parameters"],
@@ -122,7 +122,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         ["tests/test_carry.py"],
     ),
     "update ignores the stored prev_state_denoised": (
-        "recipes/agent.py",
+        "cadiff_torchrl/frontend.py",
         "        inputs = td.select(*self._causal_in_keys())\n",
         "        inputs = td.select(*self._causal_in_keys())\n"
         "        if keys.PREV_STATE in inputs.keys():\n"
@@ -136,7 +136,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         ["tests/test_samplers.py", "tests/test_denoiser.py"],
     ),
     "tweedie ignores score_offset": (
-        "cadiff_torchrl/diffusion/denoiser.py",
+        "cadiff_torchrl/modules/denoiser.py",
         "return min(self.delta + self.score_offset, self.schedule.num_steps)",
         "return self.delta",
         ["tests/test_denoiser.py"],
@@ -152,6 +152,12 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "            if k_prev == end_step > 0:\n                return x0\n",
         "",
         ["tests/test_samplers.py", "tests/test_denoiser.py"],
+    ),
+    "actor loss trains the encoder": (
+        "recipes/agent.py",
+        'ACTOR_LOSSES = ("loss_actor",)',
+        "ACTOR_LOSSES = ()",
+        ["tests/test_recipe.py::test_each_loss_reaches_exactly_its_table_parameters"],
     ),
 }
 

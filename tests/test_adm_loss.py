@@ -10,9 +10,9 @@ from tensordict import TensorDict
 from torch import nn
 
 from cadiff_torchrl import keys
-from cadiff_torchrl.diffusion.denoiser import AsyncDiffusionDenoiser
-from cadiff_torchrl.diffusion.networks import ResidualMLPScoreNet, UNet1DScoreNet
 from cadiff_torchrl.diffusion.schedule import NoiseSchedule
+from cadiff_torchrl.modules.denoiser import AsyncDiffusionDenoiser
+from cadiff_torchrl.modules.score_networks import ResidualMLPScoreNet, UNet1DScoreNet
 from cadiff_torchrl.objectives.adm import ADMLoss
 
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from test_recipe import PENDULUM_NORM, _agent_and_batch, tiny
+from test_recipe import PENDULUM, _agent_and_batch, tiny
 from torchrl.envs import GymEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
@@ -43,7 +43,7 @@ def test_stored_guidance_is_the_previous_s_hat_and_the_update_recomputes_s_hat(
 ):
     agent, _ = _agent_and_batch(variant, tmp_path)  # theta with a trained-like start
     cfg = tiny(tmp_path, variant)
-    env = build_env(cfg, PENDULUM_NORM, seed=1, state_dim=agent.state_dim, action_dim=1)
+    env = build_env(cfg, PENDULUM, seed=1)
     with torch.no_grad():
         td = env.rollout(30, agent.policy(), break_when_any_done=False)
     s_hat = td[keys.STATE]
@@ -54,12 +54,12 @@ def test_stored_guidance_is_the_previous_s_hat_and_the_update_recomputes_s_hat(
     # the update's s_hat_t (from the stored window and guidance) is the acting-time one
     batch = storable(td)
     with torch.no_grad():
-        recomputed = agent._causal(batch).get(keys.STATE)
+        recomputed = agent.frontend._causal(batch).get(keys.STATE)
     torch.testing.assert_close(recomputed, s_hat.reshape(recomputed.shape))
     # and it depends on that guidance: zero it and s_hat moves
     batch.set(keys.PREV_STATE, torch.zeros_like(batch.get(keys.PREV_STATE)))
     with torch.no_grad():
-        without = agent._causal(batch).get(keys.STATE)
+        without = agent.frontend._causal(batch).get(keys.STATE)
     assert (without - recomputed).abs().max() > 1e-3
 
 
@@ -68,7 +68,7 @@ def test_the_buffer_never_holds_a_clean_key(tmp_path: Path):
     stored = [k for k in batch.keys(True, True) if keys.is_clean_key(k)]
     assert stored == []
     cfg = tiny(tmp_path, "cadiff")
-    env = build_env(cfg, PENDULUM_NORM, seed=0, state_dim=agent.state_dim, action_dim=1)
+    env = build_env(cfg, PENDULUM, seed=0)
     with torch.no_grad():
         data = env.rollout(5, agent.policy())
     # the env does produce them: storable() is what drops them

@@ -9,7 +9,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from cadiff_torchrl import keys
-from cadiff_torchrl.bisim.wasserstein import diagonal_gaussian_w2
+from cadiff_torchrl.metrics.wasserstein import diagonal_gaussian_w2
 from cadiff_torchrl.objectives.dbc import DBCBisimulationLoss, GaussianTransitionModel
 
 OBS, LATENT, ACT, B = 5, 3, 2, 32

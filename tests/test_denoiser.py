@@ -1,4 +1,4 @@
-"""Tests for cadiff_torchrl.diffusion.denoiser.AsyncDiffusionDenoiser."""
+"""Tests for cadiff_torchrl.modules.denoiser.AsyncDiffusionDenoiser."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ from test_samplers import StepRecorder
 from torch import nn
 
 from cadiff_torchrl import keys
-from cadiff_torchrl.diffusion.denoiser import AsyncDiffusionDenoiser
-from cadiff_torchrl.diffusion.networks import ResidualMLPScoreNet, UNet1DScoreNet
 from cadiff_torchrl.diffusion.schedule import NoiseSchedule
+from cadiff_torchrl.modules.denoiser import AsyncDiffusionDenoiser
+from cadiff_torchrl.modules.score_networks import ResidualMLPScoreNet, UNet1DScoreNet
 from cadiff_torchrl.objectives.adm import ADMLoss
 
 X_DIM, S_DIM, A_DIM = 12, 2, 1

@@ -14,13 +14,13 @@ from torchrl.envs.utils import check_env_specs
 from torchrl.modules import GRUModule
 
 from cadiff_torchrl import keys, make_env
-from cadiff_torchrl.bisim.encoder import (
-    WindowGRUEncoder,
-    encode_transitions,
+from cadiff_torchrl.envs.history import (
+    HistoryWindow,
     encoder_transforms,
-    make_encoder,
+    history_from_trajectory,
+    next_history,
 )
-from cadiff_torchrl.bisim.history import HistoryWindow, history_from_trajectory, next_history
+from cadiff_torchrl.modules.encoder import WindowGRUEncoder, encode_transitions, make_encoder
 
 H = 4
 OBS_DIM, ACT_DIM = 2, 1  # Pendulum-P: (cos, sin); torque

@@ -24,7 +24,7 @@ def test_clean_return_is_the_sum_of_clean_rewards_and_differs_from_the_perturbed
         td = env.rollout(cfg.eval.max_steps, trainer.agent.policy(), break_when_any_done=True)
     clean = float(td[keys.NEXT, keys.REWARD_CLEAN].sum())
     # the agent's reward is normalised; the reported perturbed return is in raw units
-    perturbed = float(td[keys.NEXT, keys.REWARD].sum()) * trainer.norm.reward_scale
+    perturbed = float(td[keys.NEXT, keys.REWARD].sum()) * trainer.stats.reward_scale
     assert abs(report["eval/return_clean"] - clean) < 1e-3 * abs(clean)
     assert abs(report["eval/return_perturbed"] - perturbed) < 1e-3 * abs(perturbed)
     # 40 steps of reward noise 0.5: the two returns differ by about 0.5 * sqrt(40) = 3

@@ -1,4 +1,4 @@
-"""Tests for cadiff_torchrl.diffusion.networks (residual MLP and 1-D U-Net)."""
+"""Tests for cadiff_torchrl.modules.score_networks (residual MLP and 1-D U-Net)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch import nn
 
-from cadiff_torchrl.diffusion.networks import (
+from cadiff_torchrl.modules.score_networks import (
     ResidualMLPScoreNet,
     UNet1DScoreNet,
     sinusoidal_embedding,

@@ -10,14 +10,20 @@ import torch
 
 from cadiff_torchrl import keys
 from recipes.agent import Agent
-from recipes.builders import Normalisation, build_env, storable
+from recipes.builders import EnvStats, build_env, storable
 from recipes.config import ConfigError
 from recipes.sac_cadiff import Trainer, main, make_config
 from recipes.variants import VARIANT_SPECS, components, gradient_table
 
 VARIANTS = tuple(VARIANT_SPECS)
 
-PENDULUM_NORM = Normalisation(obs_loc=(0.0, 0.0), obs_scale=(0.7, 0.7), reward_scale=3.0)
+PENDULUM = EnvStats(
+    obs_loc=(0.0, 0.0),
+    obs_scale=(0.7, 0.7),
+    reward_scale=3.0,
+    action_low=(-2.0,),
+    action_high=(2.0,),
+)
 
 
 def tiny(tmp_path: Path, variant: str, *extra: str, preset: str = "pendulum"):
@@ -91,15 +97,14 @@ def test_weights_outside_theorem_1_warn_but_run(tmp_path):
 
 def _agent_and_batch(variant: str, tmp_path: Path, *extra: str):
     cfg = tiny(tmp_path, variant, *extra)
-    probe = build_env(cfg, PENDULUM_NORM, seed=0, state_dim=1, action_dim=1)
-    agent = Agent(cfg, obs_dim=2, action_dim=1, action_spec=probe.action_spec, norm=PENDULUM_NORM)
+    agent = Agent(cfg, PENDULUM)
     # Score networks start with a zero output layer (eps = 0, independent of the guidance),
     # which would hide every gradient path through them; give them a trained-like start.
     for net in (d.network for d in (agent.theta, agent.phi) if d is not None):
         for p in net.parameters():
             if not p.detach().any():
                 torch.nn.init.normal_(p, std=0.1)
-    env = build_env(cfg, PENDULUM_NORM, seed=0, state_dim=agent.state_dim, action_dim=1)
+    env = build_env(cfg, PENDULUM, seed=0)
     with torch.no_grad():
         data = env.rollout(40, agent.policy(), break_when_any_done=False)
     batch = storable(data)
@@ -134,12 +139,14 @@ def test_tweedie_sampler_with_term_b_alone_keeps_the_gradient_table(form, tmp_pa
         "cadiff", tmp_path, f"bisim.form={form}", "adm.sampler=tweedie", "adm.term_a_weight=0"
     )
     assert agent.theta.sampler == agent.phi.sampler == "tweedie"
-    assert agent.adm_state_loss.term_a_weight == 0.0
-    assert agent._end(agent.theta) == agent.theta.delta > 0  # samples stop above delta
+    assert agent.frontend.adm_state_loss.term_a_weight == 0.0
+    assert agent.frontend._end(agent.theta) == agent.theta.delta > 0  # samples stop above delta
     _check_gradient_table(agent, batch, "cadiff", "both")
 
 
 def _check_gradient_table(agent, batch, variant: str, zeta_grad: str) -> None:
+    """Each loss alone, back-propagated the way the update does (``Agent.backward``), puts a
+    non-zero gradient on exactly the groups of its table row."""
     table = gradient_table(zeta_grad)
     groups = agent.module_groups()
     losses = agent.losses(batch)
@@ -149,16 +156,12 @@ def _check_gradient_table(agent, batch, variant: str, zeta_grad: str) -> None:
         if not name.startswith("loss_"):
             assert not value.requires_grad, name  # diagnostics are detached
             continue
-        params = [p for ps in groups.values() for p in ps]
-        if not value.requires_grad:  # e.g. the bisimulation terms under zeta_grad=critic
-            assert not table[name] & set(groups), (variant, name)
-            continue
-        grads = torch.autograd.grad(value, params, retain_graph=True, allow_unused=True)
-        by_param = {id(p): g for p, g in zip(params, grads, strict=True)}
+        agent.zero_grad(set_to_none=True)
+        agent.backward(losses, {name: 1.0}, retain_graph=True)
         reached = {
             group
             for group, ps in groups.items()
-            if any(by_param[id(p)] is not None and by_param[id(p)].abs().sum() > 0 for p in ps)
+            if any(p.grad is not None and p.grad.abs().sum() > 0 for p in ps)
         }
         assert reached == table[name] & set(groups), (variant, name, reached)
 
@@ -166,10 +169,10 @@ def _check_gradient_table(agent, batch, variant: str, zeta_grad: str) -> None:
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_policy_and_losses_never_read_clean_keys(variant, tmp_path):
     agent, _ = _agent_and_batch(variant, tmp_path)
-    modules = [agent.policy(), agent.sac_loss]
-    modules += [
-        m for m in (agent.adm_state_loss, agent.adm_reward_loss, agent.bisim_loss) if m is not None
-    ]
+    modules = [agent.policy(), agent.rl_loss]
+    front = agent.frontend
+    aux = (front.adm_state_loss, front.adm_reward_loss, front.bisim_loss)
+    modules += [m for m in aux if m is not None]
     for module in modules:
         assert not [k for k in module.in_keys if keys.is_clean_key(k)], module
 
@@ -252,8 +255,7 @@ def test_auto_delta_uses_the_noise_std_in_normalised_units(tmp_path):
     from cadiff_torchrl import NoiseSchedule
 
     cfg = tiny(tmp_path, "dmbp", "adm.delta=auto", "env.obs_noise=0.5")
-    probe = build_env(cfg, PENDULUM_NORM, seed=0, state_dim=1, action_dim=1)
-    agent = Agent(cfg, obs_dim=2, action_dim=1, action_spec=probe.action_spec, norm=PENDULUM_NORM)
+    agent = Agent(cfg, PENDULUM)
     # raw observations are divided by obs_scale=0.7: the noise std is 0.5 / 0.7 there
     assert agent.theta.delta == NoiseSchedule().delta_for_std(0.5 / 0.7)
     assert agent.theta.delta != NoiseSchedule().delta_for_std(0.5)
@@ -270,7 +272,7 @@ def test_training_stops_on_a_non_finite_loss(tmp_path):
 
 def test_before_update_sets_theta_delta_and_whitening_from_the_latent_noise(tmp_path):
     agent, _ = _agent_and_batch("cadiff", tmp_path)
-    est, theta = agent.noise_estimator, agent.theta
+    est, theta = agent.frontend.noise_estimator, agent.theta
     assert est is not None and theta.whitened and est.noise_std > 0
     w, w_inv, std_u = est.whitening(agent.cfg.adm.whiten_reg)
     assert theta.delta == theta.schedule.delta_for_std(std_u) > 0
@@ -278,7 +280,7 @@ def test_before_update_sets_theta_delta_and_whitening_from_the_latent_noise(tmp_
     torch.testing.assert_close(theta.unwhiten_map.matrix, w_inv)
     assert not torch.allclose(w, torch.eye(w.shape[0]))  # the latent noise is anisotropic
     # the acting policy and the update share that theta (one module, one buffer)
-    assert agent.causal_state[-1] is theta and agent.adm_state_loss.denoiser is theta
+    assert agent.frontend.acting[-1] is theta and agent.frontend.adm_state_loss.denoiser is theta
 
 
 def test_evaluation_diagnostics_measure_denoising_against_the_clean_copies(tmp_path):
@@ -286,7 +288,7 @@ def test_evaluation_diagnostics_measure_denoising_against_the_clean_copies(tmp_p
 
     agent, _ = _agent_and_batch("cadiff", tmp_path)
     cfg = agent.cfg
-    env = build_env(cfg, PENDULUM_NORM, seed=1, state_dim=agent.state_dim, action_dim=1)
+    env = build_env(cfg, PENDULUM, seed=1)
     with torch.no_grad():
         episode = env.rollout(30, agent.policy(), break_when_any_done=True)
     quality = denoising_quality(agent, [episode], reward_scale=3.0, history=cfg.network.history)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.optimize import linprog
 
-from cadiff_torchrl.bisim.tabular import (
+from cadiff_torchrl.metrics.tabular import (
     bisimulation_metric,
     policy_evaluation,
     transport_cost,

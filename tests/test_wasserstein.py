@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from cadiff_torchrl.bisim.wasserstein import (
+from cadiff_torchrl.metrics.wasserstein import (
     diagonal_gaussian_w2,
     diagonal_gaussian_w2_squared,
     empirical_w1_1d,

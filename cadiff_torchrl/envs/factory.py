@@ -12,13 +12,17 @@ from torchrl.envs import (
     DoubleToFloat,
     EnvBase,
     GymEnv,
+    ObservationNorm,
     ParallelEnv,
+    RewardScaling,
     RewardSum,
     StepCounter,
     TransformedEnv,
 )
 
 from cadiff_torchrl import keys
+from cadiff_torchrl.envs.carry import CarryForward
+from cadiff_torchrl.envs.history import HistoryWindow
 from cadiff_torchrl.envs.transforms import (
     CleanCopy,
     GaussianNoise,
@@ -66,6 +70,9 @@ def _make_single_env(
     worker: int,
     clean_copies: bool,
     device: str,
+    normalisation: tuple[torch.Tensor, torch.Tensor, float] | None,
+    history: int | None,
+    guidance_dim: int | None,
 ) -> TransformedEnv:
     # Imported here so that spawned worker processes see the PyBullet registrations.
     import pybullet_envs_gymnasium  # noqa: F401
@@ -84,6 +91,21 @@ def _make_single_env(
         transforms.append(GaussianNoise(reward_noise, in_keys=(keys.REWARD,), generator=gen))
     reward_keys = [keys.REWARD, keys.REWARD_CLEAN] if clean_copies else [keys.REWARD]
     transforms += [RewardSum(in_keys=reward_keys), StepCounter()]
+    if normalisation is not None:
+        loc, scale, reward_scale = normalisation
+        obs_keys = (
+            [keys.OBSERVATION, keys.OBSERVATION_CLEAN] if clean_copies else [keys.OBSERVATION]
+        )
+        transforms.append(
+            ObservationNorm(loc=loc, scale=scale, in_keys=obs_keys, standard_normal=True)
+        )
+        transforms.append(RewardScaling(loc=0.0, scale=reward_scale, standard_normal=True))
+    if history is not None:
+        transforms.append(HistoryWindow(history=history))
+    if guidance_dim is not None:
+        action_dim = base.action_spec.shape[-1]
+        transforms.append(CarryForward(keys.ACTION, keys.PREV_ACTION, shape=(action_dim,)))
+        transforms.append(CarryForward(keys.STATE, keys.PREV_STATE, shape=(guidance_dim,)))
     env = TransformedEnv(base, Compose(*transforms))
     _ = env.observation_spec  # checks noise vectors / masks against the env now, not mid-run
     if seed is not None:
@@ -101,11 +123,15 @@ def make_env(
     num_envs: int = 1,
     clean_copies: bool = True,
     device: str = "cpu",
+    normalisation: tuple[Sequence[float], Sequence[float], float] | None = None,
+    history: int | None = None,
+    guidance_dim: int | None = None,
 ) -> EnvBase:
-    """Builds ``env_id`` as a P²OMDP: GymEnv -> float32 -> mask -> clean copies -> noise.
+    """Builds ``env_id`` as a P²OMDP with every transform the agent reads, in one place.
 
-    Then ``RewardSum`` (``episode_reward`` and, with clean copies,
-    ``episode_reward_clean``) and ``StepCounter``.
+    GymEnv -> float32 -> mask -> clean copies -> noise -> ``RewardSum``
+    (``episode_reward`` and, with clean copies, ``episode_reward_clean``, in raw units) ->
+    ``StepCounter`` -> [normalisation] -> [history window] -> [carried ADM guidance].
 
     Args:
         env_id: a Gymnasium id (PyBullet ids such as ``"HopperBulletEnv-v0"`` included).
@@ -117,26 +143,44 @@ def make_env(
         num_envs: ``> 1`` gives a ``ParallelEnv`` whose workers draw independent noise.
         clean_copies: keep ``"observation_clean"`` / ``("next", "reward_clean")`` for evaluation.
         device: device of the env's tensors.
+        normalisation: ``(obs_loc, obs_scale, reward_scale)``: ``ObservationNorm`` on the
+            observation (and its clean copy, so evaluation compares like with like) and
+            ``RewardScaling`` of the reward, both to standard-normal units.
+        history: window length ``H``: appends a :class:`HistoryWindow` (the encoder's input).
+        guidance_dim: width of the denoised state ``s_hat``: appends two
+            :class:`CarryForward` that write the ADM guidance ``prev_state_denoised`` and
+            ``prev_action`` into every step.
 
     Examples:
         >>> env = make_env("Pendulum-v1", pomdp="P", obs_noise=0.1, reward_noise=0.1, seed=0)
         >>> env.observation_spec["observation"].shape
         torch.Size([2])
     """
-    obs_scale = as_noise_scale(obs_noise, "obs_noise")
-    reward_scale = as_noise_scale(reward_noise, "reward_noise")
-    _check_args(pomdp, reward_scale, num_envs)
+    obs_std = as_noise_scale(obs_noise, "obs_noise")
+    reward_std = as_noise_scale(reward_noise, "reward_noise")
+    _check_args(pomdp, reward_std, num_envs)
     if pomdp is not None:
         ObservationMask.pomdp(env_id, pomdp)  # fail fast on an env without a preset
+    norm = None
+    if normalisation is not None:
+        obs_loc, obs_scale, reward_scale = normalisation
+        norm = (
+            torch.tensor(obs_loc, dtype=torch.float32),
+            torch.tensor(obs_scale, dtype=torch.float32),
+            float(reward_scale),
+        )
     factory = functools.partial(
         _make_single_env,
         env_id,
         pomdp=pomdp,
-        obs_noise=obs_scale,
-        reward_noise=reward_scale,
+        obs_noise=obs_std,
+        reward_noise=reward_std,
         seed=seed,
         clean_copies=clean_copies,
         device=device,
+        normalisation=norm,
+        history=history,
+        guidance_dim=guidance_dim,
     )
     if num_envs == 1:
         return factory(worker=0)

@@ -36,7 +36,7 @@ from torch import Tensor
 from torchrl.objectives import LossModule
 
 from cadiff_torchrl import keys
-from cadiff_torchrl.diffusion.denoiser import AsyncDiffusionDenoiser
+from cadiff_torchrl.modules.denoiser import AsyncDiffusionDenoiser
 
 __all__ = ["ADMLoss"]
 
@@ -83,7 +83,7 @@ class ADMLoss(LossModule):
 
     Example:
         >>> from tensordict import TensorDict
-        >>> from cadiff_torchrl.diffusion.networks import ResidualMLPScoreNet
+        >>> from cadiff_torchrl.modules.score_networks import ResidualMLPScoreNet
         >>> from cadiff_torchrl.diffusion.schedule import NoiseSchedule
         >>> net = ResidualMLPScoreNet(x_dim=4, guidance_dim=6)
         >>> den = AsyncDiffusionDenoiser(network=net, schedule=NoiseSchedule(), delta=10)

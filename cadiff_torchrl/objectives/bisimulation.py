@@ -19,20 +19,19 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
-from torch import Tensor, nn
+from torch import Tensor
 from torchrl.objectives import LossModule
 
 from cadiff_torchrl import keys
-from cadiff_torchrl.bisim.wasserstein import diagonal_gaussian_w2, safe_sqrt, sample_mean_std
-from cadiff_torchrl.checks import check_finite
-from cadiff_torchrl.diffusion.denoiser import AsyncDiffusionDenoiser
+from cadiff_torchrl._utils import check_finite, frozen_parameters
+from cadiff_torchrl.metrics.wasserstein import diagonal_gaussian_w2, safe_sqrt, sample_mean_std
+from cadiff_torchrl.modules.denoiser import AsyncDiffusionDenoiser
 
 __all__ = [
     "BisimulationLoss",
@@ -40,33 +39,6 @@ __all__ = [
     "check_bisimulation_weights",
     "conditional_samples",
 ]
-
-
-@contextmanager
-def frozen_parameters(module: nn.Module) -> Iterator[None]:
-    """Context in which ``module``'s parameters do not require grad: gradients flow through
-    its inputs but never reach its weights (e.g. theta on the critic or bisimulation path).
-
-    The flags are restored on exit, even on error; parameters that did not require grad are
-    left alone. (Toggling the flags costs ~1 µs per parameter; swapping in detached copies
-    through ``TensorDict.to_module`` cost ~250 µs per call.)
-
-    Example:
-        >>> net = nn.Linear(2, 1)
-        >>> x = torch.ones(1, 2, requires_grad=True)
-        >>> with frozen_parameters(net):
-        ...     net(x).sum().backward()
-        >>> net.weight.grad is None and x.grad is not None and net.weight.requires_grad
-        True
-    """
-    params = [p for p in module.parameters() if p.requires_grad]
-    for p in params:
-        p.requires_grad_(False)
-    try:
-        yield
-    finally:
-        for p in params:
-            p.requires_grad_(True)
 
 
 def check_bisimulation_weights(c_r: float, c_s: float, gamma: float | None = None) -> bool:

@@ -27,8 +27,8 @@ from torch import Tensor, nn
 from torchrl.objectives import LossModule
 
 from cadiff_torchrl import keys
-from cadiff_torchrl.bisim.wasserstein import diagonal_gaussian_w2
-from cadiff_torchrl.checks import check_finite
+from cadiff_torchrl._utils import check_finite
+from cadiff_torchrl.metrics.wasserstein import diagonal_gaussian_w2
 from cadiff_torchrl.objectives.bisimulation import check_encoder_keys
 
 __all__ = ["DBCBisimulationLoss", "GaussianTransitionModel"]

@@ -19,16 +19,24 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import Composite, TensorSpec, Unbounded
+from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.transforms import Transform
 
 from cadiff_torchrl import keys
 
 __all__ = [
+    "DEFAULT_HISTORY",
     "HistoryWindow",
+    "encoder_transforms",
     "history_from_trajectory",
     "history_row_dim",
     "next_history",
 ]
+
+#: Default window length H: on Pendulum-P a 16-step window recovers the hidden angular
+#: velocity with R^2 0.996 (noise 0.1) / 0.947 (noise 0.5); H = 8 gives 0.990 / 0.833
+#: (benchmarks/bench_encoder.py, docs/encoder.md).
+DEFAULT_HISTORY = 16
 
 
 def history_row_dim(obs_dim: int, action_dim: int) -> int:
@@ -219,3 +227,35 @@ def next_history(
         )
     row = _row(next_observation, action)
     return torch.cat([window[..., 1:, :], row.unsqueeze(-2)], dim=-2)
+
+
+def encoder_transforms(
+    env: EnvBase,
+    *,
+    history: int = DEFAULT_HISTORY,
+    observation_key: NestedKey = keys.OBSERVATION,
+    action_key: NestedKey = keys.ACTION,
+    out_key: NestedKey = keys.HISTORY,
+) -> TransformedEnv:
+    """Append the transforms the encoder needs (one :class:`HistoryWindow`) to ``env``.
+
+    Call it last, after masking and perturbation, so the window holds what the agent sees.
+    A ``TransformedEnv`` gets the transform appended in place; any other env is wrapped.
+
+    Args:
+        env: the (perturbed) environment.
+        history: window length ``H`` (default :data:`DEFAULT_HISTORY`).
+        observation_key: observation entry to stack.
+        action_key: action entry to stack (as the previous action).
+        out_key: window entry, ``keys.HISTORY`` by default.
+
+    Returns:
+        The env with the window transform.
+    """
+    transform = HistoryWindow(
+        history=history, observation_key=observation_key, action_key=action_key, out_key=out_key
+    )
+    if isinstance(env, TransformedEnv):
+        env.append_transform(transform)
+        return env
+    return TransformedEnv(env, transform)

@@ -1,7 +1,7 @@
 """Recurrent encoder ``zeta``: a GRU over a fixed history window (docs/method.md §3).
 
 ``zeta`` maps the window of the last ``H`` (observation, previous action) rows (built by
-:class:`~cadiff_torchrl.bisim.history.HistoryWindow`) to the noised causal state
+:class:`~cadiff_torchrl.envs.history.HistoryWindow`) to the noised causal state
 ``s_tilde_t`` (paper §IV: "an RNN zeta(o_t) approximates P(s_tilde_t | o_t)"). The output
 head is layer-normalised without affine parameters, so ``s_tilde`` has per-sample mean 0
 and RMS 1: the normalised units the ADM expects (docs/method.md §2).
@@ -17,24 +17,16 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from tensordict.utils import NestedKey, unravel_key
 from torch import nn
-from torchrl.envs import EnvBase, TransformedEnv
 
 from cadiff_torchrl import keys
-from cadiff_torchrl.bisim.history import HistoryWindow, history_row_dim
-from cadiff_torchrl.checks import check_finite
+from cadiff_torchrl._utils import check_finite
+from cadiff_torchrl.envs.history import history_row_dim
 
 __all__ = [
-    "DEFAULT_HISTORY",
     "WindowGRUEncoder",
     "encode_transitions",
-    "encoder_transforms",
     "make_encoder",
 ]
-
-#: Default window length H: on Pendulum-P a 16-step window recovers the hidden angular
-#: velocity with R^2 0.996 (noise 0.1) / 0.947 (noise 0.5); H = 8 gives 0.990 / 0.833
-#: (benchmarks/bench_encoder.py, docs/encoder.md).
-DEFAULT_HISTORY = 16
 
 
 def _check_positive_int(name: str, value: int) -> None:
@@ -86,6 +78,7 @@ class WindowGRUEncoder(nn.Module):
             raise ValueError(
                 f"latent_dim must be >= 2 for a layer-normalised head, got {latent_dim}"
             )
+        self.obs_dim, self.action_dim = obs_dim, action_dim
         self.row_dim = history_row_dim(obs_dim, action_dim)
         self.hidden = hidden
         self.gru = nn.GRU(self.row_dim, hidden, num_layers=num_layers, batch_first=True)
@@ -172,38 +165,6 @@ def make_encoder(
         num_layers=num_layers,
     )
     return TensorDictModule(net, in_keys=[in_key], out_keys=[out_key])
-
-
-def encoder_transforms(
-    env: EnvBase,
-    *,
-    history: int = DEFAULT_HISTORY,
-    observation_key: NestedKey = keys.OBSERVATION,
-    action_key: NestedKey = keys.ACTION,
-    out_key: NestedKey = keys.HISTORY,
-) -> TransformedEnv:
-    """Append the transforms the encoder needs (one :class:`HistoryWindow`) to ``env``.
-
-    Call it last, after masking and perturbation, so the window holds what the agent sees.
-    A ``TransformedEnv`` gets the transform appended in place; any other env is wrapped.
-
-    Args:
-        env: the (perturbed) environment.
-        history: window length ``H`` (default :data:`DEFAULT_HISTORY`).
-        observation_key: observation entry to stack.
-        action_key: action entry to stack (as the previous action).
-        out_key: window entry, ``keys.HISTORY`` by default.
-
-    Returns:
-        The env with the window transform.
-    """
-    transform = HistoryWindow(
-        history=history, observation_key=observation_key, action_key=action_key, out_key=out_key
-    )
-    if isinstance(env, TransformedEnv):
-        env.append_transform(transform)
-        return env
-    return TransformedEnv(env, transform)
 
 
 def encode_transitions(

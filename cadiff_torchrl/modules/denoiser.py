@@ -13,7 +13,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 
 from cadiff_torchrl import keys
-from cadiff_torchrl.checks import check_finite
+from cadiff_torchrl._utils import check_finite
 from cadiff_torchrl.diffusion.samplers import (
     ddim_sample,
     ddpm_sample,
@@ -83,7 +83,7 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
 
     Example:
         >>> from tensordict import TensorDict
-        >>> from cadiff_torchrl.diffusion.networks import ResidualMLPScoreNet
+        >>> from cadiff_torchrl.modules.score_networks import ResidualMLPScoreNet
         >>> net = ResidualMLPScoreNet(x_dim=4, guidance_dim=6)
         >>> den = AsyncDiffusionDenoiser(network=net, schedule=NoiseSchedule(), delta=10)
         >>> td = TensorDict({"state_noisy": torch.randn(8, 4),

@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from cadiff_torchrl.checks import check_finite
+from cadiff_torchrl._utils import check_finite
 
 __all__ = [
     "diagonal_gaussian_w2",

@@ -1,0 +1,52 @@
+"""Private helpers shared by the library: the finiteness check at module boundaries (NaN or
+inf must never spread silently) and the context that freezes a module's weights."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import torch
+from torch import Tensor, nn
+
+__all__ = ["check_finite", "frozen_parameters"]
+
+
+def check_finite(name: str, t: Tensor) -> None:
+    """Raise ``ValueError`` naming ``name`` if ``t`` holds NaN or inf.
+
+    Inside ``torch.compile`` the check is skipped: it reads a value (a graph break on every
+    call, and a device sync on CUDA). Compiled training still stops on NaN: the recipe checks
+    every loss outside the compiled region.
+    """
+    if torch.compiler.is_compiling():
+        return
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name} contains NaN or inf values; expected finite values.")
+
+
+@contextmanager
+def frozen_parameters(module: nn.Module) -> Iterator[None]:
+    """Context in which ``module``'s parameters do not require grad: gradients flow through
+    its inputs but never reach its weights (e.g. theta on the critic or bisimulation path).
+
+    The flags are restored on exit, even on error; parameters that did not require grad are
+    left alone. (Toggling the flags costs ~1 µs per parameter; swapping in detached copies
+    through ``TensorDict.to_module`` cost ~250 µs per call.)
+
+    Example:
+        >>> net = nn.Linear(2, 1)
+        >>> x = torch.ones(1, 2, requires_grad=True)
+        >>> with frozen_parameters(net):
+        ...     net(x).sum().backward()
+        >>> net.weight.grad is None and x.grad is not None and net.weight.requires_grad
+        True
+    """
+    params = [p for p in module.parameters() if p.requires_grad]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p in params:
+            p.requires_grad_(True)

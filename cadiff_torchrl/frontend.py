@@ -1,0 +1,370 @@
+"""The CaDiff front-end: encoder ▸ theta (▸ phi) with their auxiliary losses, in front of any
+TorchRL off-policy loss (docs/method.md §4).
+
+One module, ``acting`` = encoder ▸ theta (whichever exist), maps a history window and the
+guidance ``(s_hat_{t-1}, a_{t-1})`` to ``s_tilde_t`` and ``s_hat_t``. It is applied
+identically when acting and, in an update, to the batch root (guided by the stored
+acting-time ``prev_state_denoised`` / ``prev_action`` written by
+:class:`~cadiff_torchrl.envs.carry.CarryForward`) and to ``"next"`` (guided by the
+recomputed ``s_hat_t`` and ``a_t``):
+
+    s_hat_t     = theta(zeta(o_t)     | stored s_hat_{t-1}, a_{t-1})
+    s_hat_{t+1} = theta(zeta(o_{t+1}) | s_hat_t,            a_t)
+
+:meth:`CaDiffFrontEnd.forward` turns a replay batch into (1) the batch a TorchRL loss
+(``SACLoss``, ``TD3Loss``, ``CrossQLoss``, ...) reads through its normal keys: the state
+under :attr:`CaDiffFrontEnd.out_key` at the root and under ``"next"``, the denoised reward
+under ``("next", "reward")``; and (2) the ADM and bisimulation losses with their
+diagnostics. It reads, top to bottom: causal states -> denoised reward -> ADM losses ->
+bisimulation losses -> the RL loss's batch -> diagnostics.
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+from contextlib import nullcontext
+from typing import cast
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from torch import nn
+from torchrl.objectives import LossModule
+
+from cadiff_torchrl import keys
+from cadiff_torchrl._utils import frozen_parameters
+from cadiff_torchrl.modules.denoiser import AsyncDiffusionDenoiser
+from cadiff_torchrl.modules.encoder import WindowGRUEncoder
+from cadiff_torchrl.modules.latent_noise import LatentNoiseEstimator
+from cadiff_torchrl.objectives.adm import ADMLoss
+from cadiff_torchrl.objectives.bisimulation import (
+    BisimulationLoss,
+    PairwiseBisimulationLoss,
+    conditional_samples,
+)
+from cadiff_torchrl.objectives.dbc import DBCBisimulationLoss
+
+__all__ = ["ZETA_GRAD", "CaDiffFrontEnd", "state_key"]
+
+#: Which losses train the encoder: all its table rows, the critic only, or the bisimulation
+#: only (the paper's Alg. 1).
+ZETA_GRAD = ("both", "critic", "bisim")
+
+
+def state_key(*, encoder: bool, theta: bool) -> str:
+    """The entry the RL loss's actor and critic read: ``s_hat`` with theta, else ``s_tilde``
+    with an encoder, else the observation."""
+    if theta:
+        return keys.STATE
+    return keys.STATE_NOISY if encoder else keys.OBSERVATION
+
+
+class CaDiffFrontEnd(nn.Module):
+    """Encoder ▸ theta (▸ phi) and their ADM / bisimulation losses.
+
+    Args:
+        encoder: ``zeta`` (reads ``keys.HISTORY``, writes ``keys.STATE_NOISY``), or None:
+            the policy reads the observation.
+        theta: the state denoiser (writes ``keys.STATE``), or None.
+        phi: the reward denoiser (writes ``keys.REWARD_DENOISED``), or None.
+        adm_state_loss: the ADM objective of ``theta`` (None: theta is not trained).
+        adm_reward_loss: the ADM objective of ``phi``.
+        bisim_loss: :class:`BisimulationLoss` (the paper's form), the pairwise form, or
+            :class:`DBCBisimulationLoss`; None for no bisimulation term.
+        noise_estimator: re-estimates theta's ``delta`` from the latent noise (None: fixed).
+        zeta_grad: one of :data:`ZETA_GRAD`.
+        num_samples: conditional samples per transition in the bisimulation terms.
+        generation_steps: sampler steps per conditional sample.
+        noise_every: updates between two latent-noise estimates.
+        whiten_reg: ridge of the whitening from the noise estimate.
+        target_tau: soft-update rate of the pairwise form's target encoder.
+
+    Raises:
+        ValueError: on an unknown ``zeta_grad``, a bisimulation loss without an encoder,
+            or CaDiff's bisimulation without theta.
+    """
+
+    def __init__(
+        self,
+        *,
+        encoder: TensorDictModuleBase | None = None,
+        theta: AsyncDiffusionDenoiser | None = None,
+        phi: AsyncDiffusionDenoiser | None = None,
+        adm_state_loss: ADMLoss | None = None,
+        adm_reward_loss: ADMLoss | None = None,
+        bisim_loss: LossModule | None = None,
+        noise_estimator: LatentNoiseEstimator | None = None,
+        zeta_grad: str = "both",
+        num_samples: int = 4,
+        generation_steps: int = 2,
+        noise_every: int = 1000,
+        whiten_reg: float = 0.1,
+        target_tau: float = 0.005,
+    ) -> None:
+        super().__init__()
+        if zeta_grad not in ZETA_GRAD:
+            raise ValueError(f"zeta_grad must be one of {ZETA_GRAD}, got {zeta_grad!r}")
+        if bisim_loss is not None and encoder is None:
+            raise ValueError("bisim_loss needs an encoder (it shapes zeta), got encoder=None")
+        if isinstance(bisim_loss, BisimulationLoss | PairwiseBisimulationLoss) and theta is None:
+            raise ValueError("CaDiff's bisimulation samples from theta, got theta=None")
+        self.encoder, self.theta, self.phi = encoder, theta, phi
+        self.adm_state_loss, self.adm_reward_loss = adm_state_loss, adm_reward_loss
+        self.bisim_loss, self.noise_estimator = bisim_loss, noise_estimator
+        self.zeta_grad = zeta_grad
+        self.num_samples, self.generation_steps = num_samples, generation_steps
+        self.noise_every, self.whiten_reg, self.target_tau = noise_every, whiten_reg, target_tau
+        stages = [m for m in (encoder, theta) if m is not None]
+        self.acting = TensorDictSequential(*stages) if stages else None
+        self.encoder_target: TensorDictModuleBase | None = None
+        if isinstance(bisim_loss, PairwiseBisimulationLoss):
+            self.encoder_target = copy_frozen(cast(TensorDictModuleBase, encoder))
+
+    @property
+    def out_key(self) -> str:
+        """The entry the RL loss's actor and critic read (:func:`state_key`)."""
+        return state_key(encoder=self.encoder is not None, theta=self.theta is not None)
+
+    def policy(self, actor: TensorDictModuleBase) -> TensorDictSequential:
+        """acting (encoder ▸ theta) ▸ ``actor``, as one TensorDictSequential."""
+        return TensorDictSequential(*[m for m in (self.acting, actor) if m is not None])
+
+    def module_groups(self) -> dict[str, list[nn.Parameter]]:
+        """Trainable parameters by the names of the gradient table (docs/method.md §4)."""
+        groups: dict[str, list[nn.Parameter]] = {}
+        if self.encoder is not None:
+            groups["encoder"] = list(self.encoder.parameters())
+        if self.theta is not None:
+            groups["theta"] = list(self.theta.network.parameters())
+        if self.phi is not None:
+            groups["phi"] = list(self.phi.network.parameters())
+        if isinstance(self.bisim_loss, DBCBisimulationLoss):
+            groups["dbc_transition"] = list(self.bisim_loss.transition_model.parameters())
+            groups["dbc_reward"] = list(self.bisim_loss.reward_model.parameters())
+        return groups
+
+    # ------------------------------------------------------------------ around an update
+    @torch.no_grad()
+    def before_update(self, batch: TensorDictBase, updates: int) -> None:
+        """Re-estimate theta's latent noise and delta every ``noise_every`` updates."""
+        if self.noise_estimator is None or updates % self.noise_every:
+            return
+        assert self.encoder is not None and self.theta is not None
+        net = cast(WindowGRUEncoder, self.encoder.module)
+        std = self.noise_estimator.update(net, batch.get(keys.HISTORY), obs_dim=net.obs_dim)
+        if self.theta.whitened:
+            w, w_inv, std = self.noise_estimator.whitening(self.whiten_reg)
+            self.theta.set_whitening(w, w_inv)
+        sched = self.theta.schedule
+        top = sched.noise_to_signal(sched.num_steps)
+        self.theta.set_delta(sched.delta_for_std(min(std, top)))
+
+    @torch.no_grad()
+    def after_update(self) -> None:
+        """Soft-update the pairwise form's target encoder."""
+        if self.encoder_target is None:
+            return
+        assert self.encoder is not None
+        target: list[torch.Tensor] = list(self.encoder_target.parameters())
+        online = [p.detach() for p in self.encoder.parameters()]
+        torch._foreach_lerp_(target, online, self.target_tau)
+
+    # ------------------------------------------------------------------ update
+    def forward(self, batch: TensorDictBase) -> tuple[TensorDict, TensorDict]:
+        """``(rl_batch, aux)`` of one replay batch (not modified).
+
+        ``rl_batch``: the state at the root (its graph to zeta unless ``zeta_grad="bisim"``)
+        and under ``"next"`` (no graph), the action, the (denoised) reward, done and
+        terminated, under the keys a TorchRL loss reads by default. ``aux``: the
+        ``loss_adm_*`` and ``loss_bisim*`` entries (each reaching only its gradient-table
+        groups) and detached diagnostics.
+        """
+        out: dict[str, torch.Tensor] = {}
+        nxt, action = batch.get(keys.NEXT), batch.get(keys.ACTION)
+        # 1. causal states: the acting module on the root (graph to zeta) and on "next"
+        td_t = self._causal(batch)
+        s_tilde_t = td_t.get(keys.STATE_NOISY) if self.encoder is not None else None
+        s_hat_t = td_t.get(self.out_key)
+        next_in = nxt.select(*self._causal_in_keys())
+        if self.theta is not None:
+            next_in.set(keys.PREV_STATE, s_hat_t.detach())
+            next_in.set(keys.PREV_ACTION, action)
+        with torch.no_grad():
+            td_next = self._causal(next_in)
+        # 2. the critic's reward: phi(r_{t+1} | s_hat_t, a_t)
+        reward = nxt.get(keys.REWARD)
+        r_hat = reward
+        if self.phi is not None:
+            with torch.no_grad():
+                r_hat = self.phi.denoise(reward, _guidance(s_hat_t, action))
+        # 3. ADM objectives on s_tilde_{t+1} and r_{t+1}, guided by (s_hat_t, a_t), detached
+        guide = {keys.PREV_STATE: s_hat_t.detach(), keys.PREV_ACTION: action}
+        if self.adm_state_loss is not None:
+            x_key = self.adm_state_loss.tensor_keys.x
+            res = self.adm_state_loss(_td({x_key: td_next.get(x_key), **guide}, batch))
+            out["loss_adm_state"] = res.get("loss_adm")
+            out["adm_low_step_mse_state"] = res.get("adm_low_step_mse")
+        if self.adm_reward_loss is not None:
+            res = self.adm_reward_loss(_td({keys.REWARD: reward, **guide}, batch))
+            out["loss_adm_reward"] = res.get("loss_adm")
+            out["adm_low_step_mse_reward"] = res.get("adm_low_step_mse")
+        # 4. bisimulation
+        if self.bisim_loss is not None:
+            assert s_tilde_t is not None
+            zeta_t = s_tilde_t if self.zeta_grad != "critic" else s_tilde_t.detach()
+            out.update(self._bisim(batch, td_next, s_hat_t.detach(), zeta_t, r_hat))
+        # 5. what the RL loss reads (the critic's graph to zeta unless zeta_grad=bisim)
+        rl_state = s_hat_t if self.zeta_grad != "bisim" else s_hat_t.detach()
+        rl_batch = _td(
+            {
+                self.out_key: rl_state,
+                keys.ACTION: action,
+                keys.NEXT: {
+                    self.out_key: td_next.get(self.out_key),
+                    keys.REWARD: r_hat,
+                    keys.DONE: nxt.get(keys.DONE),
+                    keys.TERMINATED: nxt.get(keys.TERMINATED),
+                },
+            },
+            batch,
+        )
+        # 6. diagnostics (detached)
+        if s_tilde_t is not None:
+            flat = s_tilde_t.detach().reshape(-1, s_tilde_t.shape[-1])
+            out["encoded_std"] = flat.std(0).mean()  # collapse monitor
+        out.update(self._denoising_diagnostics(td_t, reward, r_hat))
+        return rl_batch, TensorDict(out, batch_size=[])
+
+    def _causal_in_keys(self) -> list:
+        return list(self.acting.in_keys) if self.acting is not None else [keys.OBSERVATION]
+
+    def _causal(self, td: TensorDictBase) -> TensorDictBase:
+        """encoder ▸ theta on ``td``'s inputs (theta's weights frozen: the critic shapes zeta
+        through theta's chain, never theta itself); a new tensordict."""
+        inputs = td.select(*self._causal_in_keys())
+        if self.acting is None:
+            return inputs
+        frozen = frozen_parameters(self.theta.network) if self.theta is not None else nullcontext()
+        with frozen:
+            return self.acting(inputs)
+
+    def _noise(self, like: torch.Tensor, width: int) -> torch.Tensor:
+        m = self.num_samples
+        return torch.randn(*like.shape[:-1], m, width, device=like.device, dtype=like.dtype)
+
+    def _bisim(self, batch, td_next, s_hat_t, zeta_t, r_hat) -> dict[str, torch.Tensor]:
+        """The bisimulation loss entries and their diagnostics."""
+        action, steps = batch.get(keys.ACTION), self.generation_steps
+        assert self.bisim_loss is not None and self.encoder is not None
+        if isinstance(self.bisim_loss, DBCBisimulationLoss):
+            td = batch.select(*self.bisim_loss.in_keys)
+            td.set(keys.STATE_NOISY, zeta_t)  # DBC reuses both encodings (not run again)
+            td.set((keys.NEXT, keys.STATE_NOISY), td_next.get(keys.STATE_NOISY))
+            frozen = (
+                frozen_parameters(self.encoder) if self.zeta_grad == "critic" else nullcontext()
+            )
+            with frozen:
+                res = self.bisim_loss(td)
+            return res.to_dict()
+        assert self.theta is not None
+        s_next = td_next.get(keys.STATE_NOISY)
+        noise = self._noise(zeta_t, zeta_t.shape[-1])
+        if self.encoder_target is not None:  # the pairwise form
+            with torch.no_grad():
+                hist = batch.select(*self.encoder_target.in_keys)
+                s_bar = self.encoder_target(hist).get(keys.STATE_NOISY)
+                samples = conditional_samples(
+                    self.theta,
+                    s_bar,
+                    action,
+                    noise,
+                    num_steps=steps,
+                    end_step=self._end(self.theta),
+                )
+            entries = {keys.STATE_NOISY: zeta_t, keys.REWARD_DENOISED: r_hat, "next_state": samples}
+            res = self.bisim_loss(_td(entries, batch))
+            return {**res.to_dict(), **_sample_diagnostics(samples, s_next)}
+        # the paper's form: the same noise for target and prediction (common random numbers)
+        inputs = {}
+        inputs["target_state"], inputs["predicted_state"] = _target_and_prediction(
+            self.theta, s_hat_t, zeta_t, action, noise, steps, end_step=self._end(self.theta)
+        )
+        if self.phi is not None:
+            reward = batch.get((keys.NEXT, keys.REWARD))
+            clip = functools.partial(torch.clamp, min=float(reward.min()), max=float(reward.max()))
+            inputs["target_reward"], inputs["predicted_reward"] = _target_and_prediction(
+                self.phi,
+                s_hat_t,
+                zeta_t,
+                action,
+                self._noise(zeta_t, 1),
+                steps,
+                project=clip,
+                end_step=self._end(self.phi),
+            )
+        res = self.bisim_loss(_td(inputs, batch))
+        return {**res.to_dict(), **_sample_diagnostics(inputs["target_state"], s_next)}
+
+    def _end(self, denoiser: AsyncDiffusionDenoiser) -> int:
+        """Where conditional samples stop: ``delta`` when term A is off (the network is then
+        trained only above it), else 0."""
+        loss = self.adm_state_loss if denoiser is self.theta else self.adm_reward_loss
+        return denoiser.delta if loss is not None and loss.term_a_weight == 0 else 0
+
+    def _denoising_diagnostics(self, td_t, reward, r_hat) -> dict[str, torch.Tensor]:
+        """How much theta and phi change their inputs, and the deltas in use."""
+        out: dict[str, torch.Tensor] = {}
+        if self.theta is not None:
+            x = td_t.get(self.theta.in_keys[0]).detach()
+            change = (td_t.get(keys.STATE).detach() - x).norm(dim=-1)
+            out["denoise_state_rel"] = (change / x.norm(dim=-1).clamp_min(1e-8)).mean()
+            out["delta_state"] = self.theta.delta_step.detach().float()
+        if self.noise_estimator is not None:
+            out["latent_noise_std"] = torch.tensor(self.noise_estimator.noise_std).nan_to_num()
+            out["latent_noise_top3"] = torch.tensor(self.noise_estimator.top_share(3))
+        if self.phi is not None:
+            out["denoise_reward_abs"] = (r_hat - reward).abs().mean()
+            out["delta_reward"] = self.phi.delta_step.detach().float()
+        return out
+
+
+def copy_frozen(module: TensorDictModuleBase) -> TensorDictModuleBase:
+    """A deep copy of ``module`` whose parameters do not require grad (a target network)."""
+    return copy.deepcopy(module).requires_grad_(False)
+
+
+def _td(entries: dict, like: TensorDictBase) -> TensorDict:
+    return TensorDict(entries, batch_size=like.batch_size)
+
+
+def _guidance(state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    return torch.cat([state.detach(), action.to(state.dtype)], dim=-1)
+
+
+def _target_and_prediction(
+    denoiser, target_state, zeta_t, action, noise, steps, project=None, end_step=0
+):
+    """Conditional samples guided by ``(s_hat_t, a)`` (detached target) and ``(zeta(o_t), a)``
+    (the prediction, with its graph to zeta), in one batched sampler call per step."""
+    n = target_state.shape[0]
+    both = conditional_samples(
+        denoiser,
+        torch.cat([target_state.detach(), zeta_t]),
+        torch.cat([action, action]),
+        torch.cat([noise, noise]),
+        num_steps=steps,
+        project=project,
+        end_step=end_step,
+    )
+    return both[:n].detach(), both[n:]
+
+
+def _sample_diagnostics(samples: torch.Tensor, latents: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Do conditional samples ``(N, M, d)`` lie on the data? Norm and per-dim batch spread,
+    each as a ratio to the observed next latents ``(N, d)``."""
+    s = samples.detach()[..., 0, :].reshape(-1, samples.shape[-1])
+    z = latents.detach().reshape(-1, latents.shape[-1])
+    norm = s.norm(dim=-1).mean() / z.norm(dim=-1).mean().clamp_min(1e-8)
+    spread = s.std(0).mean() / z.std(0).mean().clamp_min(1e-8)
+    return {"sample_norm_ratio": norm, "sample_spread_ratio": spread}

@@ -1,0 +1,158 @@
+"""The off-policy RL loss behind the CaDiff front-end: TorchRL's ``SACLoss``, ``TD3Loss`` or
+``CrossQLoss``, unchanged, with the actor and critic each needs (``algo=sac|td3|crossq``).
+
+Every loss reads the state under one key (the front-end's ``out_key``) at the root and under
+``"next"``, ``"action"`` and ``("next", "reward")``: the keys TorchRL's losses read by
+default. Sizes follow TorchRL's own recipes (two 256-unit layers, two critics); CrossQ's
+critic has ``BatchRenorm1d`` layers and no target network (Bhatt et al., 2024).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.modules import (
+    MLP,
+    AdditiveGaussianModule,
+    BatchRenorm1d,
+    ProbabilisticActor,
+    TanhModule,
+    TanhNormal,
+    ValueOperator,
+)
+from torchrl.modules.distributions import NormalParamExtractor
+from torchrl.objectives import CrossQLoss, LossModule, SACLoss, SoftUpdate, TD3Loss
+
+from cadiff_torchrl import keys
+
+ALGOS = ("sac", "td3", "crossq")
+
+#: TD3's exploration noise (std in action units, TorchRL's TD3 recipe: 0.1).
+TD3_EXPLORATION_STD = 0.1
+
+
+@dataclass
+class RLParts:
+    """What an algo contributes: its TorchRL loss, the actor it trains, what acts in the
+    env (the actor, plus exploration noise for TD3) and the target updater (None: CrossQ)."""
+
+    loss: LossModule
+    actor: TensorDictModuleBase
+    acting_actor: TensorDictModuleBase
+    target_updater: SoftUpdate | None
+
+
+def make_rl_parts(cfg, *, in_key: str, state_dim: int, action_spec: Bounded) -> RLParts:
+    """The actor, critic and TorchRL loss of ``cfg.algo`` on the state entry ``in_key``."""
+    hidden, gamma = cfg.network.hidden, cfg.optim.gamma
+    action_dim = action_spec.shape[-1]
+    # the actor first, then the critic: the initialisation order of the parameters
+    if cfg.algo == "td3":
+        actor: TensorDictModuleBase = _deterministic_actor(
+            in_key, state_dim, action_dim, action_spec, hidden
+        )
+    else:
+        actor = _stochastic_actor(in_key, state_dim, action_dim, action_spec, hidden)
+    qvalue = _critic(in_key, state_dim + action_dim, hidden, batch_renorm=cfg.algo == "crossq")
+    if cfg.algo == "td3":
+        loss: LossModule = TD3Loss(
+            actor_network=actor,
+            qvalue_network=qvalue,
+            action_spec=action_spec,
+            num_qvalue_nets=2,
+            loss_function="l2",
+        )
+        noise = AdditiveGaussianModule(
+            spec=action_spec,
+            sigma_init=TD3_EXPLORATION_STD,
+            sigma_end=TD3_EXPLORATION_STD,
+            device=action_spec.device,
+        )
+        acting: TensorDictModuleBase = TensorDictSequential(actor, noise)
+    else:
+        acting = actor
+        common = dict(
+            actor_network=actor,
+            qvalue_network=qvalue,
+            num_qvalue_nets=2,
+            loss_function="l2",
+            alpha_init=1.0,
+            target_entropy=cfg.optim.target_entropy,
+            action_spec=action_spec,
+        )
+        sac = cfg.algo == "sac"
+        loss = SACLoss(**common, delay_qvalue=True) if sac else CrossQLoss(**common)
+        _ = loss.target_entropy  # registers its lazy buffer, so state_dicts match
+    loss.make_value_estimator(gamma=gamma)
+    updater = SoftUpdate(loss, tau=cfg.optim.tau) if cfg.algo != "crossq" else None
+    return RLParts(loss=loss, actor=actor, acting_actor=acting, target_updater=updater)
+
+
+def rl_groups(loss: LossModule) -> dict[str, list[nn.Parameter]]:
+    """The RL loss's trainable parameters by gradient-table group."""
+    groups = {
+        "actor": list(loss.actor_network_params.values(True, True)),
+        "qvalue": list(loss.qvalue_network_params.values(True, True)),
+    }
+    if hasattr(loss, "log_alpha"):  # SAC and CrossQ tune the entropy temperature
+        groups["alpha"] = [loss.log_alpha]
+    return groups
+
+
+def _critic(in_key: str, in_features: int, hidden: int, *, batch_renorm: bool) -> ValueOperator:
+    if batch_renorm:  # CrossQ: BatchRenorm before each activation, joint (s, s') batches
+        layers: list[nn.Module] = []
+        width = in_features
+        for _ in range(2):
+            layers += [nn.Linear(width, hidden), BatchRenorm1d(hidden), nn.ReLU()]
+            width = hidden
+        net: nn.Module = nn.Sequential(*layers, nn.Linear(width, 1))
+    else:
+        net = MLP(
+            in_features=in_features,
+            num_cells=[hidden, hidden],
+            out_features=1,
+            activation_class=nn.ReLU,
+        )
+    return ValueOperator(net, in_keys=[in_key, keys.ACTION])
+
+
+def _stochastic_actor(
+    in_key: str, state_dim: int, action_dim: int, action_spec: Bounded, hidden: int
+) -> ProbabilisticActor:
+    net = nn.Sequential(
+        MLP(
+            in_features=state_dim,
+            num_cells=[hidden, hidden],
+            out_features=2 * action_dim,
+            activation_class=nn.ReLU,
+        ),
+        NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=0.1),
+    )
+    module = TensorDictModule(net, in_keys=[in_key], out_keys=["loc", "scale"])
+    return ProbabilisticActor(
+        module=module,
+        in_keys=["loc", "scale"],
+        spec=action_spec,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
+        return_log_prob=False,
+    )
+
+
+def _deterministic_actor(
+    in_key: str, state_dim: int, action_dim: int, action_spec: Bounded, hidden: int
+) -> TensorDictSequential:
+    net = MLP(
+        in_features=state_dim,
+        num_cells=[hidden, hidden],
+        out_features=action_dim,
+        activation_class=nn.ReLU,
+    )
+    return TensorDictSequential(
+        TensorDictModule(net, in_keys=[in_key], out_keys=["param"]),
+        TanhModule(in_keys=["param"], out_keys=[keys.ACTION], spec=action_spec),
+    )
