@@ -4,18 +4,20 @@ Also prints TorchRL's ``TransformedEnv`` with an empty ``Compose``: its cost is 
 any transform, ours included; the issue's <= 10 % target is relative to the bare env.
 
 Usage: python benchmarks/bench_transforms.py [--steps 5000] [--repeats 3]
-Both variants are measured in the same run, interleaved, best of ``repeats``.
+All are measured in the same run, interleaved (``kit.interleaved``), best of ``repeats``.
 """
 
 from __future__ import annotations
 
 import argparse
-import platform
-import time
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import pybullet_envs_gymnasium  # noqa: F401
 import torch
-import torchrl
+from kit import header_line, interleaved
 from torchrl.envs import Compose, GymEnv, TransformedEnv
 
 from cadiff_torchrl import CleanCopy, GaussianNoise, ObservationMask
@@ -35,12 +37,15 @@ def perturbed_env() -> TransformedEnv:
     )
 
 
-def steps_per_second(env, steps: int) -> float:
-    env.set_seed(0)
-    torch.manual_seed(0)
-    start = time.perf_counter()
-    env.rollout(steps, break_when_any_done=False)
-    return steps / (time.perf_counter() - start)
+def seeded_rollout(env, steps: int):
+    """One random rollout of ``steps`` steps from the same seed (the same work every round)."""
+
+    def run() -> None:
+        env.set_seed(0)
+        torch.manual_seed(0)
+        env.rollout(steps, break_when_any_done=False)
+
+    return run
 
 
 def main() -> None:
@@ -55,14 +60,10 @@ def main() -> None:
         "empty TransformedEnv": TransformedEnv(GymEnv(ENV_ID), Compose()),
         "mask+clean+noise": perturbed_env(),
     }
-    best = dict.fromkeys(envs, 0.0)
-    for _ in range(args.repeats):
-        for name, env in envs.items():
-            best[name] = max(best[name], steps_per_second(env, args.steps))
-    print(
-        f"# {ENV_ID}, {args.steps} random steps, best of {args.repeats}; "
-        f"torch {torch.__version__}, torchrl {torchrl.__version__}, {platform.machine()}"
-    )
+    fns = {name: seeded_rollout(env, args.steps) for name, env in envs.items()}
+    timing = interleaved(fns, rounds=args.repeats)
+    best = {name: args.steps / (t.min / 1e3) for name, t in timing.items()}
+    print(header_line(env=ENV_ID, steps=args.steps, timing=f"best of {args.repeats} rounds"))
     base = best["GymEnv alone"]
     for name, sps in best.items():
         print(f"{name:>20}: {sps:8.0f} steps/s  ({base / sps - 1:+.1%} time per step vs bare)")

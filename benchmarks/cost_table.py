@@ -4,13 +4,16 @@
     python benchmarks/cost_table.py --device cuda --out benchmarks/results/cuda
     python benchmarks/cost_table.py --batch 64 --compile  # torch.compile'd updates
 
-Sections (all from this run, on this machine; ratios are to ``sac`` measured here):
+Sections (all from this run, on this machine; ratios are to ``sac``, the recipe's SAC built by
+``kit.recipe_trainer``, measured here):
 
 * modules of the ``cadiff`` agent (theta, phi, zeta, SAC actor, Q nets): parameters, calls
   and GFLOPs per update (forward + backward, at ``--batch`` and at the paper's 64), and the
   forward+backward ms of one call at ``--batch``;
 * full update per variant (sample, losses, backward, clipping, Adam, target update): median
   ms (best of ``--repeats`` interleaved rounds), ratio to ``sac``, GFLOPs, peak memory;
+  ``variant@td3`` / ``variant@crossq`` rows run the variant on TorchRL's ``TD3Loss`` /
+  ``CrossQLoss`` (TD3's update times include its actor step every other update);
 * acting latency per env step (policy + env step, batch 1) per variant;
 * the issue-6 targets, each with the measured value and met / missed.
 
@@ -23,69 +26,22 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import platform
-import statistics
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import tensordict
+import kit
 import torch
-import torchrl
-from module_flops import ModuleFlops
+from kit import ModuleFlops, losses_backward, median_ms
 from torch.profiler import profile
 
 from cadiff_torchrl import keys
-from recipes.builders import build_env, storable
-from recipes.sac_cadiff import Trainer, make_config
+from recipes.sac_cadiff import Trainer
 
 PAPER_BATCH = 64
-
-
-def make_trainer(variant: str, args, log_dir: str) -> Trainer:
-    """A recipe ``Trainer`` whose buffer holds frames of its own policy (and its env)."""
-    cfg = make_config(
-        args.preset,
-        [
-            f"variant={variant}",
-            f"buffer.batch_size={args.batch}",
-            f"device={args.device}",
-            f"compile={str(args.compile).lower()}",
-            f"logger.log_dir={log_dir}",
-            "logger.progress_bar=false",
-            "env.norm_frames=300",
-            *args.overrides,
-        ],
-    )
-    trainer = Trainer(cfg)
-    env = build_env(cfg, trainer.stats, seed=0)
-    with torch.no_grad():
-        data = env.rollout(
-            max(600, 2 * args.batch), trainer.agent.policy(), break_when_any_done=False
-        )
-    trainer.buffer.extend(storable(data))
-    trainer.env = env
-    return trainer
-
-
-def _sync(device: str) -> None:
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-
-
-def median_ms(fn, n: int, device: str) -> float:
-    times = []
-    for _ in range(n):
-        _sync(device)
-        start = time.perf_counter()
-        fn()
-        _sync(device)
-        times.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(times)
 
 
 def acting_ms(trainer: Trainer, n: int, device: str) -> float:
@@ -135,15 +91,6 @@ def named_modules(trainer: Trainer) -> dict[str, torch.nn.Module | list[torch.nn
         "actor": agent.actor.module[0],  # SACLoss calls get_dist, which runs this module
     }
     return {k: v for k, v in out.items() if v is not None}
-
-
-def losses_backward(trainer: Trainer, batch_size: int | None = None) -> None:
-    """Eager forward + backward of every loss on one sampled batch; gradients discarded."""
-    batch = trainer.buffer.sample(batch_size).to(trainer.cfg.device)
-    losses = trainer.agent.losses(batch)
-    names = [k for k in losses.keys() if k.startswith("loss_")]  # noqa: SIM118
-    trainer.agent.backward(losses, trainer.agent.loss_weights(names))  # as the update does
-    trainer.optimizer.zero_grad(set_to_none=True)
 
 
 def update_flops(trainer: Trainer, batch_size: int) -> tuple[float, dict[str, float]]:
@@ -201,39 +148,25 @@ def parameter_counts(trainer: Trainer) -> dict[str, int]:
     return out
 
 
-def _cpu_name() -> str:
-    cpuinfo = Path("/proc/cpuinfo")
-    if cpuinfo.exists():
-        for line in cpuinfo.read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    return platform.processor() or platform.machine()
-
-
-def header(args, cfg) -> dict[str, str | int]:
-    if args.device.startswith("cuda"):
-        device = torch.cuda.get_device_name()
-    else:
-        device = f"{_cpu_name()} ({platform.machine()}), {torch.get_num_threads()} thread(s)"
-    return {
-        "device": device,
-        "torch": torch.__version__,
-        "torchrl": torchrl.__version__,
-        "tensordict": tensordict.__version__,
-        "python": platform.python_version(),
-        "env": f"{cfg.env.name}-{cfg.env.pomdp}",
-        "batch": args.batch,
-        "actor/critic hidden": cfg.network.hidden,
-        "encoder": f"GRU {cfg.network.encoder_hidden}, window {cfg.network.history}, "
-        f"latent {cfg.network.latent_dim}",
-        "ADM": f"{cfg.adm.network} hidden {cfg.adm.hidden}, K {cfg.adm.num_steps}, "
-        f"delta {cfg.adm.delta}, sampler {cfg.adm.sampler} "
-        f"({cfg.adm.sampling_steps} DDIM steps if ddim), "
-        f"{cfg.bisim.generation_steps} generation steps",
-        "bisimulation samples M": cfg.bisim.num_samples,
-        "compile": str(args.compile),
-        "timing": f"median of {args.updates} updates, best of {args.repeats} interleaved rounds",
-    }
+def run_header(args, cfg) -> dict[str, object]:
+    return kit.header(
+        args.device,
+        env=f"{cfg.env.name}-{cfg.env.pomdp}",
+        batch=args.batch,
+        **{
+            "actor/critic hidden": cfg.network.hidden,
+            "encoder": f"GRU {cfg.network.encoder_hidden}, window {cfg.network.history}, "
+            f"latent {cfg.network.latent_dim}",
+            "ADM": f"{cfg.adm.network} hidden {cfg.adm.hidden}, K {cfg.adm.num_steps}, "
+            f"delta {cfg.adm.delta}, sampler {cfg.adm.sampler} "
+            f"({cfg.adm.sampling_steps} DDIM steps if ddim), "
+            f"{cfg.bisim.generation_steps} generation steps",
+            "bisimulation samples M": cfg.bisim.num_samples,
+            "compile": str(args.compile),
+            "timing": f"median of {args.updates} updates, best of {args.repeats} interleaved "
+            "rounds",
+        },
+    )
 
 
 def targets(updates: dict, modules: dict, batch: int) -> list[dict]:
@@ -308,7 +241,11 @@ def main() -> None:
     parser.add_argument("--preset", default="default")
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    parser.add_argument("--variants", default="sac,dbc,dmbp,cadiff")
+    parser.add_argument(
+        "--variants",
+        default="sac,dbc,dmbp,cadiff,sac@td3,cadiff@td3,sac@crossq,cadiff@crossq",
+        help="recipe variants; variant@algo runs it on TorchRL's TD3Loss or CrossQLoss",
+    )
     parser.add_argument("--compile", action="store_true", help="torch.compile every update")
     parser.add_argument("--updates", type=int, default=30)
     parser.add_argument("--repeats", type=int, default=3)
@@ -321,7 +258,18 @@ def main() -> None:
         return
     variants = args.variants.split(",")
     with tempfile.TemporaryDirectory() as log_dir:
-        trainers = {v: make_trainer(v, args, log_dir) for v in variants}
+        trainers = {
+            v: kit.recipe_trainer(
+                v,
+                log_dir=log_dir,
+                preset=args.preset,
+                batch=args.batch,
+                device=args.device,
+                compile=args.compile,
+                overrides=args.overrides,
+            )
+            for v in variants
+        }
         for t in trainers.values():  # warm-up (and compilation)
             for _ in range(3):
                 t.update()
@@ -350,7 +298,7 @@ def main() -> None:
                     "call_ms": module_call_ms(cad, name, args.updates, args.device),
                 }
         result = {
-            "header": header(args, trainers[variants[0]].cfg),
+            "header": run_header(args, trainers[variants[0]].cfg),
             "modules": modules,
             "updates": updates,
             "targets": targets(updates, modules, args.batch),

@@ -12,10 +12,7 @@ from __future__ import annotations
 import pytest
 import torch
 from tensordict import TensorDict
-from tensordict.nn import TensorDictModule
 from torch import nn
-from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
-from torchrl.modules.distributions import NormalParamExtractor
 from torchrl.objectives import SACLoss
 
 from cadiff_torchrl import (
@@ -30,6 +27,9 @@ from cadiff_torchrl import (
     keys,
     make_encoder,
 )
+from recipes.agent import Agent
+from recipes.builders import EnvStats
+from recipes.sac_cadiff import make_config
 
 OBS, ACT, LATENT, H = 9, 3, 16, 16
 BATCHES = [64, 256]
@@ -81,23 +81,17 @@ def _batch(n: int) -> TensorDict:
 
 
 def _sac() -> SACLoss:
-    """Plain TorchRL SAC as its docs build it (the reference, not the recipe's agent)."""
-    actor_net = nn.Sequential(
-        MLP(in_features=LATENT, num_cells=[256, 256], out_features=2 * ACT),
-        NormalParamExtractor(),
+    """The recipe's SAC (``variant=sac``: TorchRL's ``SACLoss``, 2x256 actor and twin critics)
+    on a 16-dim state, the width of the latent the other losses read."""
+    cfg = make_config("default", ["variant=sac"])
+    stats = EnvStats(
+        obs_loc=(0.0,) * LATENT,
+        obs_scale=(1.0,) * LATENT,
+        reward_scale=1.0,
+        action_low=(-1.0,) * ACT,
+        action_high=(1.0,) * ACT,
     )
-    actor = ProbabilisticActor(
-        TensorDictModule(actor_net, in_keys=[keys.OBSERVATION], out_keys=["loc", "scale"]),
-        in_keys=["loc", "scale"],
-        distribution_class=TanhNormal,
-    )
-    qvalue = ValueOperator(
-        MLP(in_features=LATENT + ACT, num_cells=[256, 256], out_features=1),
-        in_keys=[keys.OBSERVATION, keys.ACTION],
-    )
-    loss = SACLoss(actor, qvalue, num_qvalue_nets=2, action_spec=None, target_entropy=-ACT)
-    loss.make_value_estimator(gamma=0.99)
-    return loss
+    return Agent(cfg, stats).rl_loss
 
 
 def _losses():

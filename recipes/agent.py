@@ -227,7 +227,9 @@ class Agent(nn.Module):
         ADM and bisimulation terms, then the TorchRL loss's own output (alpha, entropy...)."""
         rl_batch, aux = self.frontend(batch)
         rl = self.rl_loss(rl_batch)
-        return TensorDict({**aux.to_dict(), **rl.to_dict()}, batch_size=[])
+        # TD3Loss also returns per-sample values (pred_value, target_value...): their means
+        metrics = {k: v if v.ndim == 0 else v.detach().mean() for k, v in rl.items()}
+        return TensorDict({**aux.to_dict(), **metrics}, batch_size=[])
 
     def backward(
         self, losses: TensorDictBase, weights: dict[str, float], retain_graph: bool = False
@@ -248,7 +250,8 @@ class Agent(nn.Module):
         if self._actor_params is None:
             groups = self.module_groups()
             rows = self.table["loss_actor"]
-            self._actor_params = [p for g in rows if g in groups for p in groups[g]]
+            params = [p for g in rows if g in groups for p in groups[g]]
+            self._actor_params = [p for p in params if p.requires_grad]
         return self._actor_params
 
     def before_update(self, batch: TensorDictBase, updates: int) -> None:

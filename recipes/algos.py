@@ -103,20 +103,15 @@ def rl_groups(loss: LossModule) -> dict[str, list[nn.Parameter]]:
 
 
 def _critic(in_key: str, in_features: int, hidden: int, *, batch_renorm: bool) -> ValueOperator:
-    if batch_renorm:  # CrossQ: BatchRenorm before each activation, joint (s, s') batches
-        layers: list[nn.Module] = []
-        width = in_features
-        for _ in range(2):
-            layers += [nn.Linear(width, hidden), BatchRenorm1d(hidden), nn.ReLU()]
-            width = hidden
-        net: nn.Module = nn.Sequential(*layers, nn.Linear(width, 1))
-    else:
-        net = MLP(
-            in_features=in_features,
-            num_cells=[hidden, hidden],
-            out_features=1,
-            activation_class=nn.ReLU,
-        )
+    """Q(s, a): two ReLU layers; CrossQ's with BatchRenorm after each linear layer."""
+    norm = dict(norm_class=BatchRenorm1d, norm_kwargs={"num_features": hidden})
+    net = MLP(
+        in_features=in_features,
+        num_cells=[hidden, hidden],
+        out_features=1,
+        activation_class=nn.ReLU,
+        **(norm if batch_renorm else {}),
+    )
     return ValueOperator(net, in_keys=[in_key, keys.ACTION])
 
 

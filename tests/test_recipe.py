@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 from cadiff_torchrl import keys
 from recipes.agent import Agent
@@ -98,18 +99,47 @@ def test_weights_outside_theorem_1_warn_but_run(tmp_path):
 def _agent_and_batch(variant: str, tmp_path: Path, *extra: str):
     cfg = tiny(tmp_path, variant, *extra)
     agent = Agent(cfg, PENDULUM)
-    # Score networks start with a zero output layer (eps = 0, independent of the guidance),
-    # which would hide every gradient path through them; give them a trained-like start.
-    for net in (d.network for d in (agent.theta, agent.phi) if d is not None):
-        for p in net.parameters():
-            if not p.detach().any():
-                torch.nn.init.normal_(p, std=0.1)
     env = build_env(cfg, PENDULUM, seed=0)
     with torch.no_grad():
         data = env.rollout(40, agent.policy(), break_when_any_done=False)
     batch = storable(data)
     agent.before_update(batch, 0)  # theta's delta from the latent-noise estimate
+    _fit_denoisers(agent, batch)
     return agent, batch
+
+
+def _fit_denoisers(agent, batch, steps: int = 30) -> None:
+    """Train theta and phi on their ADM losses for a few steps, on this batch's inputs. An
+    untrained score network predicts eps = 0 (zero output layer), which hides every gradient
+    path through it, and generates samples far outside the batch's reward range, where the
+    bisimulation's reward clip cuts the gradient; a briefly trained one does neither."""
+    front = agent.frontend
+    losses = [m for m in (front.adm_state_loss, front.adm_reward_loss) if m is not None]
+    if not losses:
+        return
+    with torch.no_grad():
+        rl_batch, _ = front(batch)
+    guide = {keys.PREV_STATE: rl_batch.get(front.out_key), keys.PREV_ACTION: batch["action"]}
+    nxt = batch.get("next")
+    x_state = nxt.get(keys.OBSERVATION)  # DMBP: theta on the raw observation
+    if front.encoder is not None:
+        with torch.no_grad():
+            x_state = front.encoder(nxt.select(*front.encoder.in_keys)).get(keys.STATE_NOISY)
+    inputs = {
+        front.adm_state_loss: {"x": x_state},
+        front.adm_reward_loss: {"x": nxt.get(keys.REWARD)},
+    }
+    params = [p for m in losses for p in m.denoiser.network.parameters()]
+    opt = torch.optim.Adam(params, lr=1e-2)
+    for _ in range(steps):
+        total = sum(
+            m(TensorDict({m.tensor_keys.x: inputs[m]["x"], **guide}, batch.batch_size))["loss_adm"]
+            for m in losses
+        )
+        opt.zero_grad(set_to_none=True)
+        total.backward()
+        opt.step()
+    agent.zero_grad(set_to_none=True)
 
 
 #: every variant at the defaults, then the other bisimulation form and zeta_grad settings
@@ -131,6 +161,19 @@ def test_each_loss_reaches_exactly_its_table_parameters(variant, form, zeta_grad
         variant, tmp_path, f"bisim.form={form}", f"zeta_grad={zeta_grad}"
     )
     _check_gradient_table(agent, batch, variant, zeta_grad)
+
+
+@pytest.mark.parametrize("algo", ["td3", "crossq"])
+@pytest.mark.parametrize("variant", ["sac", "sac_encoder", "dbc", "cadiff"])
+def test_other_torchrl_losses_keep_the_gradient_table(algo, variant, tmp_path):
+    """TD3Loss and CrossQLoss behind the front-end: their own loss entries (TD3 has no
+    alpha), each reaching exactly its table groups; the other entries are detached."""
+    agent, batch = _agent_and_batch(variant, tmp_path, f"algo={algo}")
+    losses = agent.losses(batch)
+    rl = {n for n in losses.keys() if n in ("loss_qvalue", "loss_actor", "loss_alpha")}  # noqa: SIM118
+    assert rl == ({"loss_qvalue", "loss_actor"} | ({"loss_alpha"} if algo == "crossq" else set()))
+    assert ("alpha" in agent.module_groups()) == (algo == "crossq")
+    _check_gradient_table(agent, batch, variant, "both")
 
 
 @pytest.mark.parametrize("form", ["paper", "pairwise"])

@@ -35,7 +35,7 @@ __all__ = [
 
 #: Default window length H: on Pendulum-P a 16-step window recovers the hidden angular
 #: velocity with R^2 0.996 (noise 0.1) / 0.947 (noise 0.5); H = 8 gives 0.990 / 0.833
-#: (benchmarks/bench_encoder.py, docs/encoder.md).
+#: (benchmarks/experiments/bench_encoder.py, docs/encoder.md).
 DEFAULT_HISTORY = 16
 
 

@@ -1,6 +1,6 @@
 """Denoising quality: MSE(denoised, clean) / MSE(perturbed, clean) on synthetic manifold data.
 
-Usage: python benchmarks/bench_denoising_quality.py [--steps 600] [--threads 1] [--sizes]
+Usage: python benchmarks/experiments/bench_denoising_quality.py [--steps 600] [--threads 1] [--sizes]
 
 Data: trajectories on a closed curve ``x0 = [cos t, sin t, cos 2t, sin 2t] W`` embedded in
 12 dims (unit per-dim scale), ``t_{i+1} = t_i + a_i``, ``a_i ~ U(-0.3, 0.3)``; the ADM's
@@ -16,12 +16,16 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch
+from kit import count_flops
 from tensordict import TensorDict
 from torch import Tensor, nn
-from torch.utils.flop_counter import FlopCounterMode
 
 from cadiff_torchrl.diffusion.schedule import NoiseSchedule
 from cadiff_torchrl.modules.denoiser import AsyncDiffusionDenoiser
@@ -96,13 +100,16 @@ def denoised_ratio(den, test: dict[str, Tensor], base: float) -> float:
 def update_flops(den) -> int:
     """FLOPs of one ADMLoss fwd+bwd at batch 64 plus two denoise calls (one update)."""
     td = as_td(trajectories(64, 1, 0.5, torch.Generator().manual_seed(0))).reshape(-1)
-    with FlopCounterMode(display=False) as counter:
+
+    def update() -> None:
         ADMLoss(den)(td)["loss_adm"].backward()
         with torch.no_grad():
             den(td.clone())
             den(td.clone())
+
+    flops = count_flops(update)
     den.network.zero_grad()
-    return counter.get_total_flops()
+    return flops
 
 
 def quality_table(steps: int, adm_options: dict | None = None) -> None:

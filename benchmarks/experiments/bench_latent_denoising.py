@@ -1,6 +1,6 @@
 """What can theta do on a trained agent's latents? The offline study behind docs/diffusion.md.
 
-    python benchmarks/bench_latent_denoising.py runs/<exp> --steps 3000 --variants default,iso
+    python benchmarks/experiments/bench_latent_denoising.py runs/<exp> --steps 3000 --variants default,iso
 
 Loads a run's checkpoint (encoder, buffer, policy), rolls out held-out episodes whose clean
 copies give the true latent ``zeta(clean window)``, and prints:
@@ -22,7 +22,7 @@ import tempfile
 from pathlib import Path
 
 if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import torch
 from omegaconf import OmegaConf

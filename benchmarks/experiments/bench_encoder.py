@@ -8,7 +8,7 @@ Measures, on this machine's CPU:
      (cos, sin + Gaussian noise) by zeta + a linear head after a short supervised fit,
      on held-out episodes. H = 1 is the Markov (no-history) reference.
 
-Run: python benchmarks/bench_encoder.py [--noise 0.1] [--fit-steps 800]
+Run: python benchmarks/experiments/bench_encoder.py [--noise 0.1] [--fit-steps 800]
 Prints measured numbers only.
 """
 
@@ -16,10 +16,15 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch
+from kit import interleaved, time_ms
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
@@ -35,35 +40,21 @@ from cadiff_torchrl.modules.encoder import encode_transitions, make_encoder
 OBS, ACT, HIDDEN, LATENT, EP_LEN = 2, 1, 64, 16, 200
 
 
-def timeit(fn: Callable[[], object], *, repeat: int, warmup: int = 10, scale: float = 1.0) -> str:
-    """``min / median`` wall time of ``fn`` over ``repeat`` calls, in us / ``scale``.
+def timeit(fn: Callable[[], object], *, repeat: int) -> str:
+    """``min / median`` wall time of ``fn`` over ``repeat`` calls, in us (``kit.time_ms``).
 
     The machine is shared, so the minimum is the best estimate of the intrinsic cost;
     the median shows the contention.
     """
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    lo, med = 1e6 * min(times) / scale, 1e6 * statistics.median(times) / scale
-    return f"{lo:9.1f} / {med:9.1f}"
+    t = time_ms(fn, repeats=repeat, warmup=10)
+    return f"{1e3 * t.min:9.1f} / {1e3 * t.median:9.1f}"
 
 
-def interleaved(fns: dict[str, Callable[[], object]], *, rounds: int, scale: float) -> None:
-    """Time each fn once per round, designs interleaved so they share the contention."""
-    times: dict[str, list[float]] = {name: [] for name in fns}
-    for fn in fns.values():
-        fn()  # warm-up
-    for _ in range(rounds):
-        for name, fn in fns.items():
-            t0 = time.perf_counter()
-            fn()
-            times[name].append(1e6 * (time.perf_counter() - t0) / scale)
-    for name, ts in times.items():
-        print(f"{name} {min(ts):9.2f} / {statistics.median(ts):9.2f}")
+def print_interleaved(fns: dict[str, Callable[[], object]], *, rounds: int, scale: float) -> None:
+    """``kit.interleaved``: each fn once per round, so the designs share the contention;
+    printed as min / median ms times ``scale``."""
+    for name, t in interleaved(fns, rounds=rounds).items():
+        print(f"{name} {scale * t.min:9.2f} / {scale * t.median:9.2f}")
 
 
 # ----------------------------------------------------------------------------- models
@@ -130,10 +121,10 @@ def bench_env_steps(zeta_a: TensorDictSequential, histories: list[int], rounds: 
         )
     print("(us per step)")
     with torch.no_grad():
-        interleaved(
+        print_interleaved(
             {name: lambda e=e, p=p: e.rollout(steps, p) for name, (e, p) in runs.items()},
             rounds=rounds,
-            scale=steps,
+            scale=1e3 / steps,
         )
 
 
@@ -266,7 +257,7 @@ def bench_training(histories: list[int]) -> None:
 
         fns[f"(b) window H={h:<3d} [256] x 2, i.i.d. sample"] = step_b
     print("(ms per batch, min / median)")
-    interleaved(fns, rounds=30, scale=1e3)
+    print_interleaved(fns, rounds=30, scale=1.0)
 
 
 def main() -> None:
