@@ -43,7 +43,7 @@ def make_net(kind: str, x_dim: int) -> nn.Module:
 def adm_batch(x_dim: int, batch: int) -> TensorDict:
     return TensorDict(
         {
-            "state_noisy": torch.randn(batch, x_dim),
+            "latent": torch.randn(batch, x_dim),
             "prev_state_denoised": torch.randn(batch, x_dim),
             "prev_action": torch.randn(batch, ACT),
         },

@@ -115,7 +115,7 @@ def module_call_ms(trainer: Trainer, name: str, n: int, device: str) -> float:
 
     def run():
         if name == "zeta":
-            out = agent.encoder(batch.select(keys.HISTORY))[keys.STATE_NOISY]
+            out = agent.encoder(batch.select(keys.HISTORY))[keys.LATENT]
         elif name in ("theta", "phi"):
             den = getattr(agent, name)
             x = torch.randn(rows, den.network.x_dim, device=dev, requires_grad=True)

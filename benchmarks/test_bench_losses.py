@@ -55,9 +55,9 @@ def _batch(n: int) -> TensorDict:
         {
             keys.HISTORY: window,
             keys.OBSERVATION: torch.randn(n, LATENT),
-            keys.STATE_NOISY: torch.randn(n, LATENT, requires_grad=True),
-            keys.STATE: torch.randn(n, LATENT),
-            keys.PREV_STATE: torch.randn(n, LATENT),
+            keys.LATENT: torch.randn(n, LATENT, requires_grad=True),
+            keys.STATE_DENOISED: torch.randn(n, LATENT),
+            keys.PREV_STATE_DENOISED: torch.randn(n, LATENT),
             keys.PREV_ACTION: torch.rand(n, ACT) * 2 - 1,
             keys.ACTION: torch.rand(n, ACT) * 2 - 1,
             keys.REWARD: torch.randn(n, 1),
@@ -70,7 +70,7 @@ def _batch(n: int) -> TensorDict:
             keys.NEXT: {
                 keys.HISTORY: window,
                 keys.OBSERVATION: torch.randn(n, LATENT),
-                keys.STATE_NOISY: torch.randn(n, LATENT),
+                keys.LATENT: torch.randn(n, LATENT),
                 keys.REWARD: torch.randn(n, 1),
                 keys.DONE: torch.zeros(n, 1, dtype=torch.bool),
                 keys.TERMINATED: torch.zeros(n, 1, dtype=torch.bool),
@@ -96,7 +96,7 @@ def _sac() -> SACLoss:
 
 def _losses():
     encoder = make_encoder(OBS, ACT, latent_dim=LATENT)
-    theta = _denoiser(LATENT, keys.STATE_NOISY, keys.STATE)
+    theta = _denoiser(LATENT, keys.LATENT, keys.STATE_DENOISED)
     return {
         "sac": _sac(),
         "adm": ADMLoss(theta),

@@ -56,17 +56,17 @@ def state_key(*, encoder: bool, theta: bool) -> str:
     """The entry the RL loss's actor and critic read: ``s_hat`` with theta, else ``s_tilde``
     with an encoder, else the observation."""
     if theta:
-        return keys.STATE
-    return keys.STATE_NOISY if encoder else keys.OBSERVATION
+        return keys.STATE_DENOISED
+    return keys.LATENT if encoder else keys.OBSERVATION
 
 
 class CaDiffFrontEnd(nn.Module):
     """Encoder ▸ theta (▸ phi) and their ADM / bisimulation losses.
 
     Args:
-        encoder: ``zeta`` (reads ``keys.HISTORY``, writes ``keys.STATE_NOISY``), or None:
+        encoder: ``zeta`` (reads ``keys.HISTORY``, writes ``keys.LATENT``), or None:
             the policy reads the observation.
-        theta: the state denoiser (writes ``keys.STATE``), or None.
+        theta: the state denoiser (writes ``keys.STATE_DENOISED``), or None.
         phi: the reward denoiser (writes ``keys.REWARD_DENOISED``), or None.
         adm_state_loss: the ADM objective of ``theta`` (None: theta is not trained).
         adm_reward_loss: the ADM objective of ``phi``.
@@ -184,11 +184,11 @@ class CaDiffFrontEnd(nn.Module):
         nxt, action = batch.get(keys.NEXT), batch.get(keys.ACTION)
         # 1. causal states: the acting module on the root (graph to zeta) and on "next"
         td_t = self._causal(batch)
-        s_tilde_t = td_t.get(keys.STATE_NOISY) if self.encoder is not None else None
+        s_tilde_t = td_t.get(keys.LATENT) if self.encoder is not None else None
         s_hat_t = td_t.get(self.out_key)
         next_in = nxt.select(*self._causal_in_keys())
         if self.theta is not None:
-            next_in.set(keys.PREV_STATE, s_hat_t.detach())
+            next_in.set(keys.PREV_STATE_DENOISED, s_hat_t.detach())
             next_in.set(keys.PREV_ACTION, action)
         with torch.no_grad():
             td_next = self._causal(next_in)
@@ -199,7 +199,7 @@ class CaDiffFrontEnd(nn.Module):
             with torch.no_grad():
                 r_hat = self.phi.denoise(reward, _guidance(s_hat_t, action))
         # 3. ADM objectives on s_tilde_{t+1} and r_{t+1}, guided by (s_hat_t, a_t), detached
-        guide = {keys.PREV_STATE: s_hat_t.detach(), keys.PREV_ACTION: action}
+        guide = {keys.PREV_STATE_DENOISED: s_hat_t.detach(), keys.PREV_ACTION: action}
         if self.adm_state_loss is not None:
             x_key = self.adm_state_loss.tensor_keys.x
             res = self.adm_state_loss(_td({x_key: td_next.get(x_key), **guide}, batch))
@@ -259,8 +259,8 @@ class CaDiffFrontEnd(nn.Module):
         assert self.bisim_loss is not None and self.encoder is not None
         if isinstance(self.bisim_loss, DBCBisimulationLoss):
             td = batch.select(*self.bisim_loss.in_keys)
-            td.set(keys.STATE_NOISY, zeta_t)  # DBC reuses both encodings (not run again)
-            td.set((keys.NEXT, keys.STATE_NOISY), td_next.get(keys.STATE_NOISY))
+            td.set(keys.LATENT, zeta_t)  # DBC reuses both encodings (not run again)
+            td.set((keys.NEXT, keys.LATENT), td_next.get(keys.LATENT))
             frozen = (
                 frozen_parameters(self.encoder) if self.zeta_grad == "critic" else nullcontext()
             )
@@ -268,12 +268,12 @@ class CaDiffFrontEnd(nn.Module):
                 res = self.bisim_loss(td)
             return res.to_dict()
         assert self.theta is not None
-        s_next = td_next.get(keys.STATE_NOISY)
+        s_next = td_next.get(keys.LATENT)
         noise = self._noise(zeta_t, zeta_t.shape[-1])
         if self.encoder_target is not None:  # the pairwise form
             with torch.no_grad():
                 hist = batch.select(*self.encoder_target.in_keys)
-                s_bar = self.encoder_target(hist).get(keys.STATE_NOISY)
+                s_bar = self.encoder_target(hist).get(keys.LATENT)
                 samples = conditional_samples(
                     self.theta,
                     s_bar,
@@ -282,7 +282,7 @@ class CaDiffFrontEnd(nn.Module):
                     num_steps=steps,
                     end_step=self._end(self.theta),
                 )
-            entries = {keys.STATE_NOISY: zeta_t, keys.REWARD_DENOISED: r_hat, "next_state": samples}
+            entries = {keys.LATENT: zeta_t, keys.REWARD_DENOISED: r_hat, "next_state": samples}
             res = self.bisim_loss(_td(entries, batch))
             return {**res.to_dict(), **_sample_diagnostics(samples, s_next)}
         # the paper's form: the same noise for target and prediction (common random numbers)
@@ -317,7 +317,7 @@ class CaDiffFrontEnd(nn.Module):
         out: dict[str, torch.Tensor] = {}
         if self.theta is not None:
             x = td_t.get(self.theta.in_keys[0]).detach()
-            change = (td_t.get(keys.STATE).detach() - x).norm(dim=-1)
+            change = (td_t.get(keys.STATE_DENOISED).detach() - x).norm(dim=-1)
             out["denoise_state_rel"] = (change / x.norm(dim=-1).clamp_min(1e-8)).mean()
             out["delta_state"] = self.theta.delta_step.detach().float()
         if self.noise_estimator is not None:

@@ -17,13 +17,16 @@ CLEAN_SUFFIX = "_clean"
 OBSERVATION_CLEAN = OBSERVATION + CLEAN_SUFFIX
 REWARD_CLEAN = REWARD + CLEAN_SUFFIX
 
-#: Encoder output (noised causal state ``s_tilde``) and ADM outputs.
-STATE_NOISY = "state_noisy"
-STATE = "state_denoised"
+#: Encoder output ``s_tilde = zeta(window)``: the agent's latent state (the *noised* causal
+#: state when the observations are perturbed; what the policy reads without theta).
+LATENT = "latent"
+#: theta's output ``s_hat``: the denoised latent (or observation, DMBP) the policy reads.
+STATE_DENOISED = "state_denoised"
+#: phi's output: the denoised reward the critic reads.
 REWARD_DENOISED = "reward_denoised"
 
-#: Guidance of the ADM at step t: the previous denoised causal state and action.
-PREV_STATE = "prev_state_denoised"
+#: Guidance of the ADM at step t: the previous denoised state and action.
+PREV_STATE_DENOISED = "prev_state_denoised"
 PREV_ACTION = "prev_action"
 
 #: Window of the last H (observation, previous action) rows read by the encoder zeta.

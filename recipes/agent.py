@@ -115,7 +115,7 @@ class Agent(nn.Module):
             network=network,
             schedule=NoiseSchedule(num_steps=adm.num_steps),
             in_key=in_key,
-            guidance_keys=(keys.PREV_STATE, keys.PREV_ACTION),
+            guidance_keys=(keys.PREV_STATE_DENOISED, keys.PREV_ACTION),
             out_key=out_key,
             delta=delta,
             sampler=adm.sampler,
@@ -140,8 +140,8 @@ class Agent(nn.Module):
         project = nn.LayerNorm(self.state_dim, elementwise_affine=False) if latent else None
         return self._denoiser(
             x_dim=self.state_dim,
-            in_key=keys.STATE_NOISY if latent else keys.OBSERVATION,
-            out_key=keys.STATE,
+            in_key=keys.LATENT if latent else keys.OBSERVATION,
+            out_key=keys.STATE_DENOISED,
             delta=delta,
             project=project,
             whiten=latent and self.parts.denoise_state and adm.whiten,

@@ -191,7 +191,7 @@ def build_replay_buffer(cfg) -> TensorDictReplayBuffer:
 
 
 #: Entries written by the acting policy that the update recomputes: not stored.
-EPHEMERAL_KEYS = (keys.STATE, keys.STATE_NOISY, "loc", "scale", "collector")
+EPHEMERAL_KEYS = (keys.STATE_DENOISED, keys.LATENT, "loc", "scale", "collector")
 
 
 def storable(data: TensorDictBase) -> TensorDictBase:

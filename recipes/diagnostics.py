@@ -44,7 +44,7 @@ def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: fl
                 td.get(keys.OBSERVATION_CLEAN), td.get(keys.ACTION), is_init, history=history
             )
             z_clean = agent.encoder.module(window)
-            s_tilde = td.get(keys.STATE_NOISY)
+            s_tilde = td.get(keys.LATENT)
             add("tilde", (s_tilde - z_clean).pow(2).sum())
             add("hat", (s_hat - z_clean).pow(2).sum())
             add("latent_count", torch.tensor(s_tilde.numel()))
@@ -82,7 +82,9 @@ def _eps_error_at_delta(theta, z_clean: torch.Tensor, td: TensorDictBase) -> tor
     x0 = theta.to_diffusion(z_clean, 0)
     eps = torch.randn(x0.shape, generator=torch.Generator().manual_seed(0)).to(x0)
     x_k = theta.schedule.add_noise(x0, eps, delta)
-    guidance = torch.cat([td.get(keys.PREV_STATE), td.get(keys.PREV_ACTION).to(x0.dtype)], -1)
+    guidance = torch.cat(
+        [td.get(keys.PREV_STATE_DENOISED), td.get(keys.PREV_ACTION).to(x0.dtype)], -1
+    )
     pred = theta.network(x_k, torch.full((), delta, device=x0.device), guidance)
     return (pred - eps).pow(2).sum()
 

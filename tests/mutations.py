@@ -125,8 +125,9 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "cadiff_torchrl/frontend.py",
         "        inputs = td.select(*self._causal_in_keys())\n",
         "        inputs = td.select(*self._causal_in_keys())\n"
-        "        if keys.PREV_STATE in inputs.keys():\n"
-        "            inputs.set(keys.PREV_STATE, torch.zeros_like(inputs.get(keys.PREV_STATE)))\n",
+        "        if keys.PREV_STATE_DENOISED in inputs.keys():\n"
+        "            prev = inputs.get(keys.PREV_STATE_DENOISED)\n"
+        "            inputs.set(keys.PREV_STATE_DENOISED, torch.zeros_like(prev))\n",
         ["tests/test_carry.py"],
     ),
     "tweedie reads no score": (

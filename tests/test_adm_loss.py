@@ -42,8 +42,8 @@ def _denoiser(net_cls=ResidualMLPScoreNet, delta: int = 10) -> AsyncDiffusionDen
 def _td(*batch: int) -> TensorDict:
     return TensorDict(
         {
-            keys.STATE_NOISY: torch.randn(*batch, 4),
-            keys.PREV_STATE: torch.randn(*batch, 4),
+            keys.LATENT: torch.randn(*batch, 4),
+            keys.PREV_STATE_DENOISED: torch.randn(*batch, 4),
             keys.PREV_ACTION: torch.randn(*batch, 2),
             keys.OBSERVATION_CLEAN: torch.randn(*batch, 4),  # present, never read
         },
@@ -72,8 +72,8 @@ def test_gradients_reach_every_network_parameter_and_nothing_else():
     encoder = nn.Linear(3, 4)  # an upstream module producing x and the guidance
     td = _td(32)
     obs = torch.randn(32, 3)
-    td.set(keys.STATE_NOISY, encoder(obs))
-    td.set(keys.PREV_STATE, encoder(obs + 1))
+    td.set(keys.LATENT, encoder(obs))
+    td.set(keys.PREV_STATE_DENOISED, encoder(obs + 1))
     ADMLoss(den)(td)["loss_adm"].backward()
     for name, p in den.network.named_parameters():
         assert p.grad is not None and p.grad.abs().max().item() > 0.0, name
@@ -109,8 +109,8 @@ def test_set_keys_reads_renamed_entries():
     expected = ADMLoss(den, generator=torch.Generator().manual_seed(0))(td)["loss_adm"]
     renamed = TensorDict(
         {
-            ("next", "x"): td[keys.STATE_NOISY],
-            "s": td[keys.PREV_STATE],
+            ("next", "x"): td[keys.LATENT],
+            "s": td[keys.PREV_STATE_DENOISED],
             "a": td[keys.PREV_ACTION],
         },
         [16],
@@ -165,7 +165,7 @@ def test_term_a_weight_scales_term_a_and_zero_drops_its_network_calls():
 @pytest.mark.parametrize("bad", [float("nan"), float("inf")])
 def test_non_finite_inputs_raise(bad):
     td = _td(8)
-    td[keys.PREV_STATE][0, 0] = bad
+    td[keys.PREV_STATE_DENOISED][0, 0] = bad
     with pytest.raises(ValueError, match="NaN or inf"):
         ADMLoss(_denoiser())(td)
 
@@ -219,7 +219,7 @@ def _fit_1d_gaussian(
     lr_decay = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
     for _ in range(steps):
         x = MU + S0 * torch.randn(512, 1, generator=gen) + std * torch.randn(512, 1, generator=gen)
-        loss = loss_fn(TensorDict({keys.STATE_NOISY: x}, [512]))["loss_adm"]
+        loss = loss_fn(TensorDict({keys.LATENT: x}, [512]))["loss_adm"]
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -132,9 +132,7 @@ def test_pairwise_loss_matches_a_hand_computation():
     z = torch.randn(B, D, generator=g, requires_grad=True)
     reward, nxt = torch.randn(B, 1, generator=g), torch.randn(B, M, D, generator=g)
     loss = PairwiseBisimulationLoss(c_r=0.3, c_s=0.6, generator=torch.Generator().manual_seed(7))
-    out = loss(
-        TensorDict({keys.STATE_NOISY: z, keys.REWARD_DENOISED: reward, "next_state": nxt}, [B])
-    )
+    out = loss(TensorDict({keys.LATENT: z, keys.REWARD_DENOISED: reward, "next_state": nxt}, [B]))
     perm = torch.randperm(B, generator=torch.Generator().manual_seed(7))
     rms = lambda x: x.pow(2).sum(-1).sqrt() / math.sqrt(D)  # noqa: E731
     w2 = (nxt.mean(1) - nxt[perm].mean(1)).pow(2) + (nxt.std(1) - nxt[perm].std(1)).pow(2)
@@ -150,7 +148,7 @@ def test_pairwise_target_is_detached():
     reward = torch.randn(B, 1, requires_grad=True)
     nxt = torch.randn(B, M, D, requires_grad=True)
     out = PairwiseBisimulationLoss(c_r=0.3, c_s=0.6)(
-        TensorDict({keys.STATE_NOISY: z, keys.REWARD_DENOISED: reward, "next_state": nxt}, [B])
+        TensorDict({keys.LATENT: z, keys.REWARD_DENOISED: reward, "next_state": nxt}, [B])
     )
     out["loss_bisim_pairwise"].backward()
     assert reward.grad is None and nxt.grad is None and z.grad is not None
@@ -180,7 +178,7 @@ def test_pairwise_fixed_point_is_the_exact_bisimulation_metric():
     for _ in range(1500):
         td = TensorDict(
             {
-                keys.STATE_NOISY: table[states],
+                keys.LATENT: table[states],
                 keys.REWARD_DENOISED: reward,
                 "next_state": target[nxt[states]].unsqueeze(1),  # deterministic: a point mass
             },
@@ -202,7 +200,7 @@ def test_pairwise_loss_is_not_minimised_by_a_constant_encoder():
     reward = torch.linspace(-1, 1, B).unsqueeze(-1)
     nxt = torch.zeros(B, 1, D)
     out = PairwiseBisimulationLoss(c_r=0.3, c_s=0.6)(
-        TensorDict({keys.STATE_NOISY: z, keys.REWARD_DENOISED: reward, "next_state": nxt}, [B])
+        TensorDict({keys.LATENT: z, keys.REWARD_DENOISED: reward, "next_state": nxt}, [B])
     )
     assert float(out["loss_bisim_pairwise"].detach()) > 0.01
 

@@ -46,20 +46,20 @@ def test_stored_guidance_is_the_previous_s_hat_and_the_update_recomputes_s_hat(
     env = build_env(cfg, PENDULUM, seed=1)
     with torch.no_grad():
         td = env.rollout(30, agent.policy(), break_when_any_done=False)
-    s_hat = td[keys.STATE]
-    assert (td[keys.PREV_STATE][0] == 0).all()
-    torch.testing.assert_close(td[1:][keys.PREV_STATE], s_hat[:-1])  # the previous step's
+    s_hat = td[keys.STATE_DENOISED]
+    assert (td[keys.PREV_STATE_DENOISED][0] == 0).all()
+    torch.testing.assert_close(td[1:][keys.PREV_STATE_DENOISED], s_hat[:-1])  # the previous step's
     torch.testing.assert_close(td[1:][keys.PREV_ACTION], td[:-1][keys.ACTION])
     assert s_hat[:-1].abs().sum() > 0
     # the update's s_hat_t (from the stored window and guidance) is the acting-time one
     batch = storable(td)
     with torch.no_grad():
-        recomputed = agent.frontend._causal(batch).get(keys.STATE)
+        recomputed = agent.frontend._causal(batch).get(keys.STATE_DENOISED)
     torch.testing.assert_close(recomputed, s_hat.reshape(recomputed.shape))
     # and it depends on that guidance: zero it and s_hat moves
-    batch.set(keys.PREV_STATE, torch.zeros_like(batch.get(keys.PREV_STATE)))
+    batch.set(keys.PREV_STATE_DENOISED, torch.zeros_like(batch.get(keys.PREV_STATE_DENOISED)))
     with torch.no_grad():
-        without = agent.frontend._causal(batch).get(keys.STATE)
+        without = agent.frontend._causal(batch).get(keys.STATE_DENOISED)
     assert (without - recomputed).abs().max() > 1e-3
 
 

@@ -20,7 +20,7 @@ def _loss(seed: int = 0) -> DBCBisimulationLoss:
     encoder = TensorDictModule(
         nn.Sequential(nn.Linear(OBS, 16), nn.Tanh(), nn.Linear(16, LATENT)),
         in_keys=[keys.OBSERVATION],
-        out_keys=[keys.STATE_NOISY],
+        out_keys=[keys.LATENT],
     )
     transition = GaussianTransitionModel(latent_dim=LATENT, action_dim=ACT, hidden_dim=16)
     return DBCBisimulationLoss(
@@ -137,10 +137,10 @@ def test_fresh_encodings_in_the_batch_are_reused_not_recomputed() -> None:
     calls = []
     loss.encoder.register_forward_hook(lambda *args: calls.append(1))
     with_enc = td.clone()
-    with_enc.set(keys.STATE_NOISY, loss.encoder(td.select(keys.OBSERVATION))[keys.STATE_NOISY])
+    with_enc.set(keys.LATENT, loss.encoder(td.select(keys.OBSERVATION))[keys.LATENT])
     with torch.no_grad():
-        z_next = loss.encoder(td[keys.NEXT].select(keys.OBSERVATION))[keys.STATE_NOISY]
-    with_enc.set((keys.NEXT, keys.STATE_NOISY), z_next)
+        z_next = loss.encoder(td[keys.NEXT].select(keys.OBSERVATION))[keys.LATENT]
+    with_enc.set((keys.NEXT, keys.LATENT), z_next)
     calls.clear()
     loss.generator.manual_seed(0)
     reused = loss(with_enc)

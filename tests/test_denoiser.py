@@ -28,8 +28,8 @@ def _denoiser(net: nn.Module | None = None, **kwargs) -> AsyncDiffusionDenoiser:
 def _td(*batch: int, x_dim: int = 4) -> TensorDict:
     return TensorDict(
         {
-            keys.STATE_NOISY: torch.randn(*batch, x_dim),
-            keys.PREV_STATE: torch.randn(*batch, 4),
+            keys.LATENT: torch.randn(*batch, x_dim),
+            keys.PREV_STATE_DENOISED: torch.randn(*batch, 4),
             keys.PREV_ACTION: torch.randn(*batch, 2),
         },
         list(batch),
@@ -39,21 +39,21 @@ def _td(*batch: int, x_dim: int = 4) -> TensorDict:
 # ---------------------------------------------------------------- contract
 def test_keys_follow_contract_defaults():
     den = _denoiser()
-    assert den.in_keys == [keys.STATE_NOISY, keys.PREV_STATE, keys.PREV_ACTION]
-    assert den.out_keys == [keys.STATE]
+    assert den.in_keys == [keys.LATENT, keys.PREV_STATE_DENOISED, keys.PREV_ACTION]
+    assert den.out_keys == [keys.STATE_DENOISED]
     assert isinstance(den.network, nn.Module)
 
 
 @pytest.mark.parametrize("batch", [(5,), (3, 4)])
 def test_forward_writes_out_key_with_input_shape(batch):
     out = _denoiser()(_td(*batch))
-    assert out[keys.STATE].shape == (*batch, 4)
+    assert out[keys.STATE_DENOISED].shape == (*batch, 4)
 
 
 def test_delta_zero_is_identity():
     td = _td(6)
     out = _denoiser(delta=0)(td.clone())
-    torch.testing.assert_close(out[keys.STATE], td[keys.STATE_NOISY], rtol=0, atol=0)
+    torch.testing.assert_close(out[keys.STATE_DENOISED], td[keys.LATENT], rtol=0, atol=0)
 
 
 def test_scalar_reward_denoising_with_unet():
@@ -74,10 +74,10 @@ def test_no_grad_by_default_and_differentiable_when_inputs_require_grad():
     with torch.no_grad():
         den.network.out.weight.normal_()
     td = _td(5)
-    assert not den(td.clone())[keys.STATE].requires_grad
-    guidance = td[keys.PREV_STATE].clone().requires_grad_(True)
-    td.set(keys.PREV_STATE, guidance)
-    out = den(td)[keys.STATE]
+    assert not den(td.clone())[keys.STATE_DENOISED].requires_grad
+    guidance = td[keys.PREV_STATE_DENOISED].clone().requires_grad_(True)
+    td.set(keys.PREV_STATE_DENOISED, guidance)
+    out = den(td)[keys.STATE_DENOISED]
     (g,) = torch.autograd.grad(out.sum(), guidance)
     assert g.abs().max().item() > 0.0
 
@@ -128,7 +128,7 @@ def test_input_dimension_mismatch_raises():
 
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf")])
-@pytest.mark.parametrize("key", [keys.STATE_NOISY, keys.PREV_ACTION])
+@pytest.mark.parametrize("key", [keys.LATENT, keys.PREV_ACTION])
 def test_non_finite_inputs_raise(bad, key):
     td = _td(5)
     td[key][2, 0] = bad
@@ -160,7 +160,9 @@ def _manifold_batch(n: int, gen: torch.Generator, std: float) -> tuple[TensorDic
     prev = torch.stack([(t - a).cos(), (t - a).sin()], -1)
     prev = prev + 0.1 * torch.randn(n, S_DIM, generator=gen)
     x = x0 + std * torch.randn(x0.shape, generator=gen)
-    td = TensorDict({keys.STATE_NOISY: x, keys.PREV_STATE: prev, keys.PREV_ACTION: a[:, None]}, [n])
+    td = TensorDict(
+        {keys.LATENT: x, keys.PREV_STATE_DENOISED: prev, keys.PREV_ACTION: a[:, None]}, [n]
+    )
     return td, x0
 
 
@@ -182,8 +184,8 @@ def _train_and_score(
         opt.step()
     td, x0 = _manifold_batch(2000, torch.Generator().manual_seed(99), std)
     with torch.no_grad():
-        out = den(td.clone())[keys.STATE]
-    perturbed = (td[keys.STATE_NOISY] - x0).pow(2).mean().item()
+        out = den(td.clone())[keys.STATE_DENOISED]
+    perturbed = (td[keys.LATENT] - x0).pow(2).mean().item()
     return (out - x0).pow(2).mean().item() / perturbed, den.delta
 
 
@@ -221,7 +223,7 @@ def test_tweedie_sampler_reads_the_score_once_at_delta_plus_offset():
     net = StepRecorder(ResidualMLPScoreNet(x_dim=4, guidance_dim=6, hidden_dim=16))
     den = _denoiser(net, delta=10, sampler="tweedie", score_offset=3)
     td = _td(5)
-    x, g = td[keys.STATE_NOISY], torch.cat([td[keys.PREV_STATE], td[keys.PREV_ACTION]], -1)
+    x, g = td[keys.LATENT], torch.cat([td[keys.PREV_STATE_DENOISED], td[keys.PREV_ACTION]], -1)
     out = den.denoise(x, g)
     assert net.steps == [13]  # one call, at delta + score_offset
     sched = den.schedule

@@ -42,7 +42,7 @@ def _encoder(seed: int = 0) -> TensorDictModule:
 def _actor(latent_dim: int = 6) -> TensorDictModule:
     torch.manual_seed(1)
     net = nn.Sequential(nn.Linear(latent_dim, ACT_DIM), nn.Tanh())
-    return TensorDictModule(lambda z: 2.0 * net(z), in_keys=[keys.STATE_NOISY], out_keys=["action"])
+    return TensorDictModule(lambda z: 2.0 * net(z), in_keys=[keys.LATENT], out_keys=["action"])
 
 
 @pytest.fixture(scope="module")
@@ -96,9 +96,9 @@ def test_online_window_equals_offline_window_from_trajectory(rollout: TensorDict
 def test_step_by_step_encoding_equals_batched_sequence_encoding(rollout: TensorDict) -> None:
     zeta = _encoder()
     with torch.no_grad():
-        seq = zeta(rollout.exclude(keys.STATE_NOISY).copy())[keys.STATE_NOISY]  # [T]
-        bt = zeta(rollout.exclude(keys.STATE_NOISY).reshape(5, 6))[keys.STATE_NOISY]  # [B, T]
-    torch.testing.assert_close(seq, rollout[keys.STATE_NOISY], rtol=1e-5, atol=1e-6)
+        seq = zeta(rollout.exclude(keys.LATENT).copy())[keys.LATENT]  # [T]
+        bt = zeta(rollout.exclude(keys.LATENT).reshape(5, 6))[keys.LATENT]  # [B, T]
+    torch.testing.assert_close(seq, rollout[keys.LATENT], rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(bt.reshape(30, -1), seq, rtol=1e-5, atol=1e-6)
 
 
@@ -135,7 +135,7 @@ def test_window_encoding_equals_torchrl_gru_module_carried_by_the_env() -> None:
             12, TensorDictSequential(carried, zeta, _actor()), break_when_any_done=False
         )
     assert data["is_init"].sum() == 4
-    torch.testing.assert_close(data["z_gru"], data[keys.STATE_NOISY], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(data["z_gru"], data[keys.LATENT], rtol=1e-5, atol=1e-6)
 
 
 def test_padding_content_never_reaches_the_output() -> None:
@@ -153,7 +153,7 @@ def test_padding_content_never_reaches_the_output() -> None:
 
 
 def test_output_is_layer_normalised_units(rollout: TensorDict) -> None:
-    z = rollout[keys.STATE_NOISY]
+    z = rollout[keys.LATENT]
     torch.testing.assert_close(z.mean(-1), torch.zeros(30), rtol=0, atol=1e-5)
     torch.testing.assert_close(z.var(-1, unbiased=False), torch.ones(30), rtol=0, atol=1e-3)
     assert z.std(0).min() > 1e-3  # and varies with the history
@@ -196,19 +196,19 @@ def test_collector_rollout_on_pendulum_p_acts_through_the_encoder() -> None:
     )
     assert torch.equal(offline, data[keys.HISTORY])
     with torch.no_grad():
-        again = zeta(data.exclude(keys.STATE_NOISY))[keys.STATE_NOISY]
-    torch.testing.assert_close(again, data[keys.STATE_NOISY], rtol=1e-5, atol=1e-6)
+        again = zeta(data.exclude(keys.LATENT))[keys.LATENT]
+    torch.testing.assert_close(again, data[keys.LATENT], rtol=1e-5, atol=1e-6)
 
 
 def test_encode_transitions_on_replay_buffer_batch(rollout: TensorDict) -> None:
     rb = ReplayBuffer(storage=LazyTensorStorage(100), batch_size=8)
-    rb.extend(rollout.exclude(keys.STATE_NOISY))
+    rb.extend(rollout.exclude(keys.LATENT))
     batch = rb.sample()
     snapshot = batch.clone()
     zeta = _encoder()
     s_t, s_next = encode_transitions(zeta, batch)
     assert (batch == snapshot).all()  # input unchanged
-    assert keys.STATE_NOISY not in batch
+    assert keys.LATENT not in batch
     with torch.no_grad():
         ref_t = zeta.module(batch[keys.HISTORY])
         ref_next = zeta.module(batch["next", keys.HISTORY])

@@ -119,12 +119,15 @@ def _fit_denoisers(agent, batch, steps: int = 30) -> None:
         return
     with torch.no_grad():
         rl_batch, _ = front(batch)
-    guide = {keys.PREV_STATE: rl_batch.get(front.out_key), keys.PREV_ACTION: batch["action"]}
+    guide = {
+        keys.PREV_STATE_DENOISED: rl_batch.get(front.out_key),
+        keys.PREV_ACTION: batch["action"],
+    }
     nxt = batch.get("next")
     x_state = nxt.get(keys.OBSERVATION)  # DMBP: theta on the raw observation
     if front.encoder is not None:
         with torch.no_grad():
-            x_state = front.encoder(nxt.select(*front.encoder.in_keys)).get(keys.STATE_NOISY)
+            x_state = front.encoder(nxt.select(*front.encoder.in_keys)).get(keys.LATENT)
     inputs = {
         front.adm_state_loss: {"x": x_state},
         front.adm_reward_loss: {"x": nxt.get(keys.REWARD)},

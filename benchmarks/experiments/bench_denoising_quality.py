@@ -1,6 +1,7 @@
 """Denoising quality: MSE(denoised, clean) / MSE(perturbed, clean) on synthetic manifold data.
 
-Usage: python benchmarks/experiments/bench_denoising_quality.py [--steps 600] [--threads 1] [--sizes]
+Usage:
+    python benchmarks/experiments/bench_denoising_quality.py [--steps 600] [--threads 1] [--sizes]
 
 Data: trajectories on a closed curve ``x0 = [cos t, sin t, cos 2t, sin 2t] W`` embedded in
 12 dims (unit per-dim scale), ``t_{i+1} = t_i + a_i``, ``a_i ~ U(-0.3, 0.3)``; the ADM's
@@ -55,7 +56,7 @@ def trajectories(n: int, t_len: int, std: float, gen: torch.Generator) -> dict[s
 def as_td(d: dict[str, Tensor]) -> TensorDict:
     g = d["guidance"]
     return TensorDict(
-        {"state_noisy": d["x"], "prev_state_denoised": g[..., :2], "prev_action": g[..., 2:]},
+        {"latent": d["x"], "prev_state_denoised": g[..., :2], "prev_action": g[..., 2:]},
         list(d["x"].shape[:-1]),
     )
 

@@ -66,14 +66,14 @@ def make_gru_module() -> TensorDictSequential:
     )  # fmt: skip
     head = nn.Sequential(nn.Linear(HIDDEN, LATENT), nn.LayerNorm(LATENT, elementwise_affine=False))
     return TensorDictSequential(
-        gru, TensorDictModule(head, in_keys=["feat"], out_keys=[keys.STATE_NOISY])
+        gru, TensorDictModule(head, in_keys=["feat"], out_keys=[keys.LATENT])
     )
 
 
 def actor() -> TensorDictModule:
     return TensorDictModule(
         nn.Sequential(nn.Linear(LATENT, ACT), nn.Tanh()),
-        in_keys=[keys.STATE_NOISY],
+        in_keys=[keys.LATENT],
         out_keys=[keys.ACTION],
     )
 
@@ -193,13 +193,13 @@ def fit_gru_module(train: TensorDict, test: TensorDict, steps: int, seed: int) -
     for _ in range(steps):
         batch = rb.sample().reshape(8, 32)  # slices start with a zero hidden state
         with set_recurrent_mode(True):
-            z = zeta(batch)[keys.STATE_NOISY]
+            z = zeta(batch)[keys.LATENT]
         loss = (probe(z) - batch["omega"]).square().mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
     with torch.no_grad(), set_recurrent_mode(True):  # carried from episode start, as acting
-        return r2(probe(zeta(test.clone())[keys.STATE_NOISY]), test["omega"])
+        return r2(probe(zeta(test.clone())[keys.LATENT]), test["omega"])
 
 
 def bench_effect(noise: float, steps: int, histories: list[int], seeds: list[int]) -> None:
@@ -238,7 +238,7 @@ def bench_training(histories: list[int]) -> None:
     def step_a() -> None:
         batch = rb_a.sample().reshape(8, 33)  # 8 x 32 transitions (+1 step for o_{t+1})
         with set_recurrent_mode(True):
-            z = zeta_a(batch)[keys.STATE_NOISY]
+            z = zeta_a(batch)[keys.LATENT]
         (z[:, :-1].sum() + z[:, 1:].square().sum()).backward()
 
     fns: dict[str, Callable[[], object]] = {"(a) GRUModule [8, 33] + SliceSampler    ": step_a}

@@ -1,6 +1,6 @@
 """What can theta do on a trained agent's latents? The offline study behind docs/diffusion.md.
 
-    python benchmarks/experiments/bench_latent_denoising.py runs/<exp> --steps 3000 --variants default,iso
+    python benchmarks/experiments/bench_latent_denoising.py runs/<exp> --variants default,iso
 
 Loads a run's checkpoint (encoder, buffer, policy), rolls out held-out episodes whose clean
 copies give the true latent ``zeta(clean window)``, and prints:
@@ -253,7 +253,8 @@ def train_variant(trainer: Trainer, data, name: str, steps: int, seed: int) -> N
             agent.encoder.module(b["next", keys.HISTORY]),
         )
         return TensorDict(
-            {keys.STATE_NOISY: z_next, keys.PREV_STATE: z, keys.PREV_ACTION: b[keys.ACTION]}, [256]
+            {keys.LATENT: z_next, keys.PREV_STATE_DENOISED: z, keys.PREV_ACTION: b[keys.ACTION]},
+            [256],
         )
 
     guidance = torch.cat([data["prev"], data["action"]], -1)
@@ -397,7 +398,7 @@ def train_reward_variant(trainer: Trainer, data, name: str, steps: int, seed: in
         return TensorDict(
             {
                 keys.REWARD: b[keys.NEXT, keys.REWARD],
-                keys.PREV_STATE: z,
+                keys.PREV_STATE_DENOISED: z,
                 keys.PREV_ACTION: b[keys.ACTION],
             },
             [256],

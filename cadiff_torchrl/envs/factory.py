@@ -105,7 +105,9 @@ def _make_single_env(
     if guidance_dim is not None:
         action_dim = base.action_spec.shape[-1]
         transforms.append(CarryForward(keys.ACTION, keys.PREV_ACTION, shape=(action_dim,)))
-        transforms.append(CarryForward(keys.STATE, keys.PREV_STATE, shape=(guidance_dim,)))
+        transforms.append(
+            CarryForward(keys.STATE_DENOISED, keys.PREV_STATE_DENOISED, shape=(guidance_dim,))
+        )
     env = TransformedEnv(base, Compose(*transforms))
     _ = env.observation_spec  # checks noise vectors / masks against the env now, not mid-run
     if seed is not None:

@@ -86,7 +86,7 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         >>> from cadiff_torchrl.modules.score_networks import ResidualMLPScoreNet
         >>> net = ResidualMLPScoreNet(x_dim=4, guidance_dim=6)
         >>> den = AsyncDiffusionDenoiser(network=net, schedule=NoiseSchedule(), delta=10)
-        >>> td = TensorDict({"state_noisy": torch.randn(8, 4),
+        >>> td = TensorDict({"latent": torch.randn(8, 4),
         ...     "prev_state_denoised": torch.randn(8, 4), "prev_action": torch.randn(8, 2)}, [8])
         >>> den(td)["state_denoised"].shape
         torch.Size([8, 4])
@@ -99,9 +99,9 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         *,
         network: nn.Module,
         schedule: NoiseSchedule,
-        in_key: NestedKey = keys.STATE_NOISY,
-        guidance_keys: Sequence[NestedKey] = (keys.PREV_STATE, keys.PREV_ACTION),
-        out_key: NestedKey = keys.STATE,
+        in_key: NestedKey = keys.LATENT,
+        guidance_keys: Sequence[NestedKey] = (keys.PREV_STATE_DENOISED, keys.PREV_ACTION),
+        out_key: NestedKey = keys.STATE_DENOISED,
         delta: int | Literal["auto"] = 2,
         noise_std: float | None = None,
         data_std: float = 1.0,

@@ -132,7 +132,7 @@ def make_encoder(
     latent_dim: int = 16,
     num_layers: int = 1,
     in_key: NestedKey = keys.HISTORY,
-    out_key: NestedKey = keys.STATE_NOISY,
+    out_key: NestedKey = keys.LATENT,
 ) -> TensorDictModule:
     """Build ``zeta`` as a ``TensorDictModule`` reading the window, writing ``s_tilde``.
 
@@ -143,7 +143,7 @@ def make_encoder(
         latent_dim: width of ``s_tilde``.
         num_layers: GRU layers.
         in_key: window entry written by :func:`encoder_transforms`.
-        out_key: output entry, ``keys.STATE_NOISY`` by default.
+        out_key: output entry, ``keys.LATENT`` by default.
 
     Returns:
         ``TensorDictModule`` with ``in_keys == [in_key]`` and ``out_keys == [out_key]``;
@@ -152,7 +152,7 @@ def make_encoder(
     Example:
         >>> zeta = make_encoder(2, 1, hidden=32, latent_dim=8)
         >>> td = TensorDict({keys.HISTORY: torch.zeros(3, 8, 4)}, batch_size=[3])
-        >>> zeta(td)[keys.STATE_NOISY].shape
+        >>> zeta(td)[keys.LATENT].shape
         torch.Size([3, 8])
     """
     if keys.is_clean_key(in_key):

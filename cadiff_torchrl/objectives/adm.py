@@ -88,7 +88,7 @@ class ADMLoss(LossModule):
         >>> net = ResidualMLPScoreNet(x_dim=4, guidance_dim=6)
         >>> den = AsyncDiffusionDenoiser(network=net, schedule=NoiseSchedule(), delta=10)
         >>> loss = ADMLoss(den)
-        >>> td = TensorDict({"state_noisy": torch.randn(8, 4),
+        >>> td = TensorDict({"latent": torch.randn(8, 4),
         ...     "prev_state_denoised": torch.randn(8, 4), "prev_action": torch.randn(8, 2)}, [8])
         >>> loss(td)["loss_adm"].backward()
     """
@@ -102,8 +102,8 @@ class ADMLoss(LossModule):
             guidance: the guidance entries (a tuple of keys; a single str is one key).
         """
 
-        x: NestedKey = keys.STATE_NOISY
-        guidance: tuple[NestedKey, ...] = (keys.PREV_STATE, keys.PREV_ACTION)
+        x: NestedKey = keys.LATENT
+        guidance: tuple[NestedKey, ...] = (keys.PREV_STATE_DENOISED, keys.PREV_ACTION)
 
     tensor_keys: _AcceptedKeys
 

@@ -266,7 +266,7 @@ class PairwiseBisimulationLoss(LossModule):
 
     Example:
         >>> loss = PairwiseBisimulationLoss(c_r=0.005, c_s=0.99)
-        >>> td = TensorDict({"state_noisy": torch.randn(8, 4, requires_grad=True),
+        >>> td = TensorDict({"latent": torch.randn(8, 4, requires_grad=True),
         ...     "reward_denoised": torch.randn(8, 1), "next_state": torch.randn(8, 2, 4)}, [8])
         >>> loss(td)["loss_bisim_pairwise"].backward()
     """
@@ -276,12 +276,12 @@ class PairwiseBisimulationLoss(LossModule):
         """Configurable tensordict keys.
 
         Attributes:
-            encoded: zeta(o_t). Defaults to ``keys.STATE_NOISY``.
+            encoded: zeta(o_t). Defaults to ``keys.LATENT``.
             reward: denoised reward r_hat_{t+1}. Defaults to ``keys.REWARD_DENOISED``.
             next_state: predicted next-latent samples. Defaults to ``"next_state"``.
         """
 
-        encoded: NestedKey = keys.STATE_NOISY
+        encoded: NestedKey = keys.LATENT
         reward: NestedKey = keys.REWARD_DENOISED
         next_state: NestedKey = "next_state"
 

@@ -99,7 +99,7 @@ class DBCBisimulationLoss(LossModule):
 
     Example:
         >>> from tensordict.nn import TensorDictModule as Mod
-        >>> enc = Mod(torch.nn.Linear(4, 3), ["observation"], ["state_noisy"])
+        >>> enc = Mod(torch.nn.Linear(4, 3), ["observation"], ["latent"])
         >>> loss = DBCBisimulationLoss(enc, GaussianTransitionModel(latent_dim=3, action_dim=1),
         ...     torch.nn.Linear(3, 1), gamma=0.99)
         >>> td = TensorDict({"observation": torch.randn(8, 4), "action": torch.randn(8, 1),
@@ -115,12 +115,12 @@ class DBCBisimulationLoss(LossModule):
         Attributes:
             action: a_t. Defaults to ``keys.ACTION``.
             next_reward: r_{t+1}. Defaults to ``("next", keys.REWARD)``.
-            encoded: the encoder's output. Defaults to ``keys.STATE_NOISY``.
+            encoded: the encoder's output. Defaults to ``keys.LATENT``.
         """
 
         action: NestedKey = keys.ACTION
         next_reward: NestedKey = (keys.NEXT, keys.REWARD)
-        encoded: NestedKey = keys.STATE_NOISY
+        encoded: NestedKey = keys.LATENT
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
