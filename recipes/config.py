@@ -7,19 +7,35 @@ noise 0.5, on a frame budget that finishes on a laptop CPU. Presets (``preset=..
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
+import types
+import typing
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import torch
 from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 
+#: The variants of recipes/variants.py (a test checks they are VARIANT_SPECS' keys).
+Variant = Literal[
+    "cadiff",
+    "sac",
+    "dmbp",
+    "dbc",
+    "sac_encoder",
+    "no_bisim",
+    "no_obs_denoise",
+    "no_reward_denoise",
+]
+
 
 @dataclass
 class EnvConfig:
     name: str = "HopperBulletEnv-v0"  # Gymnasium id (PyBullet ids included)
-    pomdp: str | None = "P"  # None (full obs), "P" (positions) or "V" (velocities)
+    pomdp: Literal["P", "V"] | None = "P"  # None (full obs), "P" (positions), "V" (velocities)
     obs_noise: float = 0.5  # std of the Gaussian observation noise (raw units)
     reward_noise: float = 0.5  # std of the Gaussian reward noise (raw units)
     norm_frames: int = 1000  # random frames used to fit observation/reward normalisation
@@ -32,7 +48,7 @@ class CollectorConfig:
     frames_per_batch: int = 250  # frames collected between two rounds of updates
     num_workers: int = 1  # > 1: MultiSyncCollector over that many processes
     distributed: bool = False  # collect with torchrl's DistributedCollector (see README)
-    distributed_launcher: str = "mp"  # "mp" (one machine) or "submitit" (SLURM)
+    distributed_launcher: Literal["mp", "submitit"] = "mp"  # one machine, or SLURM
 
 
 @dataclass
@@ -54,13 +70,13 @@ class NetworkConfig:
 @dataclass
 class ADMConfig:
     num_steps: int = 500  # diffusion steps K (paper: 500, linear schedule)
-    delta: Any = "auto"  # theta's noise intensity: an int or "auto" (latent noise estimate)
-    reward_delta: Any = "auto"  # phi's: an int or "auto" (reward_noise / reward scale)
-    sampler: str = "tweedie"  # "tweedie" (posterior mean, one call) or "ddim" (sampling_steps)
+    delta: int | Literal["auto"] = "auto"  # theta's noise intensity ("auto": latent estimate)
+    reward_delta: int | Literal["auto"] = "auto"  # phi's ("auto": reward_noise / reward scale)
+    sampler: Literal["tweedie", "ddim"] = "tweedie"  # posterior mean (one call) or DDIM
     sampling_steps: int = 2  # DDIM steps on the acting/update path
-    network: str = "mlp"  # "mlp" or "unet" score network
+    network: Literal["mlp", "unet"] = "mlp"  # the score network
     hidden: int = 64  # score network width (docs/diffusion.md: best quality per FLOP)
-    k0: Any = 1  # term A's lowest step: an int (paper: 1) or "delta" (delta + 1)
+    k0: int | Literal["delta"] = 1  # term A's lowest step (paper: 1; "delta": delta + 1)
     low_step_fraction: float = 0.0  # share of term A's steps on k0..k* (needs an int k0)
     term_a_weight: float = 1.0  # term A's weight in the ADM loss (1: paper; 0: term B only)
     guidance_weight: float = 0.0  # classifier-free guidance weight w at sampling
@@ -72,12 +88,12 @@ class ADMConfig:
 
 @dataclass
 class BisimConfig:
-    form: str = "paper"  # "paper" (s_hat_t vs zeta(o_t)) or "pairwise" (Theorem 1's metric)
+    form: Literal["paper", "pairwise"] = "paper"  # s_hat_t vs zeta(o_t), or Theorem 1's metric
     c_r: float = 0.005  # reward weight (Theorem 1: c_r + c_s < 1)
     c_s: float = 0.99  # next-state weight (Theorem 1: c_s >= optim.gamma)
     num_samples: int = 2  # M conditional samples per distribution
     generation_steps: int = 2  # DDIM steps of a conditional sample, from x^K
-    weight: Any = "auto"  # multiplier of the bisimulation losses; "auto": 1 (paper form) or
+    weight: float | Literal["auto"] = "auto"  # multiplier of the bisimulation losses; "auto": 1 or
     # network.latent_dim (pairwise: its RMS-unit squared error times d = Euclidean units)
     target_tau: float = 0.005  # soft-update rate of the pairwise form's target encoder
 
@@ -87,10 +103,10 @@ class OptimConfig:
     lr: float = 3e-4  # policy, value, entropy, ADM and bisimulation (paper: all 3e-4)
     gamma: float = 0.99
     tau: float = 0.005  # target soft-update rate
-    target_entropy: Any = "auto"  # "auto" (-action_dim) or a float (paper prints 0.2)
+    target_entropy: float | Literal["auto"] = "auto"  # "auto": -action_dim (paper prints 0.2)
     utd_ratio: float = 1.0  # gradient updates per collected frame
     max_grad_norm: float = 10.0
-    policy_delay: Any = "auto"  # updates per actor/target update; "auto": 2 for td3, else 1
+    policy_delay: int | Literal["auto"] = "auto"  # updates per actor/target update (td3: 2)
 
 
 @dataclass
@@ -102,7 +118,7 @@ class EvalConfig:
 
 @dataclass
 class LoggerConfig:
-    backend: str = "csv"  # "csv", "tensorboard" or "wandb"
+    backend: Literal["csv", "tensorboard", "wandb"] = "csv"
     log_dir: str = "runs"  # root of the experiment folders
     exp_name: str | None = None  # None: <variant>_<env>_<seed>
     progress_bar: bool = True
@@ -116,9 +132,9 @@ class CheckpointConfig:
 
 @dataclass
 class Config:
-    variant: str = "cadiff"  # one of recipes.variants.VARIANT_SPECS
-    algo: str = "sac"  # the TorchRL loss behind the front-end: "sac", "td3" or "crossq"
-    zeta_grad: str = "both"  # what trains zeta: "both", "critic" or "bisim" (paper Alg. 1)
+    variant: Variant = "cadiff"  # what the agent is made of (recipes/variants.py)
+    algo: Literal["sac", "td3", "crossq"] = "sac"  # the TorchRL loss behind the front-end
+    zeta_grad: Literal["both", "critic", "bisim"] = "both"  # what trains zeta (paper Alg. 1: bisim)
     seed: int = 0
     device: str = "cpu"  # "cpu" or "cuda"
     compile: bool = False  # torch.compile the update
@@ -160,10 +176,58 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+@functools.cache
+def _schema(cls: type) -> type:
+    """``cls`` as OmegaConf can type-check it: OmegaConf 2.3 rejects ``Literal``, so a
+    ``Literal`` of strings becomes ``str`` (``| None`` kept) and a union with one becomes
+    ``Any``; :func:`validate` checks the values against the ``Literal`` (:func:`choices`)."""
+    hints = typing.get_type_hints(cls)
+    fields = []
+    for f in dataclasses.fields(cls):
+        hint = hints[f.name]
+        if dataclasses.is_dataclass(hint):
+            sub = _schema(hint)
+            fields.append((f.name, sub, field(default_factory=sub)))
+            continue
+        args = typing.get_args(hint)
+        literal = typing.get_origin(hint) is Literal
+        if typing.get_origin(hint) in (typing.Union, types.UnionType) and any(
+            typing.get_origin(a) is Literal for a in args
+        ):
+            plain = [a for a in args if a is not type(None)]
+            literal = len(plain) == 1 and typing.get_origin(plain[0]) is Literal
+            hint = (str | None) if literal else Any
+        elif literal:
+            hint = str
+        fields.append((f.name, hint, f))
+    return dataclasses.make_dataclass(cls.__name__, fields)
+
+
+def structured():
+    """The default config as an OmegaConf node (what hydra starts from)."""
+    return OmegaConf.structured(_schema(Config))
+
+
+def choices(cls: type = Config, prefix: str = "") -> dict[str, tuple]:
+    """``field path -> allowed values`` of every field typed ``Literal[...]`` (or ``| None``)."""
+    out: dict[str, tuple] = {}
+    for name, hint in typing.get_type_hints(cls).items():
+        if dataclasses.is_dataclass(hint):
+            out.update(choices(hint, f"{prefix}{name}."))
+            continue
+        args = typing.get_args(hint)
+        if typing.get_origin(hint) is Literal:
+            out[prefix + name] = args
+        elif all(typing.get_origin(a) is Literal or a is type(None) for a in args) and args:
+            lits = [v for a in args if a is not type(None) for v in typing.get_args(a)]
+            out[prefix + name] = (*lits, None) if type(None) in args else tuple(lits)
+    return out
+
+
 def register_configs() -> None:
     """Registers ``Config`` as hydra's primary ``config`` and the ``preset`` group."""
     cs = ConfigStore.instance()
-    cs.store(name="config", node=Config)
+    cs.store(name="config", node=_schema(Config))
     for name, overrides in PRESETS.items():
         cs.store(group="preset", name=name, node=overrides, package="_global_")
 
@@ -218,32 +282,17 @@ _FLOAT_RANGE = {
     "adm.noise_momentum": (0.0, 1.0, False, True),
     "adm.whiten_reg": (0.0, math.inf, False, False),
 }
-_CHOICES = {
-    "env.pomdp": (None, "P", "V"),
-    "adm.network": ("mlp", "unet"),
-    "adm.sampler": ("ddim", "tweedie"),
-    "bisim.form": ("paper", "pairwise"),
-    "zeta_grad": ("both", "critic", "bisim"),
-    "algo": ("sac", "td3", "crossq"),
-    "collector.distributed_launcher": ("mp", "submitit"),
-    "logger.backend": ("csv", "tensorboard", "wandb"),
-}
 
 
 def validate(cfg: Any) -> None:
     """Fails before training starts, naming the offending field."""
     from cadiff_torchrl import POMDP_PRESETS
     from cadiff_torchrl.objectives.bisimulation import check_bisimulation_weights
-    from recipes.variants import VARIANT_SPECS, components
+    from recipes.variants import components
 
     get = lambda name: OmegaConf.select(cfg, name)  # noqa: E731
-    _require(
-        cfg.variant in VARIANT_SPECS,
-        "variant",
-        f"expected one of {tuple(VARIANT_SPECS)}, got {cfg.variant!r}",
-    )
-    for name, choices in _CHOICES.items():
-        _require(get(name) in choices, name, f"expected one of {choices}, got {get(name)!r}")
+    for name, allowed in choices().items():
+        _require(get(name) in allowed, name, f"expected one of {allowed}, got {get(name)!r}")
     for name, low in _MIN_INT.items():
         value = get(name)
         _require(

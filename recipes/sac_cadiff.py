@@ -48,13 +48,13 @@ from recipes.builders import (
     seed_everything,
     storable,
 )
-from recipes.config import PRESETS, Config, register_configs, validate
+from recipes.config import PRESETS, register_configs, structured, validate
 from recipes.diagnostics import denoising_quality, zeta_gradients
 
 
 def make_config(preset: str = "default", overrides: list[str] | None = None) -> DictConfig:
     """The config ``python recipes/sac_cadiff.py preset=<preset> <overrides>`` would get."""
-    cfg = OmegaConf.structured(Config)
+    cfg = structured()
     cfg = OmegaConf.merge(cfg, PRESETS[preset], OmegaConf.from_dotlist(overrides or []))
     return cfg
 

@@ -391,3 +391,17 @@ def test_recurrent_encoder_learns_pendulum_p_where_plain_sac_does_not(tmp_path):
         returns[variant] = main(make_config("pendulum", overrides))["eval/return_clean"]
     assert returns["sac_encoder"] > -600, returns
     assert returns["sac"] < -800, returns
+
+
+def test_config_literals_name_every_variant_and_validate_choices(tmp_path):
+    """The ``Literal`` types are the one list of choices: the variants are VARIANT_SPECS'
+    keys, and a value outside a Literal is refused naming the field."""
+    from typing import get_args
+
+    from recipes.config import Variant, choices
+
+    assert set(get_args(Variant)) == set(VARIANTS)
+    assert choices()["algo"] == ("sac", "td3", "crossq")
+    assert choices()["env.pomdp"] == ("P", "V", None)
+    with pytest.raises(ConfigError, match=r"algo: expected one of \('sac', 'td3', 'crossq'\)"):
+        main(tiny(tmp_path, "cadiff", "algo=ppo"))

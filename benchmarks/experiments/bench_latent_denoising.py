@@ -42,7 +42,7 @@ from cadiff_torchrl import (
     latent_noise_response,
 )
 from recipes.builders import build_env
-from recipes.config import Config
+from recipes.config import structured
 from recipes.sac_cadiff import Trainer
 
 #: variant -> ADM settings (whiten: ridge or None; delta_scale multiplies the auto delta's std)
@@ -94,7 +94,7 @@ def adm_options(spec: dict) -> tuple[dict, dict]:
 
 
 def load(run: Path) -> Trainer:
-    cfg = OmegaConf.merge(OmegaConf.structured(Config), OmegaConf.load(run / "config.yaml"))
+    cfg = OmegaConf.merge(structured(), OmegaConf.load(run / "config.yaml"))
     cfg.resume = str(run / "checkpoint.pt")
     cfg.logger.log_dir = tempfile.mkdtemp(prefix="bench_latent_denoising_")
     cfg.logger.exp_name = run.name
