@@ -30,8 +30,9 @@ from cadiff_torchrl import keys
 
 ALGOS = ("sac", "td3", "crossq")
 
-#: TD3's exploration noise (std in action units, TorchRL's TD3 recipe: 0.1).
-TD3_EXPLORATION_STD = 0.1
+#: TD3's noise, as fractions of the half-range of the actions (Fujimoto et al., 2018: std 0.1
+#: for exploration; 0.2, clipped at 0.5, for target-policy smoothing).
+TD3_EXPLORATION_STD, TD3_POLICY_NOISE, TD3_NOISE_CLIP = 0.1, 0.2, 0.5
 
 
 @dataclass
@@ -58,17 +59,20 @@ def make_rl_parts(cfg, *, in_key: str, state_dim: int, action_spec: Bounded) -> 
         actor = _stochastic_actor(in_key, state_dim, action_dim, action_spec, hidden)
     qvalue = _critic(in_key, state_dim + action_dim, hidden, batch_renorm=cfg.algo == "crossq")
     if cfg.algo == "td3":
+        half_range = float((action_spec.space.high - action_spec.space.low).mean()) / 2
         loss: LossModule = TD3Loss(
             actor_network=actor,
             qvalue_network=qvalue,
             action_spec=action_spec,
             num_qvalue_nets=2,
             loss_function="l2",
+            policy_noise=TD3_POLICY_NOISE * half_range,
+            noise_clip=TD3_NOISE_CLIP * half_range,
         )
         noise = AdditiveGaussianModule(
             spec=action_spec,
-            sigma_init=TD3_EXPLORATION_STD,
-            sigma_end=TD3_EXPLORATION_STD,
+            sigma_init=TD3_EXPLORATION_STD * half_range,
+            sigma_end=TD3_EXPLORATION_STD * half_range,
             device=action_spec.device,
         )
         acting: TensorDictModuleBase = TensorDictSequential(actor, noise)
