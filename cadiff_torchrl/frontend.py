@@ -45,11 +45,41 @@ from cadiff_torchrl.objectives.bisimulation import (
 )
 from cadiff_torchrl.objectives.dbc import DBCBisimulationLoss
 
-__all__ = ["ZETA_GRAD", "CaDiffFrontEnd", "state_key"]
+__all__ = ["ACTOR_LOSSES", "ZETA_GRAD", "CaDiffFrontEnd", "backward", "state_key"]
 
 #: Which losses train the encoder: all its table rows, the critic only, or the bisimulation
 #: only (the paper's Alg. 1).
 ZETA_GRAD = ("both", "critic", "bisim")
+
+
+#: TorchRL's actor losses (SAC, TD3, CrossQ) evaluate the critic on the state entry the
+#: critic loss reads, which carries the graph to zeta: :func:`backward` stops them at the actor.
+ACTOR_LOSSES = ("loss_actor",)
+
+
+def backward(
+    losses: TensorDictBase,
+    weights: dict[str, float],
+    actor_params: list[nn.Parameter],
+    *,
+    retain_graph: bool = False,
+) -> None:
+    """Back-propagate the ``loss_*`` entries of ``losses`` named in ``weights``, each times
+    its weight: an actor loss (:data:`ACTOR_LOSSES`) only into ``actor_params``
+    (``torch.autograd.backward(inputs=...)``), every other loss in one ordinary backward.
+
+    Without it, the actor loss of the RL loss behind :class:`CaDiffFrontEnd` would also
+    train zeta (and theta's chain) through the critic's input.
+    """
+    rest: torch.Tensor | None = None
+    for name, weight in weights.items():
+        value = losses.get(name) * weight
+        if name in ACTOR_LOSSES:
+            torch.autograd.backward(value, inputs=actor_params, retain_graph=True)
+        else:
+            rest = value if rest is None else rest + value
+    if rest is not None and rest.requires_grad:
+        rest.backward(retain_graph=retain_graph)
 
 
 def state_key(*, encoder: bool, theta: bool) -> str:

@@ -30,14 +30,10 @@ from cadiff_torchrl import (
     keys,
     make_encoder,
 )
-from cadiff_torchrl.frontend import CaDiffFrontEnd, state_key
+from cadiff_torchrl.frontend import CaDiffFrontEnd, backward, state_key
 from recipes.algos import make_rl_parts, rl_groups
 from recipes.builders import EnvStats, state_dim
 from recipes.variants import Components, components, gradient_table
-
-#: TorchRL's actor losses evaluate the critic on the state entry the critic loss reads, which
-#: carries the graph to zeta: their backward is stopped at their gradient-table groups.
-ACTOR_LOSSES = ("loss_actor",)
 
 
 class Agent(nn.Module):
@@ -235,16 +231,8 @@ class Agent(nn.Module):
         self, losses: TensorDictBase, weights: dict[str, float], retain_graph: bool = False
     ) -> None:
         """Back-propagate the ``loss_*`` entries named in ``weights``, each times its weight;
-        an actor loss only into the actor (:data:`ACTOR_LOSSES`)."""
-        rest: torch.Tensor | None = None
-        for name, weight in weights.items():
-            value = losses.get(name) * weight
-            if name in ACTOR_LOSSES:
-                torch.autograd.backward(value, inputs=self._actor_inputs(), retain_graph=True)
-            else:
-                rest = value if rest is None else rest + value
-        if rest is not None and rest.requires_grad:
-            rest.backward(retain_graph=retain_graph)
+        the actor loss only into the actor (``cadiff_torchrl.frontend.backward``)."""
+        backward(losses, weights, self._actor_inputs(), retain_graph=retain_graph)
 
     def _actor_inputs(self) -> list[nn.Parameter]:
         if self._actor_params is None:

@@ -155,7 +155,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         ["tests/test_samplers.py", "tests/test_denoiser.py"],
     ),
     "actor loss trains the encoder": (
-        "recipes/agent.py",
+        "cadiff_torchrl/frontend.py",
         'ACTOR_LOSSES = ("loss_actor",)',
         "ACTOR_LOSSES = ()",
         ["tests/test_recipe.py::test_each_loss_reaches_exactly_its_table_parameters"],
