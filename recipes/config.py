@@ -106,7 +106,7 @@ class OptimConfig:
     target_entropy: float | Literal["auto"] = "auto"  # "auto": -action_dim (paper prints 0.2)
     utd_ratio: float = 1.0  # gradient updates per collected frame
     max_grad_norm: float = 10.0
-    policy_delay: int | Literal["auto"] = "auto"  # updates per actor/target update (td3: 2)
+    policy_delay: int | Literal["auto"] = "auto"  # updates per actor update (td3 2, crossq 3)
 
 
 @dataclass

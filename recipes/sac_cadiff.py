@@ -93,10 +93,10 @@ class Trainer:
             "delta": str(cfg.adm.delta),
             "history": int(cfg.network.history),
         }
-        # TorchRL's TD3 recipe updates the actor and the targets every other update
+        # TD3 updates the actor and the targets every 2nd update, CrossQ its actor every 3rd
         self.policy_delay = cfg.optim.policy_delay
         if self.policy_delay == "auto":
-            self.policy_delay = 2 if cfg.algo == "td3" else 1
+            self.policy_delay = {"td3": 2, "crossq": 3}.get(cfg.algo, 1)
         self.frames = self.updates = self.segment = 0
         self.update_credit = 0.0
         self.last_eval_frame = 0
@@ -154,9 +154,9 @@ class Trainer:
                     f"{name} is {value.item()} at frame {self.frames}: stopping"
                 )
         names = [n for n in losses.keys() if n.startswith("loss_")]  # noqa: SIM118
-        update_actor = self.updates % self.policy_delay == 0  # TD3: every other update
-        if not update_actor:
-            names.remove("loss_actor")
+        update_actor = self.updates % self.policy_delay == 0
+        if not update_actor:  # the actor (and its temperature) wait for their turn
+            names = [n for n in names if n not in ("loss_actor", "loss_alpha")]
         weights = agent.loss_weights(names)
         grads = zeta_gradients(agent, losses, weights) if diagnose else {}
         self.optimizer.zero_grad(set_to_none=True)

@@ -87,13 +87,13 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "cadiff_torchrl/frontend.py",
         'rl_state = s_hat_t if self.zeta_grad != "bisim" else s_hat_t.detach()',
         "rl_state = s_hat_t",
-        ["tests/test_recipe.py::test_each_loss_reaches_exactly_its_table_parameters"],
+        ["tests/test_gradient_table.py::test_each_loss_reaches_exactly_its_table_parameters"],
     ),
     "paper bisimulation prediction detached": (
         "cadiff_torchrl/frontend.py",
         'zeta_t = s_tilde_t if self.zeta_grad != "critic" else s_tilde_t.detach()',
         "zeta_t = s_tilde_t.detach()",
-        ["tests/test_recipe.py::test_each_loss_reaches_exactly_its_table_parameters"],
+        ["tests/test_gradient_table.py::test_each_loss_reaches_exactly_its_table_parameters"],
     ),
     "evaluation compares the perturbed latent with itself": (
         "recipes/diagnostics.py",
@@ -158,7 +158,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "cadiff_torchrl/frontend.py",
         'ACTOR_LOSSES = ("loss_actor",)',
         "ACTOR_LOSSES = ()",
-        ["tests/test_recipe.py::test_each_loss_reaches_exactly_its_table_parameters"],
+        ["tests/test_gradient_table.py::test_each_loss_reaches_exactly_its_table_parameters"],
     ),
 }
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from test_recipe import PENDULUM, _agent_and_batch, tiny
+from recipe_helpers import PENDULUM, agent_and_batch, tiny
 from torchrl.envs import GymEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
@@ -41,7 +41,7 @@ def test_carry_forward_writes_zeros_only_where_the_source_is_absent():
 def test_stored_guidance_is_the_previous_s_hat_and_the_update_recomputes_s_hat(
     tmp_path: Path, variant: str
 ):
-    agent, _ = _agent_and_batch(variant, tmp_path)  # theta with a trained-like start
+    agent, _ = agent_and_batch(variant, tmp_path)  # theta with a trained-like start
     cfg = tiny(tmp_path, variant)
     env = build_env(cfg, PENDULUM, seed=1)
     with torch.no_grad():
@@ -64,7 +64,7 @@ def test_stored_guidance_is_the_previous_s_hat_and_the_update_recomputes_s_hat(
 
 
 def test_the_buffer_never_holds_a_clean_key(tmp_path: Path):
-    agent, batch = _agent_and_batch("cadiff", tmp_path)
+    agent, batch = agent_and_batch("cadiff", tmp_path)
     stored = [k for k in batch.keys(True, True) if keys.is_clean_key(k)]
     assert stored == []
     cfg = tiny(tmp_path, "cadiff")

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
-from test_recipe import tiny
+from recipe_helpers import tiny
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from cadiff_torchrl import keys

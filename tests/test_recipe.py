@@ -2,52 +2,19 @@
 
 from __future__ import annotations
 
+import itertools
 import math
-from pathlib import Path
 
 import pytest
 import torch
-from tensordict import TensorDict
+from recipe_helpers import PENDULUM, VARIANTS, agent_and_batch, tiny
 
 from cadiff_torchrl import keys
 from recipes.agent import Agent
-from recipes.builders import EnvStats, build_env, storable
+from recipes.builders import build_env, storable
 from recipes.config import ConfigError
 from recipes.sac_cadiff import Trainer, main, make_config
-from recipes.variants import VARIANT_SPECS, components, gradient_table
-
-VARIANTS = tuple(VARIANT_SPECS)
-
-PENDULUM = EnvStats(
-    obs_loc=(0.0, 0.0),
-    obs_scale=(0.7, 0.7),
-    reward_scale=3.0,
-    action_low=(-2.0,),
-    action_high=(2.0,),
-)
-
-
-def tiny(tmp_path: Path, variant: str, *extra: str, preset: str = "pendulum"):
-    return make_config(
-        preset,
-        [
-            f"variant={variant}",
-            "collector.total_frames=400",
-            "collector.init_random_frames=200",
-            "collector.frames_per_batch=100",
-            "buffer.batch_size=32",
-            "eval.every_frames=200",
-            "eval.episodes=1",
-            "eval.max_steps=30",
-            "checkpoint.every_frames=200",
-            "env.norm_frames=100",
-            "logger.progress_bar=false",
-            f"logger.log_dir={tmp_path}",
-            "network.hidden=32",
-            "adm.hidden=32",
-            *extra,
-        ],
-    )
+from recipes.variants import components
 
 
 @pytest.mark.parametrize(
@@ -96,125 +63,9 @@ def test_weights_outside_theorem_1_warn_but_run(tmp_path):
         validate(tiny(tmp_path, "cadiff", "bisim.c_r=0.5", "bisim.c_s=0.495"))
 
 
-def _agent_and_batch(variant: str, tmp_path: Path, *extra: str):
-    cfg = tiny(tmp_path, variant, *extra)
-    agent = Agent(cfg, PENDULUM)
-    env = build_env(cfg, PENDULUM, seed=0)
-    with torch.no_grad():
-        data = env.rollout(40, agent.policy(), break_when_any_done=False)
-    batch = storable(data)
-    agent.before_update(batch, 0)  # theta's delta from the latent-noise estimate
-    _fit_denoisers(agent, batch)
-    return agent, batch
-
-
-def _fit_denoisers(agent, batch, steps: int = 30) -> None:
-    """Train theta and phi on their ADM losses for a few steps, on this batch's inputs. An
-    untrained score network predicts eps = 0 (zero output layer), which hides every gradient
-    path through it, and generates samples far outside the batch's reward range, where the
-    bisimulation's reward clip cuts the gradient; a briefly trained one does neither."""
-    front = agent.frontend
-    losses = [m for m in (front.adm_state_loss, front.adm_reward_loss) if m is not None]
-    if not losses:
-        return
-    with torch.no_grad():
-        rl_batch, _ = front(batch)
-    guide = {
-        keys.PREV_STATE_DENOISED: rl_batch.get(front.out_key),
-        keys.PREV_ACTION: batch["action"],
-    }
-    nxt = batch.get("next")
-    x_state = nxt.get(keys.OBSERVATION)  # DMBP: theta on the raw observation
-    if front.encoder is not None:
-        with torch.no_grad():
-            x_state = front.encoder(nxt.select(*front.encoder.in_keys)).get(keys.LATENT)
-    inputs = {
-        front.adm_state_loss: {"x": x_state},
-        front.adm_reward_loss: {"x": nxt.get(keys.REWARD)},
-    }
-    params = [p for m in losses for p in m.denoiser.network.parameters()]
-    opt = torch.optim.Adam(params, lr=1e-2)
-    for _ in range(steps):
-        total = sum(
-            m(TensorDict({m.tensor_keys.x: inputs[m]["x"], **guide}, batch.batch_size))["loss_adm"]
-            for m in losses
-        )
-        opt.zero_grad(set_to_none=True)
-        total.backward()
-        opt.step()
-    agent.zero_grad(set_to_none=True)
-
-
-#: every variant at the defaults, then the other bisimulation form and zeta_grad settings
-GRADIENT_CASES = [(v, "paper", "both") for v in VARIANTS] + [
-    ("cadiff", "pairwise", "both"),
-    ("no_obs_denoise", "pairwise", "both"),
-    ("no_reward_denoise", "pairwise", "both"),
-    ("cadiff", "paper", "critic"),
-    ("cadiff", "paper", "bisim"),
-    ("cadiff", "pairwise", "critic"),
-    ("cadiff", "pairwise", "bisim"),
-    ("dbc", "paper", "bisim"),
-]
-
-
-@pytest.mark.parametrize(("variant", "form", "zeta_grad"), GRADIENT_CASES)
-def test_each_loss_reaches_exactly_its_table_parameters(variant, form, zeta_grad, tmp_path):
-    agent, batch = _agent_and_batch(
-        variant, tmp_path, f"bisim.form={form}", f"zeta_grad={zeta_grad}"
-    )
-    _check_gradient_table(agent, batch, variant, zeta_grad)
-
-
-@pytest.mark.parametrize("algo", ["td3", "crossq"])
-@pytest.mark.parametrize("variant", ["sac", "sac_encoder", "dbc", "cadiff"])
-def test_other_torchrl_losses_keep_the_gradient_table(algo, variant, tmp_path):
-    """TD3Loss and CrossQLoss behind the front-end: their own loss entries (TD3 has no
-    alpha), each reaching exactly its table groups; the other entries are detached."""
-    agent, batch = _agent_and_batch(variant, tmp_path, f"algo={algo}")
-    losses = agent.losses(batch)
-    rl = {n for n in losses.keys() if n in ("loss_qvalue", "loss_actor", "loss_alpha")}  # noqa: SIM118
-    assert rl == ({"loss_qvalue", "loss_actor"} | ({"loss_alpha"} if algo == "crossq" else set()))
-    assert ("alpha" in agent.module_groups()) == (algo == "crossq")
-    _check_gradient_table(agent, batch, variant, "both")
-
-
-@pytest.mark.parametrize("form", ["paper", "pairwise"])
-def test_tweedie_sampler_with_term_b_alone_keeps_the_gradient_table(form, tmp_path):
-    agent, batch = _agent_and_batch(
-        "cadiff", tmp_path, f"bisim.form={form}", "adm.sampler=tweedie", "adm.term_a_weight=0"
-    )
-    assert agent.theta.sampler == agent.phi.sampler == "tweedie"
-    assert agent.frontend.adm_state_loss.term_a_weight == 0.0
-    assert agent.frontend._end(agent.theta) == agent.theta.delta > 0  # samples stop above delta
-    _check_gradient_table(agent, batch, "cadiff", "both")
-
-
-def _check_gradient_table(agent, batch, variant: str, zeta_grad: str) -> None:
-    """Each loss alone, back-propagated the way the update does (``Agent.backward``), puts a
-    non-zero gradient on exactly the groups of its table row."""
-    table = gradient_table(zeta_grad)
-    groups = agent.module_groups()
-    losses = agent.losses(batch)
-    assert losses.keys(), "no loss computed"
-    for name, value in losses.items():
-        assert torch.isfinite(value), name
-        if not name.startswith("loss_"):
-            assert not value.requires_grad, name  # diagnostics are detached
-            continue
-        agent.zero_grad(set_to_none=True)
-        agent.backward(losses, {name: 1.0}, retain_graph=True)
-        reached = {
-            group
-            for group, ps in groups.items()
-            if any(p.grad is not None and p.grad.abs().sum() > 0 for p in ps)
-        }
-        assert reached == table[name] & set(groups), (variant, name, reached)
-
-
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_policy_and_losses_never_read_clean_keys(variant, tmp_path):
-    agent, _ = _agent_and_batch(variant, tmp_path)
+    agent, _ = agent_and_batch(variant, tmp_path)
     modules = [agent.policy(), agent.rl_loss]
     front = agent.frontend
     aux = (front.adm_state_loss, front.adm_reward_loss, front.bisim_loss)
@@ -224,7 +75,7 @@ def test_policy_and_losses_never_read_clean_keys(variant, tmp_path):
 
 
 def test_losses_leave_the_batch_unchanged(tmp_path):
-    agent, batch = _agent_and_batch("cadiff", tmp_path)
+    agent, batch = agent_and_batch("cadiff", tmp_path)
     before = batch.clone()
     agent.losses(batch)
     assert (batch == before).all()
@@ -309,7 +160,7 @@ def test_auto_delta_uses_the_noise_std_in_normalised_units(tmp_path):
 
 def test_training_stops_on_a_non_finite_loss(tmp_path):
     trainer = Trainer(tiny(tmp_path, "sac"))
-    _, batch = _agent_and_batch("sac", tmp_path)
+    _, batch = agent_and_batch("sac", tmp_path)
     batch.set(("next", "reward"), torch.full_like(batch.get(("next", "reward")), float("nan")))
     trainer.buffer.extend(batch)
     with pytest.raises(FloatingPointError, match="loss_qvalue is nan"):
@@ -317,7 +168,7 @@ def test_training_stops_on_a_non_finite_loss(tmp_path):
 
 
 def test_before_update_sets_theta_delta_and_whitening_from_the_latent_noise(tmp_path):
-    agent, _ = _agent_and_batch("cadiff", tmp_path)
+    agent, _ = agent_and_batch("cadiff", tmp_path)
     est, theta = agent.frontend.noise_estimator, agent.theta
     assert est is not None and theta.whitened and est.noise_std > 0
     w, w_inv, std_u = est.whitening(agent.cfg.adm.whiten_reg)
@@ -332,7 +183,7 @@ def test_before_update_sets_theta_delta_and_whitening_from_the_latent_noise(tmp_
 def test_evaluation_diagnostics_measure_denoising_against_the_clean_copies(tmp_path):
     from recipes.diagnostics import denoising_quality
 
-    agent, _ = _agent_and_batch("cadiff", tmp_path)
+    agent, _ = agent_and_batch("cadiff", tmp_path)
     cfg = agent.cfg
     env = build_env(cfg, PENDULUM, seed=1)
     with torch.no_grad():
@@ -405,3 +256,32 @@ def test_config_literals_name_every_variant_and_validate_choices(tmp_path):
     assert choices()["env.pomdp"] == ("P", "V", None)
     with pytest.raises(ConfigError, match=r"algo: expected one of \('sac', 'td3', 'crossq'\)"):
         main(tiny(tmp_path, "cadiff", "algo=ppo"))
+
+
+@pytest.mark.parametrize(("algo", "delay"), [("td3", 2), ("crossq", 3)])
+def test_delayed_actor_updates(tmp_path, algo, delay):
+    """TD3 steps its actor and targets every 2nd update, CrossQ its actor every 3rd; the
+    critic learns at every update."""
+    trainer = Trainer(tiny(tmp_path, "sac", f"algo={algo}"))
+    with torch.no_grad():
+        data = trainer.eval_env().rollout(100, trainer.agent.policy(), break_when_any_done=False)
+    trainer.buffer.extend(storable(data))
+    loss = trainer.agent.rl_loss
+
+    def snapshot(params):
+        return torch.cat([p.detach().reshape(-1).clone() for p in params.values(True, True)])
+
+    actor, critic = [], []
+    for _ in range(delay + 1):
+        actor.append(snapshot(loss.actor_network_params))
+        critic.append(snapshot(loss.qvalue_network_params))
+        trainer.update()
+    actor.append(snapshot(loss.actor_network_params))
+    critic.append(snapshot(loss.qvalue_network_params))
+    moved = [not torch.equal(a, b) for a, b in itertools.pairwise(actor)]
+    assert moved == [True] + [False] * (delay - 1) + [True]  # updates 0 and `delay`
+    assert all(not torch.equal(a, b) for a, b in itertools.pairwise(critic))
+    if algo == "td3":
+        target = snapshot(loss.target_qvalue_network_params)
+        trainer.update()  # update delay + 1: no actor step, no target update
+        assert torch.equal(target, snapshot(loss.target_qvalue_network_params))

@@ -1,0 +1,97 @@
+"""Shared by the recipe tests: the tiny config, Pendulum's env statistics, and an agent with
+a batch of its own transitions."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+from cadiff_torchrl import keys
+from recipes.agent import Agent
+from recipes.builders import EnvStats, build_env, storable
+from recipes.sac_cadiff import make_config
+from recipes.variants import VARIANT_SPECS
+
+VARIANTS = tuple(VARIANT_SPECS)
+
+PENDULUM = EnvStats(
+    obs_loc=(0.0, 0.0),
+    obs_scale=(0.7, 0.7),
+    reward_scale=3.0,
+    action_low=(-2.0,),
+    action_high=(2.0,),
+)
+
+
+def tiny(tmp_path: Path, variant: str, *extra: str, preset: str = "pendulum"):
+    return make_config(
+        preset,
+        [
+            f"variant={variant}",
+            "collector.total_frames=400",
+            "collector.init_random_frames=200",
+            "collector.frames_per_batch=100",
+            "buffer.batch_size=32",
+            "eval.every_frames=200",
+            "eval.episodes=1",
+            "eval.max_steps=30",
+            "checkpoint.every_frames=200",
+            "env.norm_frames=100",
+            "logger.progress_bar=false",
+            f"logger.log_dir={tmp_path}",
+            "network.hidden=32",
+            "adm.hidden=32",
+            *extra,
+        ],
+    )
+
+
+def agent_and_batch(variant: str, tmp_path: Path, *extra: str):
+    cfg = tiny(tmp_path, variant, *extra)
+    agent = Agent(cfg, PENDULUM)
+    env = build_env(cfg, PENDULUM, seed=0)
+    with torch.no_grad():
+        data = env.rollout(40, agent.policy(), break_when_any_done=False)
+    batch = storable(data)
+    agent.before_update(batch, 0)  # theta's delta from the latent-noise estimate
+    _fit_denoisers(agent, batch)
+    return agent, batch
+
+
+def _fit_denoisers(agent, batch, steps: int = 30) -> None:
+    """Train theta and phi on their ADM losses for a few steps, on this batch's inputs. An
+    untrained score network predicts eps = 0 (zero output layer), which hides every gradient
+    path through it, and generates samples far outside the batch's reward range, where the
+    bisimulation's reward clip cuts the gradient; a briefly trained one does neither."""
+    front = agent.frontend
+    losses = [m for m in (front.adm_state_loss, front.adm_reward_loss) if m is not None]
+    if not losses:
+        return
+    with torch.no_grad():
+        rl_batch, _ = front(batch)
+    guide = {
+        keys.PREV_STATE_DENOISED: rl_batch.get(front.out_key),
+        keys.PREV_ACTION: batch["action"],
+    }
+    nxt = batch.get("next")
+    x_state = nxt.get(keys.OBSERVATION)  # DMBP: theta on the raw observation
+    if front.encoder is not None:
+        with torch.no_grad():
+            x_state = front.encoder(nxt.select(*front.encoder.in_keys)).get(keys.LATENT)
+    inputs = {
+        front.adm_state_loss: {"x": x_state},
+        front.adm_reward_loss: {"x": nxt.get(keys.REWARD)},
+    }
+    params = [p for m in losses for p in m.denoiser.network.parameters()]
+    opt = torch.optim.Adam(params, lr=1e-2)
+    for _ in range(steps):
+        total = sum(
+            m(TensorDict({m.tensor_keys.x: inputs[m]["x"], **guide}, batch.batch_size))["loss_adm"]
+            for m in losses
+        )
+        opt.zero_grad(set_to_none=True)
+        total.backward()
+        opt.step()
+    agent.zero_grad(set_to_none=True)

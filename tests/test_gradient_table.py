@@ -1,0 +1,77 @@
+"""The gradient table: each loss of the composed agent reaches exactly the parameter groups
+its row names, for every variant, both bisimulation forms, every ``zeta_grad`` and every
+TorchRL loss behind the front-end (docs/method.md §4)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from recipe_helpers import VARIANTS, agent_and_batch
+
+from recipes.variants import gradient_table
+
+#: every variant at the defaults, then the other bisimulation form and zeta_grad settings
+GRADIENT_CASES = [(v, "paper", "both") for v in VARIANTS] + [
+    ("cadiff", "pairwise", "both"),
+    ("no_obs_denoise", "pairwise", "both"),
+    ("no_reward_denoise", "pairwise", "both"),
+    ("cadiff", "paper", "critic"),
+    ("cadiff", "paper", "bisim"),
+    ("cadiff", "pairwise", "critic"),
+    ("cadiff", "pairwise", "bisim"),
+    ("dbc", "paper", "bisim"),
+]
+
+
+@pytest.mark.parametrize(("variant", "form", "zeta_grad"), GRADIENT_CASES)
+def test_each_loss_reaches_exactly_its_table_parameters(variant, form, zeta_grad, tmp_path):
+    agent, batch = agent_and_batch(
+        variant, tmp_path, f"bisim.form={form}", f"zeta_grad={zeta_grad}"
+    )
+    _check_gradient_table(agent, batch, variant, zeta_grad)
+
+
+@pytest.mark.parametrize("algo", ["td3", "crossq"])
+@pytest.mark.parametrize("variant", ["sac", "sac_encoder", "dbc", "cadiff"])
+def test_other_torchrl_losses_keep_the_gradient_table(algo, variant, tmp_path):
+    """TD3Loss and CrossQLoss behind the front-end: their own loss entries (TD3 has no
+    alpha), each reaching exactly its table groups; the other entries are detached."""
+    agent, batch = agent_and_batch(variant, tmp_path, f"algo={algo}")
+    losses = agent.losses(batch)
+    rl = {n for n in losses.keys() if n in ("loss_qvalue", "loss_actor", "loss_alpha")}  # noqa: SIM118
+    assert rl == ({"loss_qvalue", "loss_actor"} | ({"loss_alpha"} if algo == "crossq" else set()))
+    assert ("alpha" in agent.module_groups()) == (algo == "crossq")
+    _check_gradient_table(agent, batch, variant, "both")
+
+
+@pytest.mark.parametrize("form", ["paper", "pairwise"])
+def test_tweedie_sampler_with_term_b_alone_keeps_the_gradient_table(form, tmp_path):
+    agent, batch = agent_and_batch(
+        "cadiff", tmp_path, f"bisim.form={form}", "adm.sampler=tweedie", "adm.term_a_weight=0"
+    )
+    assert agent.theta.sampler == agent.phi.sampler == "tweedie"
+    assert agent.frontend.adm_state_loss.term_a_weight == 0.0
+    assert agent.frontend._end(agent.theta) == agent.theta.delta > 0  # samples stop above delta
+    _check_gradient_table(agent, batch, "cadiff", "both")
+
+
+def _check_gradient_table(agent, batch, variant: str, zeta_grad: str) -> None:
+    """Each loss alone, back-propagated the way the update does (``Agent.backward``), puts a
+    non-zero gradient on exactly the groups of its table row."""
+    table = gradient_table(zeta_grad)
+    groups = agent.module_groups()
+    losses = agent.losses(batch)
+    assert losses.keys(), "no loss computed"
+    for name, value in losses.items():
+        assert torch.isfinite(value), name
+        if not name.startswith("loss_"):
+            assert not value.requires_grad, name  # diagnostics are detached
+            continue
+        agent.zero_grad(set_to_none=True)
+        agent.backward(losses, {name: 1.0}, retain_graph=True)
+        reached = {
+            group
+            for group, ps in groups.items()
+            if any(p.grad is not None and p.grad.abs().sum() > 0 for p in ps)
+        }
+        assert reached == table[name] & set(groups), (variant, name, reached)
