@@ -243,7 +243,7 @@ def main() -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument(
         "--variants",
-        default="sac,dbc,dmbp,cadiff,sac@td3,cadiff@td3,sac@crossq,cadiff@crossq",
+        default="sac,dbc,dmbp,sac_encoder,cadiff,sac@td3,cadiff@td3,sac@crossq,cadiff@crossq",
         help="recipe variants; variant@algo runs it on TorchRL's TD3Loss or CrossQLoss",
     )
     parser.add_argument("--compile", action="store_true", help="torch.compile every update")
