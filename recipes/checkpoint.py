@@ -18,6 +18,7 @@ import torch
 #: Fields that must match between a checkpoint and the run that loads it.
 IDENTITY_FIELDS = (
     "variant",
+    "algo",
     "env",
     "pomdp",
     "obs_noise",
@@ -66,7 +67,13 @@ def read(path: str | os.PathLike) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"resume: no checkpoint at {str(path)!r}")
-    return torch.load(path, weights_only=True, map_location="cpu")
+    state = torch.load(path, weights_only=True, map_location="cpu")
+    if "env_stats" not in state:  # written before the agent was split into front-end + loss
+        raise CheckpointMismatch(
+            f"resume: checkpoint {str(path)!r} has no 'env_stats': it was written by an older "
+            "version of the recipe, whose agent layout this one cannot load"
+        )
+    return state
 
 
 def verify(path: str | os.PathLike, state: dict[str, Any], identity: dict[str, Any]) -> None:

@@ -135,6 +135,14 @@ def test_checkpoint_from_another_variant_is_refused(tmp_path):
     ckpt = next(tmp_path.rglob("checkpoint.pt"))
     with pytest.raises(ValueError, match="variant: checkpoint 'sac' vs run 'dbc'"):
         Trainer(tiny(tmp_path, "dbc", f"resume={ckpt}"))
+    with pytest.raises(ValueError, match="algo: checkpoint 'sac' vs run 'td3'"):
+        Trainer(tiny(tmp_path, "sac", "algo=td3", f"resume={ckpt}"))
+    state = torch.load(ckpt, weights_only=True)
+    del state["env_stats"]  # what a checkpoint of the previous agent layout lacks
+    old = tmp_path / "old.pt"
+    torch.save(state, old)
+    with pytest.raises(ValueError, match="older version of the recipe"):
+        Trainer(tiny(tmp_path, "sac", f"resume={old}"))
 
 
 @pytest.mark.slow
