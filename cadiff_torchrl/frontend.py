@@ -126,15 +126,26 @@ class CaDiffFrontEnd(nn.Module):
         bisim_loss: LossModule | None = None,
         noise_estimator: LatentNoiseEstimator | None = None,
         zeta_grad: str = "both",
-        num_samples: int = 4,
+        num_samples: int = 2,
         generation_steps: int = 2,
-        noise_every: int = 1000,
+        noise_every: int = 10,
         whiten_reg: float = 0.1,
         target_tau: float = 0.005,
     ) -> None:
         super().__init__()
         if zeta_grad not in ZETA_GRAD:
             raise ValueError(f"zeta_grad must be one of {ZETA_GRAD}, got {zeta_grad!r}")
+        for name, value in (
+            ("num_samples", num_samples),
+            ("generation_steps", generation_steps),
+            ("noise_every", noise_every),
+        ):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+        if not 0.0 < target_tau <= 1.0:
+            raise ValueError(f"target_tau must be in (0, 1], got {target_tau!r}")
+        if not whiten_reg > 0.0:
+            raise ValueError(f"whiten_reg must be > 0, got {whiten_reg!r}")
         if bisim_loss is not None and encoder is None:
             raise ValueError("bisim_loss needs an encoder (it shapes zeta), got encoder=None")
         if isinstance(bisim_loss, BisimulationLoss | PairwiseBisimulationLoss) and theta is None:

@@ -9,6 +9,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from cadiff_torchrl.frontend import ZETA_GRAD
+
 
 @dataclass(frozen=True)
 class VariantSpec:
@@ -113,8 +115,6 @@ GRADIENT_TABLE: dict[str, frozenset[str]] = {
     "loss_transition": frozenset({"encoder", "dbc_transition"}),
     "loss_reward": frozenset({"encoder", "dbc_transition", "dbc_reward"}),
 }
-
-ZETA_GRAD = ("both", "critic", "bisim")
 
 
 def gradient_table(zeta_grad: str = "both") -> dict[str, frozenset[str]]:

@@ -133,3 +133,27 @@ def test_the_readme_update_trains_every_part(parts):
     assert all(p.grad is not None for p in actor)
     critic = list(sac.qvalue_network_params.values(True, True))
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in critic)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        ({"zeta_grad": "encoder"}, "zeta_grad"),
+        ({"num_samples": 0}, "num_samples"),
+        ({"generation_steps": 1.5}, "generation_steps"),
+        ({"noise_every": 0}, "noise_every"),
+        ({"target_tau": 0.0}, "target_tau"),
+        ({"whiten_reg": 0.0}, "whiten_reg"),
+    ],
+)
+def test_bad_arguments_name_the_parameter(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        CaDiffFrontEnd(**kwargs)
+
+
+def test_a_bisimulation_loss_needs_an_encoder_and_theta():
+    with pytest.raises(ValueError, match="needs an encoder"):
+        CaDiffFrontEnd(bisim_loss=BisimulationLoss(c_r=0.005, c_s=0.99))
+    zeta = make_encoder(OBS, ACT, hidden=16, latent_dim=LATENT)
+    with pytest.raises(ValueError, match="theta=None"):
+        CaDiffFrontEnd(encoder=zeta, bisim_loss=BisimulationLoss(c_r=0.005, c_s=0.99))

@@ -257,10 +257,13 @@ def test_config_literals_name_every_variant_and_validate_choices(tmp_path):
     keys, and a value outside a Literal is refused naming the field."""
     from typing import get_args
 
+    from cadiff_torchrl.frontend import ZETA_GRAD
+    from recipes.algos import ALGOS
     from recipes.config import Variant, choices
 
     assert set(get_args(Variant)) == set(VARIANTS)
-    assert choices()["algo"] == ("sac", "td3", "crossq")
+    assert choices()["algo"] == ALGOS == ("sac", "td3", "crossq")
+    assert choices()["zeta_grad"] == ZETA_GRAD
     assert choices()["env.pomdp"] == ("P", "V", None)
     with pytest.raises(ConfigError, match=r"algo: expected one of \('sac', 'td3', 'crossq'\)"):
         main(tiny(tmp_path, "cadiff", "algo=ppo"))
