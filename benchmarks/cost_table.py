@@ -15,7 +15,7 @@ Sections (all from this run, on this machine; ratios are to ``sac``, the recipe'
   ``variant@td3`` / ``variant@crossq`` rows run the variant on TorchRL's ``TD3Loss`` /
   ``CrossQLoss`` (TD3's update times include its actor step every other update);
 * acting latency per env step (policy + env step, batch 1) per variant;
-* the cost targets (update ≤ 2× sac, acting ≤ 3×, theta + phi + zeta GFLOPs), each with the
+* the cost targets (update ≤ 2x sac, acting ≤ 3x, theta + phi + zeta GFLOPs), each with the
   measured value and met / missed.
 
 Writes ``<out>.json`` and ``<out>_modules.csv`` / ``<out>_updates.csv`` and prints the
