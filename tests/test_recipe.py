@@ -82,15 +82,22 @@ def test_losses_leave_the_batch_unchanged(tmp_path):
     assert set(batch.keys(True, True)) == set(before.keys(True, True))
 
 
+#: every variant on SAC, then the plain and the CaDiff agent on TD3 and CrossQ
+TRAIN_CASES = [(v, "sac") for v in VARIANTS] + [
+    (v, algo) for algo in ("td3", "crossq") for v in ("sac", "cadiff")
+]
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize(("variant", "algo"), TRAIN_CASES)
 @pytest.mark.parametrize("preset", ["pendulum", "default"])
-def test_every_variant_trains_logs_and_evaluates(tmp_path, variant, preset):
-    summary = main(tiny(tmp_path, variant, preset=preset))
+def test_every_variant_trains_logs_and_evaluates(tmp_path, variant, algo, preset):
+    summary = main(tiny(tmp_path, variant, f"algo={algo}", preset=preset))
     assert summary["frames"] == 400
-    # exactly the losses the variant is made of, each finite
+    # exactly the losses the variant is made of, each finite (TD3 has no temperature)
     parts = components(variant, "paper")
-    expected = {"loss_qvalue", "loss_actor", "loss_alpha", *parts.bisim_terms}
+    expected = {"loss_qvalue", "loss_actor", *parts.bisim_terms}
+    expected |= {"loss_alpha"} if algo != "td3" else set()
     expected |= {"loss_adm_state"} if parts.theta is not None else set()
     expected |= {"loss_adm_reward"} if parts.phi else set()
     losses = {k.removeprefix("train/"): v for k, v in summary.items() if k.startswith("train/loss")}
