@@ -1,4 +1,5 @@
-"""benchmarks/cost_table.py: the cost-table command runs end to end and its FLOPs add up."""
+"""benchmarks/cost_table.py runs end to end and its FLOPs add up (slow: a benchmark run);
+the kit's FLOP counter against hand counts (default)."""
 
 from __future__ import annotations
 
@@ -35,6 +36,7 @@ def result(tmp_path_factory) -> dict:
     return json.loads(out.with_suffix(".json").read_text())
 
 
+@pytest.mark.slow
 def test_table_has_every_section_and_a_ratio_per_target(result):
     assert set(result["modules"]) == {"zeta", "theta", "phi", "actor", "qvalue"}
     assert set(result["updates"]) == {"sac", "cadiff"}
@@ -45,6 +47,7 @@ def test_table_has_every_section_and_a_ratio_per_target(result):
     assert result["header"]["torch"] and result["header"]["batch"] == 32
 
 
+@pytest.mark.slow
 def test_module_flops_match_hand_counts(result):
     """The Q nets' share (the rest of the update) equals the hand count at both batch sizes;
     the cadiff modules' shares add up to no more than the whole update."""
@@ -55,3 +58,20 @@ def test_module_flops_match_hand_counts(result):
     total = sum(m["gflops"] for m in result["modules"].values())
     assert total == pytest.approx(result["updates"]["cadiff"]["gflops"], rel=1e-6)
     assert all(m["gflops"] > 0 and m["params"] > 0 for m in result["modules"].values())
+
+
+def test_module_flops_count_forward_and_backward_per_named_module():
+    """One linear layer named, one not: forward 2*rows*in*out per layer; backward adds the
+    input and weight gradients (2x forward) of each layer that needs them."""
+    import kit
+    import torch
+    from torch import nn
+
+    net = nn.Sequential(nn.Linear(4, 8), nn.ReLU(), nn.Linear(8, 2))
+    x = torch.ones(3, 4)  # no input grad: the first layer's backward is its weight grad only
+    with kit.ModuleFlops({"last": net[2]}) as counter:
+        net(x).sum().backward()
+    first, last = 2 * 3 * 4 * 8, 2 * 3 * 8 * 2
+    assert counter.flops["last"] == 3 * last  # forward, input grad, weight grad
+    assert counter.total == 2 * first + 3 * last
+    assert kit.count_flops(lambda: net(x)) == first + last
