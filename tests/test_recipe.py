@@ -303,3 +303,13 @@ def test_delayed_actor_updates(tmp_path, algo, delay):
         target = snapshot(loss.target_qvalue_network_params)
         trainer.update()  # update delay + 1: no actor step, no target update
         assert torch.equal(target, snapshot(loss.target_qvalue_network_params))
+
+
+def test_td3_noises_are_fractions_of_the_action_half_range(tmp_path):
+    """Pendulum's torque spans [-2, 2]: exploration std 0.2, target smoothing 0.4 clipped at
+    1.0 (Fujimoto et al.'s 0.1 / 0.2 / 0.5 of the half-range; TorchRL's are absolute)."""
+    agent = Agent(tiny(tmp_path, "sac", "algo=td3"), PENDULUM)
+    noise = agent.acting_actor[-1]
+    assert float(noise.sigma) == pytest.approx(0.2)
+    assert agent.rl_loss.policy_noise == pytest.approx(0.4)
+    assert agent.rl_loss.noise_clip == pytest.approx(1.0)
