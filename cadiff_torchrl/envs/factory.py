@@ -60,6 +60,26 @@ def _check_args(pomdp: str | None, reward_noise: torch.Tensor, num_envs: int) ->
         raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
 
 
+def _normalisation(value) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """``(obs_loc, obs_scale, reward_scale)`` as float32 vectors and a float, checked."""
+    try:
+        obs_loc, obs_scale, reward_scale = value
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"normalisation must be (obs_loc, obs_scale, reward_scale), got {value!r}"
+        ) from None
+    loc = torch.as_tensor(obs_loc, dtype=torch.float32).reshape(-1)
+    scale = torch.as_tensor(obs_scale, dtype=torch.float32).reshape(-1)
+    if loc.shape != scale.shape or not bool((scale > 0).all()):
+        raise ValueError(
+            "normalisation: obs_loc and obs_scale must have one value per observation "
+            f"dimension and obs_scale > 0, got {loc.tolist()} and {scale.tolist()}"
+        )
+    if not float(reward_scale) > 0:
+        raise ValueError(f"normalisation: reward_scale must be > 0, got {reward_scale!r}")
+    return loc, scale, float(reward_scale)
+
+
 def _make_single_env(
     env_id: str,
     *,
@@ -91,25 +111,30 @@ def _make_single_env(
         transforms.append(GaussianNoise(reward_noise, in_keys=(keys.REWARD,), generator=gen))
     reward_keys = [keys.REWARD, keys.REWARD_CLEAN] if clean_copies else [keys.REWARD]
     transforms += [RewardSum(in_keys=reward_keys), StepCounter()]
-    if normalisation is not None:
-        loc, scale, reward_scale = normalisation
-        obs_keys = (
-            [keys.OBSERVATION, keys.OBSERVATION_CLEAN] if clean_copies else [keys.OBSERVATION]
-        )
-        transforms.append(
-            ObservationNorm(loc=loc, scale=scale, in_keys=obs_keys, standard_normal=True)
-        )
-        transforms.append(RewardScaling(loc=0.0, scale=reward_scale, standard_normal=True))
-    if history is not None:
-        transforms.append(HistoryWindow(history=history))
-    if guidance_dim is not None:
-        action_dim = base.action_spec.shape[-1]
-        transforms.append(CarryForward(keys.ACTION, keys.PREV_ACTION, shape=(action_dim,)))
-        transforms.append(
-            CarryForward(keys.STATE_DENOISED, keys.PREV_STATE_DENOISED, shape=(guidance_dim,))
-        )
     env = TransformedEnv(base, Compose(*transforms))
     _ = env.observation_spec  # checks noise vectors / masks against the env now, not mid-run
+    # what the agent reads, appended to the same Compose
+    if normalisation is not None:
+        loc, scale, reward_scale = normalisation
+        obs_dim = env.observation_spec[keys.OBSERVATION].shape[-1]
+        if loc.numel() != obs_dim:
+            raise ValueError(
+                f"normalisation: {loc.numel()} obs_loc/obs_scale values for an observation "
+                f"of width {obs_dim} (after masking)"
+            )
+        obs_keys = [keys.OBSERVATION] + ([keys.OBSERVATION_CLEAN] if clean_copies else [])
+        env.append_transform(
+            ObservationNorm(loc=loc, scale=scale, in_keys=obs_keys, standard_normal=True)
+        )
+        env.append_transform(RewardScaling(loc=0.0, scale=reward_scale, standard_normal=True))
+    if history is not None:
+        env.append_transform(HistoryWindow(history=history))
+    if guidance_dim is not None:
+        action_dim = base.action_spec.shape[-1]
+        env.append_transform(CarryForward(keys.ACTION, keys.PREV_ACTION, shape=(action_dim,)))
+        env.append_transform(
+            CarryForward(keys.STATE_DENOISED, keys.PREV_STATE_DENOISED, shape=(guidance_dim,))
+        )
     if seed is not None:
         env.set_seed(seed + worker)
     return env
@@ -163,14 +188,11 @@ def make_env(
     _check_args(pomdp, reward_std, num_envs)
     if pomdp is not None:
         ObservationMask.pomdp(env_id, pomdp)  # fail fast on an env without a preset
-    norm = None
-    if normalisation is not None:
-        obs_loc, obs_scale, reward_scale = normalisation
-        norm = (
-            torch.tensor(obs_loc, dtype=torch.float32),
-            torch.tensor(obs_scale, dtype=torch.float32),
-            float(reward_scale),
-        )
+    if guidance_dim is not None and (
+        isinstance(guidance_dim, bool) or not isinstance(guidance_dim, int) or guidance_dim < 1
+    ):
+        raise ValueError(f"guidance_dim must be an int >= 1 or None, got {guidance_dim!r}")
+    norm = None if normalisation is None else _normalisation(normalisation)
     factory = functools.partial(
         _make_single_env,
         env_id,
