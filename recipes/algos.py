@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import torch
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 from torchrl.data import Bounded
@@ -29,6 +30,26 @@ from torchrl.objectives import CrossQLoss, LossModule, SACLoss, SoftUpdate, TD3L
 from cadiff_torchrl import keys
 
 ALGOS = ("sac", "td3", "crossq")
+
+#: What ``"auto"`` means per algo for ``optim.policy_delay``, ``optim.lr``, ``optim.adam_beta1``
+#: and ``network.critic_hidden`` (None: ``network.hidden``). TD3: TorchRL's TD3 recipe.
+#: CrossQ: Bhatt et al. (2024), with a 1,024-wide critic instead of their 2,048 (this CPU);
+#: at the recipe's SAC settings CrossQ's critic does not fit (docs/recipe.md).
+ALGO_DEFAULTS: dict[str, dict] = {
+    "sac": dict(policy_delay=1, lr=3e-4, adam_beta1=0.9, critic_hidden=None),
+    "td3": dict(policy_delay=2, lr=3e-4, adam_beta1=0.9, critic_hidden=None),
+    "crossq": dict(policy_delay=3, lr=1e-3, adam_beta1=0.5, critic_hidden=1024),
+}
+
+
+def algo_setting(cfg, name: str):
+    """``optim.<name>`` / ``network.<name>`` of ``cfg``, with ``"auto"`` resolved for its algo."""
+    value = cfg.network.critic_hidden if name == "critic_hidden" else cfg.optim[name]
+    if value != "auto":
+        return value
+    default = ALGO_DEFAULTS[cfg.algo][name]
+    return cfg.network.hidden if default is None else default
+
 
 #: TD3's noise, as fractions of the half-range of the actions (Fujimoto et al., 2018: std 0.1
 #: for exploration; 0.2, clipped at 0.5, for target-policy smoothing).
@@ -57,7 +78,12 @@ def make_rl_parts(cfg, *, in_key: str, state_dim: int, action_spec: Bounded) -> 
         )
     else:
         actor = _stochastic_actor(in_key, state_dim, action_dim, action_spec, hidden)
-    qvalue = _critic(in_key, state_dim + action_dim, hidden, batch_renorm=cfg.algo == "crossq")
+    qvalue = _critic(
+        in_key,
+        state_dim + action_dim,
+        algo_setting(cfg, "critic_hidden"),
+        batch_renorm=cfg.algo == "crossq",
+    )
     if cfg.algo == "td3":
         half_range = float((action_spec.space.high - action_spec.space.low).mean()) / 2
         loss: LossModule = TD3Loss(
@@ -106,16 +132,36 @@ def rl_groups(loss: LossModule) -> dict[str, list[nn.Parameter]]:
     return groups
 
 
+class _BatchRenormCritic(nn.Module):
+    """CrossQ's critic: BatchRenorm on the (state, action) input and after each hidden layer."""
+
+    def __init__(self, in_features: int, hidden: int) -> None:
+        super().__init__()
+        self.input_norm = BatchRenorm1d(in_features)
+        self.mlp = MLP(
+            in_features=in_features,
+            num_cells=[hidden, hidden],
+            out_features=1,
+            activation_class=nn.ReLU,
+            norm_class=BatchRenorm1d,
+            norm_kwargs={"num_features": hidden},
+        )
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        return self.mlp(self.input_norm(torch.cat(inputs, -1)))
+
+
 def _critic(in_key: str, in_features: int, hidden: int, *, batch_renorm: bool) -> ValueOperator:
-    """Q(s, a): two ReLU layers; CrossQ's with BatchRenorm after each linear layer."""
-    norm = dict(norm_class=BatchRenorm1d, norm_kwargs={"num_features": hidden})
-    net = MLP(
-        in_features=in_features,
-        num_cells=[hidden, hidden],
-        out_features=1,
-        activation_class=nn.ReLU,
-        **(norm if batch_renorm else {}),
-    )
+    """Q(s, a): two ReLU layers; CrossQ's with BatchRenorm (:class:`_BatchRenormCritic`)."""
+    if batch_renorm:
+        net: nn.Module = _BatchRenormCritic(in_features, hidden)
+    else:
+        net = MLP(
+            in_features=in_features,
+            num_cells=[hidden, hidden],
+            out_features=1,
+            activation_class=nn.ReLU,
+        )
     return ValueOperator(net, in_keys=[in_key, keys.ACTION])
 
 

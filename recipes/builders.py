@@ -202,8 +202,9 @@ def storable(data: TensorDictBase) -> TensorDictBase:
     return data.exclude(*EPHEMERAL_KEYS, *[(keys.NEXT, k) for k in EPHEMERAL_KEYS], *clean)
 
 
-def build_optimizer(agent, lr: float) -> torch.optim.Optimizer:
-    """One Adam over every trainable group (all learning rates are 3e-4 in the paper)."""
+def build_optimizer(agent, lr: float, beta1: float = 0.9) -> torch.optim.Optimizer:
+    """One Adam over every trainable group (all learning rates are 3e-4 in the paper; CrossQ's
+    preset: 1e-3 with ``beta1`` 0.5, ``recipes/algos.py``)."""
     seen: set[int] = set()
     groups = []
     for name, params in agent.module_groups().items():
@@ -211,7 +212,7 @@ def build_optimizer(agent, lr: float) -> torch.optim.Optimizer:
         seen.update(id(p) for p in unique)
         if unique:
             groups.append({"params": unique, "lr": lr, "name": name})
-    return torch.optim.Adam(groups, foreach=True)
+    return torch.optim.Adam(groups, foreach=True, betas=(beta1, 0.999))
 
 
 def build_logger(cfg, exp_name: str, log_dir: str) -> Logger:

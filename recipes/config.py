@@ -62,6 +62,7 @@ class BufferConfig:
 @dataclass
 class NetworkConfig:
     hidden: int = 256  # width of the 2-layer actor and critic MLPs
+    critic_hidden: int | Literal["auto"] = "auto"  # critic width ("auto": hidden; crossq 1024)
     encoder_hidden: int = 64  # GRU width of the encoder zeta
     latent_dim: int = 16  # size of the causal state s_tilde / s_hat
     history: int = 16  # encoder window H (docs/encoder.md: velocity R² 0.95 at noise 0.5)
@@ -100,7 +101,8 @@ class BisimConfig:
 
 @dataclass
 class OptimConfig:
-    lr: float = 3e-4  # policy, value, entropy, ADM and bisimulation (paper: all 3e-4)
+    lr: float | Literal["auto"] = "auto"  # every group ("auto": 3e-4 as the paper; crossq 1e-3)
+    adam_beta1: float | Literal["auto"] = "auto"  # Adam's beta1 ("auto": 0.9; crossq 0.5)
     gamma: float = 0.99
     tau: float = 0.005  # target soft-update rate
     target_entropy: float | Literal["auto"] = "auto"  # "auto": -action_dim (paper prints 0.2)
@@ -232,6 +234,14 @@ def register_configs() -> None:
         cs.store(group="preset", name=name, node=overrides, package="_global_")
 
 
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
 class ConfigError(ValueError):
     """A config field is invalid; the message names the field."""
 
@@ -270,7 +280,6 @@ _MIN_INT = {
 _FLOAT_RANGE = {
     "env.obs_noise": (0.0, math.inf, True, False),
     "env.reward_noise": (0.0, math.inf, True, False),
-    "optim.lr": (0.0, math.inf, False, False),
     "optim.gamma": (0.0, 1.0, False, False),
     "optim.tau": (0.0, 1.0, False, True),
     "optim.utd_ratio": (0.0, math.inf, False, False),
@@ -378,12 +387,16 @@ def validate(cfg: Any) -> None:
         check_bisimulation_weights(cfg.bisim.c_r, cfg.bisim.c_s, cfg.optim.gamma)
     except ValueError as err:
         raise ConfigError(f"bisim.c_r/c_s: {err}") from None
-    delay = cfg.optim.policy_delay
-    _require(
-        delay == "auto" or (isinstance(delay, int) and not isinstance(delay, bool) and delay >= 1),
-        "optim.policy_delay",
-        f"expected 'auto' or an int >= 1, got {delay!r}",
-    )
+    for name, ok, expected in (
+        ("optim.policy_delay", lambda v: _is_int(v) and v >= 1, "an int >= 1"),
+        ("network.critic_hidden", lambda v: _is_int(v) and v >= 1, "an int >= 1"),
+        ("optim.lr", lambda v: _is_number(v) and 0 < v < math.inf, "a number > 0"),
+        ("optim.adam_beta1", lambda v: _is_number(v) and 0 <= v < 1, "a number in [0, 1)"),
+    ):
+        value = get(name)
+        _require(
+            value == "auto" or ok(value), name, f"expected 'auto' or {expected}, got {value!r}"
+        )
     target = cfg.optim.target_entropy
     _require(
         target == "auto" or isinstance(target, int | float),

@@ -34,6 +34,7 @@ from tqdm import tqdm
 from cadiff_torchrl import keys
 from recipes import checkpoint
 from recipes.agent import Agent
+from recipes.algos import algo_setting
 from recipes.builders import (
     EnvStats,
     build_collector,
@@ -77,7 +78,9 @@ class Trainer:
             self.stats = fit_env_stats(cfg, derive_seed(cfg.seed, "normalisation"))
         self.agent = Agent(cfg, self.stats)
         self.agent.to(cfg.device)
-        self.optimizer = build_optimizer(self.agent, cfg.optim.lr)
+        self.optimizer = build_optimizer(
+            self.agent, algo_setting(cfg, "lr"), algo_setting(cfg, "adam_beta1")
+        )
         self.buffer = build_replay_buffer(cfg)
         self.loss_fn = torch.compile(self.agent.losses) if cfg.compile else self.agent.losses
         self.identity = {
@@ -94,9 +97,7 @@ class Trainer:
             "history": int(cfg.network.history),
         }
         # TD3 updates the actor and the targets every 2nd update, CrossQ its actor every 3rd
-        self.policy_delay = cfg.optim.policy_delay
-        if self.policy_delay == "auto":
-            self.policy_delay = {"td3": 2, "crossq": 3}.get(cfg.algo, 1)
+        self.policy_delay = algo_setting(cfg, "policy_delay")
         self.frames = self.updates = self.segment = 0
         self.update_credit = 0.0
         self.last_eval_frame = 0

@@ -41,6 +41,10 @@ from recipes.variants import components
         ("adm.sampling_steps=0", "adm.sampling_steps"),
         ("device=cuda", "device"),
         ("adm.reward_delta=-3", "adm.reward_delta"),
+        ("optim.lr=-1", "optim.lr"),
+        ("optim.adam_beta1=1.0", "optim.adam_beta1"),
+        ("network.critic_hidden=0", "network.critic_hidden"),
+        ("optim.policy_delay=0", "optim.policy_delay"),
     ],
 )
 def test_bad_config_fails_before_training_naming_the_field(tmp_path, override, field):
@@ -313,3 +317,20 @@ def test_td3_noises_are_fractions_of_the_action_half_range(tmp_path):
     assert float(noise.sigma) == pytest.approx(0.2)
     assert agent.rl_loss.policy_noise == pytest.approx(0.4)
     assert agent.rl_loss.noise_clip == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize(
+    ("algo", "width", "lr", "beta1", "delay"),
+    [("sac", 32, 3e-4, 0.9, 1), ("td3", 32, 3e-4, 0.9, 2), ("crossq", 1024, 1e-3, 0.5, 3)],
+)
+def test_auto_settings_per_algo(tmp_path, algo, width, lr, beta1, delay):
+    """'auto' gives SAC and TD3 the recipe's settings and CrossQ its paper's (1,024-wide
+    critic with BatchRenorm on its input, lr 1e-3, Adam beta1 0.5, actor every 3rd update)."""
+    trainer = Trainer(tiny(tmp_path, "sac", f"algo={algo}"))  # tiny: network.hidden=32
+    qnet = trainer.agent.rl_loss.qvalue_network.module
+    first = next(m for m in qnet.modules() if isinstance(m, torch.nn.Linear))
+    assert first.out_features == width
+    assert any(type(m).__name__ == "BatchRenorm1d" for m in qnet.modules()) == (algo == "crossq")
+    group = trainer.optimizer.param_groups[0]
+    assert group["lr"] == lr and group["betas"] == (beta1, 0.999)
+    assert trainer.policy_delay == delay
