@@ -33,7 +33,7 @@ from torch import nn
 from torchrl.objectives import LossModule
 
 from cadiff_torchrl import keys
-from cadiff_torchrl._utils import frozen_parameters
+from cadiff_torchrl._utils import check_positive_int, frozen_parameters
 from cadiff_torchrl.modules.denoiser import AsyncDiffusionDenoiser
 from cadiff_torchrl.modules.encoder import WindowGRUEncoder
 from cadiff_torchrl.modules.latent_noise import LatentNoiseEstimator
@@ -135,13 +135,9 @@ class CaDiffFrontEnd(nn.Module):
         super().__init__()
         if zeta_grad not in ZETA_GRAD:
             raise ValueError(f"zeta_grad must be one of {ZETA_GRAD}, got {zeta_grad!r}")
-        for name, value in (
-            ("num_samples", num_samples),
-            ("generation_steps", generation_steps),
-            ("noise_every", noise_every),
-        ):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+        check_positive_int("num_samples", num_samples)
+        check_positive_int("generation_steps", generation_steps)
+        check_positive_int("noise_every", noise_every)
         if not 0.0 < target_tau <= 1.0:
             raise ValueError(f"target_tau must be in (0, 1], got {target_tau!r}")
         if not whiten_reg > 0.0:

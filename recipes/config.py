@@ -178,6 +178,19 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+def _literal_values(hint) -> tuple | None:
+    """The allowed values of a ``Literal[...]`` hint (``None`` last for ``... | None``), or
+    None when ``hint`` is not one (``int | Literal["auto"]`` is not)."""
+    if typing.get_origin(hint) is Literal:
+        return typing.get_args(hint)
+    args = typing.get_args(hint)
+    is_union = typing.get_origin(hint) in (typing.Union, types.UnionType)
+    if not is_union or not all(typing.get_origin(a) is Literal or a is type(None) for a in args):
+        return None
+    values = tuple(v for a in args if a is not type(None) for v in typing.get_args(a))
+    return (*values, None) if type(None) in args else values
+
+
 @functools.cache
 def _schema(cls: type) -> type:
     """``cls`` as OmegaConf can type-check it: OmegaConf 2.3 rejects ``Literal``, so a
@@ -191,16 +204,11 @@ def _schema(cls: type) -> type:
             sub = _schema(hint)
             fields.append((f.name, sub, field(default_factory=sub)))
             continue
-        args = typing.get_args(hint)
-        literal = typing.get_origin(hint) is Literal
-        if typing.get_origin(hint) in (typing.Union, types.UnionType) and any(
-            typing.get_origin(a) is Literal for a in args
-        ):
-            plain = [a for a in args if a is not type(None)]
-            literal = len(plain) == 1 and typing.get_origin(plain[0]) is Literal
-            hint = (str | None) if literal else Any
-        elif literal:
-            hint = str
+        values = _literal_values(hint)
+        if values is not None:
+            hint = (str | None) if None in values else str
+        elif any(typing.get_origin(a) is Literal for a in typing.get_args(hint)):
+            hint = Any  # e.g. int | Literal["auto"]: validate checks it
         fields.append((f.name, hint, f))
     return dataclasses.make_dataclass(cls.__name__, fields)
 
@@ -216,13 +224,8 @@ def choices(cls: type = Config, prefix: str = "") -> dict[str, tuple]:
     for name, hint in typing.get_type_hints(cls).items():
         if dataclasses.is_dataclass(hint):
             out.update(choices(hint, f"{prefix}{name}."))
-            continue
-        args = typing.get_args(hint)
-        if typing.get_origin(hint) is Literal:
-            out[prefix + name] = args
-        elif all(typing.get_origin(a) is Literal or a is type(None) for a in args) and args:
-            lits = [v for a in args if a is not type(None) for v in typing.get_args(a)]
-            out[prefix + name] = (*lits, None) if type(None) in args else tuple(lits)
+        elif (values := _literal_values(hint)) is not None:
+            out[prefix + name] = values
     return out
 
 

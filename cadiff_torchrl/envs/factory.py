@@ -21,6 +21,7 @@ from torchrl.envs import (
 )
 
 from cadiff_torchrl import keys
+from cadiff_torchrl._utils import check_positive_int
 from cadiff_torchrl.envs.carry import CarryForward
 from cadiff_torchrl.envs.history import HistoryWindow
 from cadiff_torchrl.envs.transforms import (
@@ -56,8 +57,7 @@ def _check_args(pomdp: str | None, reward_noise: torch.Tensor, num_envs: int) ->
         raise ValueError(f"pomdp must be one of {_POMDP_KINDS}, got {pomdp!r}")
     if reward_noise.numel() != 1:
         raise ValueError(f"reward_noise must be a scalar, got {reward_noise.tolist()}")
-    if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
-        raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
+    check_positive_int("num_envs", num_envs)
 
 
 def _normalisation(value) -> tuple[torch.Tensor, torch.Tensor, float]:
@@ -112,11 +112,11 @@ def _make_single_env(
     reward_keys = [keys.REWARD, keys.REWARD_CLEAN] if clean_copies else [keys.REWARD]
     transforms += [RewardSum(in_keys=reward_keys), StepCounter()]
     env = TransformedEnv(base, Compose(*transforms))
-    _ = env.observation_spec  # checks noise vectors / masks against the env now, not mid-run
+    # reading the spec checks noise vectors / masks against the env now, not mid-run
+    obs_dim = env.observation_spec[keys.OBSERVATION].shape[-1]
     # what the agent reads, appended to the same Compose
     if normalisation is not None:
         loc, scale, reward_scale = normalisation
-        obs_dim = env.observation_spec[keys.OBSERVATION].shape[-1]
         if loc.numel() != obs_dim:
             raise ValueError(
                 f"normalisation: {loc.numel()} obs_loc/obs_scale values for an observation "

@@ -23,6 +23,7 @@ from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.transforms import Transform
 
 from cadiff_torchrl import keys
+from cadiff_torchrl._utils import check_positive_int
 
 __all__ = [
     "DEFAULT_HISTORY",
@@ -42,11 +43,6 @@ DEFAULT_HISTORY = 16
 def history_row_dim(obs_dim: int, action_dim: int) -> int:
     """Width of one window row: ``obs_dim + action_dim + 1`` (the validity flag)."""
     return obs_dim + action_dim + 1
-
-
-def _check_history(history: int) -> None:
-    if isinstance(history, bool) or not isinstance(history, int) or history < 1:
-        raise ValueError(f"history must be an int >= 1, got {history!r}")
 
 
 def _row(obs: torch.Tensor, prev_action: torch.Tensor) -> torch.Tensor:
@@ -86,7 +82,7 @@ class HistoryWindow(Transform):
         action_key: NestedKey = keys.ACTION,
         out_key: NestedKey = keys.HISTORY,
     ) -> None:
-        _check_history(history)
+        check_positive_int("history", history)
         if keys.is_clean_key(observation_key):
             raise ValueError(f"observation_key must not be a clean key, got {observation_key!r}")
         super().__init__(in_keys=[observation_key, action_key], out_keys=[out_key])
@@ -177,7 +173,7 @@ def history_from_trajectory(
     Returns:
         ``(*batch, T, H, obs_dim + action_dim + 1)``: the window at each ``t``.
     """
-    _check_history(history)
+    check_positive_int("history", history)
     if is_init.shape == (*observation.shape[:-1], 1):
         is_init = is_init.squeeze(-1)
     if observation.shape[:-1] != action.shape[:-1] or is_init.shape != observation.shape[:-1]:

@@ -19,7 +19,7 @@ from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 
 from cadiff_torchrl import keys
-from cadiff_torchrl._utils import check_finite
+from cadiff_torchrl._utils import check_finite, check_positive_int
 from cadiff_torchrl.envs.history import history_row_dim
 
 __all__ = [
@@ -27,11 +27,6 @@ __all__ = [
     "encode_transitions",
     "make_encoder",
 ]
-
-
-def _check_positive_int(name: str, value: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be an int >= 1, got {value!r}")
 
 
 class WindowGRUEncoder(nn.Module):
@@ -73,7 +68,7 @@ class WindowGRUEncoder(nn.Module):
             ("latent_dim", latent_dim),
             ("num_layers", num_layers),
         ):
-            _check_positive_int(name, value)
+            check_positive_int(name, value)
         if latent_dim < 2:
             raise ValueError(
                 f"latent_dim must be >= 2 for a layer-normalised head, got {latent_dim}"

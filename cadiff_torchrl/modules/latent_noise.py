@@ -20,6 +20,8 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor, nn
 
+from cadiff_torchrl._utils import check_positive_int
+
 __all__ = ["LatentNoiseEstimator", "latent_noise_response"]
 
 
@@ -88,10 +90,8 @@ class LatentNoiseEstimator(nn.Module):
             raise ValueError(f"obs_noise_std must be finite and >= 0, got {obs_noise_std!r}")
         if not 0.0 < float(momentum) <= 1.0:
             raise ValueError(f"momentum must be in (0, 1], got {momentum!r}")
-        if isinstance(max_rows, bool) or not isinstance(max_rows, int) or max_rows < 1:
-            raise ValueError(f"max_rows must be an int >= 1, got {max_rows!r}")
-        if isinstance(latent_dim, bool) or not isinstance(latent_dim, int) or latent_dim < 1:
-            raise ValueError(f"latent_dim must be an int >= 1, got {latent_dim!r}")
+        check_positive_int("max_rows", max_rows)
+        check_positive_int("latent_dim", latent_dim)
         self.register_buffer("obs_noise_std", std, persistent=False)
         self.register_buffer("noise_cov", torch.zeros(latent_dim, latent_dim))
         self.register_buffer("num_updates", torch.zeros((), dtype=torch.long))
