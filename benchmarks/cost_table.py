@@ -15,8 +15,9 @@ Sections (all from this run, on this machine; ratios are to ``sac``, the recipe'
   ``variant@td3`` / ``variant@crossq`` rows run the variant on TorchRL's ``TD3Loss`` /
   ``CrossQLoss`` (TD3's update times include its actor step every other update);
 * acting latency per env step (policy + env step, batch 1) per variant;
-* the cost targets (update ≤ 2x sac, acting ≤ 3x, theta + phi + zeta GFLOPs), each with the
-  measured value and met / missed.
+* replay bytes per stored transition per variant;
+* the cost targets (update ≤ 2x sac, acting ≤ 1.5x, replay bytes ≤ 1.5x, theta + phi + zeta
+  GFLOPs), each with the measured value and met / missed.
 
 Writes ``<out>.json`` and ``<out>_modules.csv`` / ``<out>_updates.csv`` and prints the
 tables as Markdown (what the README holds); ``--show <out>.json`` reprints a saved run.
@@ -40,6 +41,7 @@ from kit import ModuleFlops, losses_backward, median_ms
 from torch.profiler import profile
 
 from cadiff_torchrl import keys
+from recipes.builders import sample
 from recipes.sac_cadiff import Trainer
 
 PAPER_BATCH = 64
@@ -110,13 +112,13 @@ def update_flops(trainer: Trainer, batch_size: int) -> tuple[float, dict[str, fl
 def module_call_ms(trainer: Trainer, name: str, n: int, device: str) -> float:
     """Forward + backward of one call of a module on a batch of ``--batch`` rows."""
     agent, cfg = trainer.agent, trainer.cfg
-    batch = trainer.buffer.sample().to(cfg.device)
-    rows, d_s, d_a = batch.shape[0], agent.state_dim, agent.action_dim
+    batch = sample(trainer.buffer).to(cfg.device)  # transitions, or the encoder's blocks
+    rows, d_s, d_a = cfg.buffer.batch_size, agent.state_dim, agent.action_dim
     dev = cfg.device
 
     def run():
-        if name == "zeta":
-            out = agent.encoder(batch.select(keys.HISTORY))[keys.LATENT]
+        if name == "zeta":  # s_tilde_t (with its graph) and s_tilde_{t+1}, as an update runs
+            out = agent.frontend.encode(batch)[1]
         elif name in ("theta", "phi"):
             den = getattr(agent, name)
             x = torch.randn(rows, den.network.x_dim, device=dev, requires_grad=True)
@@ -141,6 +143,12 @@ def module_call_ms(trainer: Trainer, name: str, n: int, device: str) -> float:
     return ms
 
 
+def replay_bytes(trainer: Trainer) -> int:
+    """Bytes the replay buffer stores per transition (one stored step is one transition)."""
+    rows = sample(trainer.buffer).reshape(-1).exclude("index")  # the sampler's, not stored
+    return sum(t[0].numel() * t.element_size() for t in rows.values(True, True))
+
+
 def parameter_counts(trainer: Trainer) -> dict[str, int]:
     groups = trainer.agent.module_groups()
     names = {"zeta": "encoder", "theta": "theta", "phi": "phi", "actor": "actor"}
@@ -156,8 +164,7 @@ def run_header(args, cfg) -> dict[str, object]:
         batch=args.batch,
         **{
             "actor/critic hidden": cfg.network.hidden,
-            "encoder": f"GRU {cfg.network.encoder_hidden}, window {cfg.network.history}, "
-            f"latent {cfg.network.latent_dim}",
+            "encoder": _encoder_line(cfg),
             "ADM": f"{cfg.adm.network} hidden {cfg.adm.hidden}, K {cfg.adm.num_steps}, "
             f"delta {cfg.adm.delta}, sampler {cfg.adm.sampler} "
             f"({cfg.adm.sampling_steps} DDIM steps if ddim), "
@@ -170,6 +177,15 @@ def run_header(args, cfg) -> dict[str, object]:
     )
 
 
+def _encoder_line(cfg) -> str:
+    net, buf = cfg.network, cfg.buffer
+    if net.encoder == "recurrent":
+        how = f"carried; replayed blocks of {buf.burn_in} burn-in + {buf.block_targets} rows"
+    else:
+        how = f"window {net.history}"
+    return f"GRU {net.encoder_hidden} ({how}), latent {net.latent_dim}"
+
+
 def targets(updates: dict, modules: dict, batch: int) -> list[dict]:
     cad, sac = updates.get("cadiff"), updates.get("sac")
     if cad is None or sac is None:
@@ -177,7 +193,8 @@ def targets(updates: dict, modules: dict, batch: int) -> list[dict]:
     extra = sum(modules[m]["gflops_paper_batch"] for m in ("theta", "phi", "zeta"))
     rows = [
         (f"cadiff update / sac (batch {batch})", cad["update_ms"] / sac["update_ms"], 2.0),
-        ("cadiff acting / sac (batch 1)", cad["act_ms"] / sac["act_ms"], 3.0),
+        ("cadiff acting / sac (batch 1)", cad["act_ms"] / sac["act_ms"], 1.5),
+        ("cadiff replay bytes / sac", cad["replay_bytes"] / sac["replay_bytes"], 1.5),
         (f"theta + phi + zeta GFLOPs per update (batch {PAPER_BATCH})", extra, 1.4),
     ]
     return [{"target": n, "measured": v, "bound": b, "met": v <= b} for n, v, b in rows]
@@ -201,16 +218,18 @@ def markdown(result: dict) -> str:
         )
     lines += [
         "",
-        "| variant | update ms | x sac | GFLOPs | peak MB | act+step ms | x sac |",
-        "|---|---|---|---|---|---|---|",
+        "| variant | update ms | x sac | GFLOPs | peak MB | act+step ms | x sac "
+        "| replay B / transition | x sac |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     sac = result["updates"].get("sac")
     for name, u in result["updates"].items():
         ru = f"{u['update_ms'] / sac['update_ms']:.2f}" if sac else "-"
         ra = f"{u['act_ms'] / sac['act_ms']:.2f}" if sac else "-"
+        rb = f"{u['replay_bytes'] / sac['replay_bytes']:.2f}" if sac else "-"
         lines.append(
             f"| {name} | {u['update_ms']:.1f} | {ru} | {u['gflops']:.3f} | "
-            f"{u['peak_mb']:.1f} | {u['act_ms']:.2f} | {ra} |"
+            f"{u['peak_mb']:.1f} | {u['act_ms']:.2f} | {ra} | {u['replay_bytes']} | {rb} |"
         )
     lines += ["", "| target | measured | bound | |", "|---|---|---|---|"]
     for t in result["targets"]:
@@ -284,6 +303,7 @@ def main() -> None:
         for v, t in trainers.items():
             updates[v]["gflops"] = flops[v][0]
             updates[v]["peak_mb"] = peak_memory_mb(t, args.device)
+            updates[v]["replay_bytes"] = replay_bytes(t)
         modules: dict[str, dict] = {}
         if "cadiff" in trainers:
             cad = trainers["cadiff"]

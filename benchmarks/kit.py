@@ -234,7 +234,7 @@ def recipe_trainer(
     """
     if str(ROOT) not in sys.path:
         sys.path.insert(0, str(ROOT))
-    from recipes.builders import build_env, storable
+    from recipes.builders import build_env
     from recipes.sac_cadiff import Trainer, make_config
 
     name, _, algo = variant.partition("@")
@@ -256,7 +256,7 @@ def recipe_trainer(
     env = build_env(cfg, trainer.stats, seed=0)
     with torch.no_grad():
         data = env.rollout(max(600, 2 * batch), trainer.agent.policy(), break_when_any_done=False)
-    trainer.buffer.extend(storable(data))
+    trainer.store(data)
     trainer.env = env
     return trainer
 
@@ -264,7 +264,9 @@ def recipe_trainer(
 def losses_backward(trainer, batch_size: int | None = None) -> None:
     """The update's forward and backward on one sampled batch (``Agent.backward``, as the
     update runs it); gradients discarded."""
-    batch = trainer.buffer.sample(batch_size).to(trainer.cfg.device)
+    from recipes.builders import sample
+
+    batch = sample(trainer.buffer, batch_size).to(trainer.cfg.device)
     losses = trainer.agent.losses(batch)
     names = [k for k in losses.keys() if k.startswith("loss_")]  # noqa: SIM118
     trainer.agent.backward(losses, trainer.agent.loss_weights(names))

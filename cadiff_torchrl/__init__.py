@@ -45,6 +45,7 @@ from cadiff_torchrl.metrics.wasserstein import (
 from cadiff_torchrl.modules.denoiser import AsyncDiffusionDenoiser
 from cadiff_torchrl.modules.encoder import WindowGRUEncoder, encode_transitions, make_encoder
 from cadiff_torchrl.modules.latent_noise import LatentNoiseEstimator, latent_noise_response
+from cadiff_torchrl.modules.recurrent_encoder import RecurrentGRUEncoder, make_recurrent_encoder
 from cadiff_torchrl.modules.score_networks import ResidualMLPScoreNet, UNet1DScoreNet
 
 # --- objectives: the ADM loss and the bisimulation losses ---
@@ -55,6 +56,7 @@ from cadiff_torchrl.objectives.bisimulation import (
     conditional_samples,
 )
 from cadiff_torchrl.objectives.dbc import DBCBisimulationLoss, GaussianTransitionModel
+from cadiff_torchrl.replay import BlockSampler
 
 __all__ = [
     "DEFAULT_HISTORY",
@@ -62,6 +64,7 @@ __all__ = [
     "ADMLoss",
     "AsyncDiffusionDenoiser",
     "BisimulationLoss",
+    "BlockSampler",
     "CarryForward",
     "CleanCopy",
     "DBCBisimulationLoss",
@@ -73,6 +76,7 @@ __all__ = [
     "ObservationDropout",
     "ObservationMask",
     "PairwiseBisimulationLoss",
+    "RecurrentGRUEncoder",
     "ResidualMLPScoreNet",
     "UNet1DScoreNet",
     "UniformNoise",
@@ -93,6 +97,7 @@ __all__ = [
     "latent_noise_response",
     "make_encoder",
     "make_env",
+    "make_recurrent_encoder",
     "next_history",
     "point_mass_w2",
     "policy_evaluation",

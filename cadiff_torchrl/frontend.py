@@ -37,6 +37,7 @@ from cadiff_torchrl._utils import check_positive_int, frozen_parameters
 from cadiff_torchrl.modules.denoiser import AsyncDiffusionDenoiser
 from cadiff_torchrl.modules.encoder import WindowGRUEncoder
 from cadiff_torchrl.modules.latent_noise import LatentNoiseEstimator
+from cadiff_torchrl.modules.recurrent_encoder import RecurrentGRUEncoder, encode_blocks
 from cadiff_torchrl.objectives.adm import ADMLoss
 from cadiff_torchrl.objectives.bisimulation import (
     BisimulationLoss,
@@ -109,6 +110,9 @@ class CaDiffFrontEnd(nn.Module):
         noise_every: updates between two latent-noise estimates.
         whiten_reg: ridge of the whitening from the noise estimate.
         target_tau: soft-update rate of the pairwise form's target encoder.
+        burn_in: with a recurrent encoder (:func:`make_recurrent_encoder`), the context rows
+            at the start of each replayed block (``BlockSampler``): the batch is ``(N, T)``
+            blocks and the losses train on ``[:, burn_in:]``.
 
     Raises:
         ValueError: on an unknown ``zeta_grad``, a bisimulation loss without an encoder,
@@ -131,6 +135,7 @@ class CaDiffFrontEnd(nn.Module):
         noise_every: int = 10,
         whiten_reg: float = 0.1,
         target_tau: float = 0.005,
+        burn_in: int = 0,
     ) -> None:
         super().__init__()
         if zeta_grad not in ZETA_GRAD:
@@ -152,6 +157,9 @@ class CaDiffFrontEnd(nn.Module):
         self.zeta_grad = zeta_grad
         self.num_samples, self.generation_steps = num_samples, generation_steps
         self.noise_every, self.whiten_reg, self.target_tau = noise_every, whiten_reg, target_tau
+        if isinstance(burn_in, bool) or not isinstance(burn_in, int) or burn_in < 0:
+            raise ValueError(f"burn_in must be an int >= 0, got {burn_in!r}")
+        self.burn_in = burn_in
         stages = [m for m in (encoder, theta) if m is not None]
         self.acting = TensorDictSequential(*stages) if stages else None
         self.encoder_target: TensorDictModuleBase | None = None
@@ -188,8 +196,13 @@ class CaDiffFrontEnd(nn.Module):
         if self.noise_estimator is None or updates % self.noise_every:
             return
         assert self.encoder is not None and self.theta is not None
-        net = cast(WindowGRUEncoder, self.encoder.module)
-        std = self.noise_estimator.update(net, batch.get(keys.HISTORY), obs_dim=net.obs_dim)
+        net = self.encoder.module
+        if isinstance(net, RecurrentGRUEncoder):
+            std = self.noise_estimator.fold(self._recurrent_noise_response(net, batch))
+        else:
+            net = cast(WindowGRUEncoder, net)
+            window = batch.get(keys.HISTORY)
+            std = self.noise_estimator.update(net, window, obs_dim=net.obs_dim)
         if self.theta.whitened:
             w, w_inv, std = self.noise_estimator.whitening(self.whiten_reg)
             self.theta.set_whitening(w, w_inv)
@@ -218,17 +231,18 @@ class CaDiffFrontEnd(nn.Module):
         groups) and detached diagnostics.
         """
         out: dict[str, torch.Tensor] = {}
-        nxt, action = batch.get(keys.NEXT), batch.get(keys.ACTION)
-        # 1. causal states: the acting module on the root (graph to zeta) and on "next"
-        td_t = self._causal(batch)
+        # 1. causal states: zeta on o_t (graph) and o_{t+1}, then theta (graph to zeta)
+        blocks = batch
+        batch, td_t, s_tilde_next = self.causal_states(blocks)
         s_tilde_t = td_t.get(keys.LATENT) if self.encoder is not None else None
+        nxt, action = batch.get(keys.NEXT), batch.get(keys.ACTION)
         s_hat_t = td_t.get(self.out_key)
-        next_in = nxt.select(*self._causal_in_keys())
+        next_in = self._state_inputs(nxt, s_tilde_next, guidance=False)
         if self.theta is not None:
             next_in.set(keys.PREV_STATE_DENOISED, s_hat_t.detach())
             next_in.set(keys.PREV_ACTION, action)
         with torch.no_grad():
-            td_next = self._causal(next_in)
+            td_next = self._denoise_state(next_in)
         # 2. the critic's reward: phi(r_{t+1} | s_hat_t, a_t)
         reward = nxt.get(keys.REWARD)
         r_hat = reward
@@ -250,7 +264,11 @@ class CaDiffFrontEnd(nn.Module):
         if self.bisim_loss is not None:
             assert s_tilde_t is not None
             zeta_t = s_tilde_t if self.zeta_grad != "critic" else s_tilde_t.detach()
-            out.update(self._bisim(batch, td_next, s_hat_t.detach(), zeta_t, r_hat))
+            s_bar = None  # the pairwise form's target encoding of o_t
+            if self.encoder_target is not None:
+                with torch.no_grad():
+                    s_bar = self.encode(blocks, self.encoder_target, with_next=False)[1]
+            out.update(self._bisim(batch, td_next, s_hat_t.detach(), zeta_t, r_hat, s_bar))
         # 5. what the RL loss reads (the critic's graph to zeta unless zeta_grad=bisim)
         rl_state = s_hat_t if self.zeta_grad != "bisim" else s_hat_t.detach()
         rl_batch = _td(
@@ -273,29 +291,107 @@ class CaDiffFrontEnd(nn.Module):
         out.update(self._denoising_diagnostics(td_t, reward, r_hat))
         return rl_batch, TensorDict(out, batch_size=[])
 
-    def _causal_in_keys(self) -> list:
-        return list(self.acting.in_keys) if self.acting is not None else [keys.OBSERVATION]
+    def causal_states(
+        self, batch: TensorDictBase
+    ) -> tuple[TensorDictBase, TensorDictBase, torch.Tensor | None]:
+        """The update's causal states at the root: ``(transitions, td_t, s_tilde_{t+1})``.
 
-    def _causal(self, td: TensorDictBase) -> TensorDictBase:
-        """encoder ▸ theta on ``td``'s inputs (theta's weights frozen: the critic shapes zeta
-        through theta's chain, never theta itself); a new tensordict."""
-        inputs = td.select(*self._causal_in_keys())
-        if self.acting is None:
+        ``transitions`` are the batch's trained rows (a recurrent encoder's blocks without
+        their burn-in, flattened); ``td_t`` holds ``s_tilde_t`` (graph to zeta) and, with
+        theta, ``s_hat_t`` guided by the stored acting-time ``(s_hat_{t-1}, a_{t-1})``: the
+        function acting applied (docs/method.md §4).
+        """
+        batch, s_tilde_t, s_tilde_next = self.encode(batch)
+        td_t = self._denoise_state(self._state_inputs(batch, s_tilde_t, guidance=True))
+        return batch, td_t, s_tilde_next
+
+    def encode(
+        self,
+        batch: TensorDictBase,
+        encoder: TensorDictModuleBase | None = None,
+        with_next: bool = True,
+    ) -> tuple[TensorDictBase, torch.Tensor | None, torch.Tensor | None]:
+        """``(transitions, s_tilde_t, s_tilde_{t+1})``: zeta on ``o_t`` (graph to zeta) and
+        ``o_{t+1}`` (no graph; None unless ``with_next``); ``encoder`` defaults to zeta.
+
+        A window encoder reads each transition's stored windows. A recurrent encoder reads
+        ``(N, T)`` blocks: one GRU pass over each block gives ``h_t`` of its rows
+        ``[:, burn_in:]`` (the transitions returned, flattened), and one more step on
+        ``("next", observation)`` gives ``s_tilde_{t+1}``.
+        """
+        encoder = self.encoder if encoder is None else encoder
+        if encoder is None:
+            return batch, None, None
+        net = encoder.module
+        if not isinstance(net, RecurrentGRUEncoder):
+            s_t = encoder(batch.select(*encoder.in_keys)).get(keys.LATENT)
+            if not with_next:
+                return batch, s_t, None
+            with torch.no_grad():
+                s_next = encoder(batch.get(keys.NEXT).select(*encoder.in_keys)).get(keys.LATENT)
+            return batch, s_t, s_next
+        if batch.ndim != 2 or batch.shape[1] <= self.burn_in:
+            raise ValueError(
+                f"a recurrent encoder reads (N, T) blocks of consecutive steps with "
+                f"T > burn_in={self.burn_in} (BlockSampler: sample.reshape(-1, block_len)), "
+                f"got batch_size {list(batch.batch_size)}"
+            )
+        s_t, h_t = encode_blocks(net, batch, self.burn_in)
+        rows = batch[:, self.burn_in :].reshape(-1)
+        s_t, h_t = s_t.reshape(rows.numel(), -1), h_t.reshape(rows.numel(), -1)
+        if not with_next:
+            return rows, s_t, None
+        with torch.no_grad():
+            s_next, _ = net(rows.get((keys.NEXT, keys.OBSERVATION)), rows.get(keys.ACTION), h_t)
+        return rows, s_t, s_next
+
+    def _recurrent_noise_response(
+        self, net: RecurrentGRUEncoder, blocks: TensorDictBase
+    ) -> torch.Tensor:
+        """zeta's response on the target rows to one draw of the observation noise added to
+        every row of the blocks (the recurrent form of ``latent_noise_response``)."""
+        assert self.noise_estimator is not None
+        obs = blocks.get(keys.OBSERVATION)
+        std = self.noise_estimator.obs_noise_std.to(obs)
+        bumped = blocks.clone(False).set(keys.OBSERVATION, obs + std * torch.randn_like(obs))
+        return (
+            encode_blocks(net, bumped, self.burn_in)[0]
+            - encode_blocks(net, blocks, self.burn_in)[0]
+        )
+
+    def _state_inputs(
+        self, td: TensorDictBase, latent: torch.Tensor | None, *, guidance: bool
+    ) -> TensorDict:
+        """theta's input (or the RL state without theta) at the root or ``"next"`` of the
+        transitions ``td``: the latent (else the observation), and with ``guidance`` the
+        stored ADM guidance."""
+        if latent is not None:
+            entries = {keys.LATENT: latent}
+        else:
+            entries = {keys.OBSERVATION: td.get(keys.OBSERVATION)}
+        if guidance and self.theta is not None:
+            entries.update({k: td.get(k) for k in self.theta.in_keys[1:]})
+        return _td(entries, td)
+
+    def _denoise_state(self, inputs: TensorDict) -> TensorDictBase:
+        """theta on ``inputs`` (its weights frozen: the critic shapes zeta through theta's
+        chain, never theta itself)."""
+        if self.theta is None:
             return inputs
-        frozen = frozen_parameters(self.theta.network) if self.theta is not None else nullcontext()
-        with frozen:
-            return self.acting(inputs)
+        with frozen_parameters(self.theta.network):
+            return self.theta(inputs)
 
     def _noise(self, like: torch.Tensor, width: int) -> torch.Tensor:
         m = self.num_samples
         return torch.randn(*like.shape[:-1], m, width, device=like.device, dtype=like.dtype)
 
-    def _bisim(self, batch, td_next, s_hat_t, zeta_t, r_hat) -> dict[str, torch.Tensor]:
+    def _bisim(self, batch, td_next, s_hat_t, zeta_t, r_hat, s_bar) -> dict[str, torch.Tensor]:
         """The bisimulation loss entries and their diagnostics."""
         action, steps = batch.get(keys.ACTION), self.generation_steps
         assert self.bisim_loss is not None and self.encoder is not None
         if isinstance(self.bisim_loss, DBCBisimulationLoss):
-            td = batch.select(*self.bisim_loss.in_keys)
+            tk = self.bisim_loss.tensor_keys
+            td = batch.select(tk.action, tk.next_reward)
             td.set(keys.LATENT, zeta_t)  # DBC reuses both encodings (not run again)
             td.set((keys.NEXT, keys.LATENT), td_next.get(keys.LATENT))
             frozen = (
@@ -309,8 +405,6 @@ class CaDiffFrontEnd(nn.Module):
         noise = self._noise(zeta_t, zeta_t.shape[-1])
         if self.encoder_target is not None:  # the pairwise form
             with torch.no_grad():
-                hist = batch.select(*self.encoder_target.in_keys)
-                s_bar = self.encoder_target(hist).get(keys.LATENT)
                 samples = conditional_samples(
                     self.theta,
                     s_bar,

@@ -29,6 +29,13 @@ REWARD_DENOISED = "reward_denoised"
 PREV_STATE_DENOISED = "prev_state_denoised"
 PREV_ACTION = "prev_action"
 
+#: The recurrent encoder's carried GRU state: ``h_{t-1}`` read at step t (zeros at reset) and
+#: ``h_t`` written by the encoder at step t (carried into t + 1, never stored in replay).
+RECURRENT_STATE = "encoder_state"
+RECURRENT_STATE_OUT = "encoder_state_out"
+#: TorchRL's ``InitTracker`` flag: the first step of an episode.
+IS_INIT = "is_init"
+
 #: Window of the last H (observation, previous action) rows read by the encoder zeta.
 HISTORY = "observation_history"
 

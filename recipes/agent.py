@@ -29,6 +29,7 @@ from cadiff_torchrl import (
     UNet1DScoreNet,
     keys,
     make_encoder,
+    make_recurrent_encoder,
 )
 from cadiff_torchrl.frontend import CaDiffFrontEnd, backward, state_key
 from recipes.algos import make_rl_parts, rl_groups
@@ -55,8 +56,12 @@ class Agent(nn.Module):
         # Built in this order (zeta, theta, phi, actor, critic, DBC's models): it fixes the
         # parameters' initialisation for a seed.
         encoder = None
-        if self.parts.encoder:
-            net = cfg.network
+        net = cfg.network
+        if self.parts.encoder and net.encoder == "recurrent":
+            encoder = make_recurrent_encoder(
+                self.obs_dim, self.action_dim, hidden=net.encoder_hidden, latent_dim=net.latent_dim
+            )
+        elif self.parts.encoder:
             encoder = make_encoder(
                 self.obs_dim, self.action_dim, hidden=net.encoder_hidden, latent_dim=net.latent_dim
             )
@@ -91,6 +96,7 @@ class Agent(nn.Module):
             noise_every=cfg.adm.noise_every,
             whiten_reg=cfg.adm.whiten_reg,
             target_tau=cfg.bisim.target_tau,
+            burn_in=cfg.buffer.burn_in if net.encoder == "recurrent" else 0,
         )
         self._actor_params: list[nn.Parameter] | None = None
 

@@ -19,6 +19,7 @@ from torchrl.envs import EnvBase
 from torchrl.record.loggers import Logger, get_logger
 
 from cadiff_torchrl import keys, make_env
+from cadiff_torchrl.replay import BlockSampler
 from recipes.variants import components
 
 
@@ -88,16 +89,18 @@ def fit_env_stats(cfg, seed: int) -> EnvStats:
 
 def build_env(cfg, stats: EnvStats, *, seed: int) -> EnvBase:
     """The perturbed POMDP of ``cfg.env`` with everything the variant's policy reads:
-    ``make_env``'s one transform stack, normalised by ``stats``, with the history window
-    (an encoder) and the carried ADM guidance (theta). The clean copies are kept and
-    normalised too (evaluation only; no training code reads them, docs/method.md §1)."""
+    ``make_env``'s one transform stack, normalised by ``stats``, with the encoder's input
+    (its carried state, or the history window) and the carried ADM guidance (theta). The
+    clean copies are kept and normalised too (evaluation only; no training code reads them,
+    docs/method.md §1)."""
     parts = components(cfg.variant, cfg.bisim.form)
     return _perturbed_env(
         cfg,
         seed,
         device=cfg.device,
         normalisation=(stats.obs_loc, stats.obs_scale, stats.reward_scale),
-        history=cfg.network.history if parts.encoder else None,
+        history=cfg.network.history if parts.encoder and not recurrent(cfg) else None,
+        recurrent_state=cfg.network.encoder_hidden if recurrent(cfg) else None,
         guidance_dim=state_dim(cfg, stats.obs_dim) if parts.theta is not None else None,
     )
 
@@ -180,26 +183,62 @@ def build_collector(cfg, make_factory, policy, *, seed: int, frames: int, init_r
     return collector
 
 
+def recurrent(cfg) -> bool:
+    """Whether the variant's encoder is the recurrent one (replay of blocks)."""
+    return components(cfg.variant, cfg.bisim.form).encoder and cfg.network.encoder == "recurrent"
+
+
 def build_replay_buffer(cfg) -> TensorDictReplayBuffer:
-    """Uniform replay (``LazyTensorStorage``, or memory-mapped with ``buffer.memmap``)."""
+    """Uniform replay of transitions (``LazyTensorStorage``, or memory-mapped with
+    ``buffer.memmap``); with the recurrent encoder, blocks of consecutive steps
+    (``BlockSampler``) from a ``[time, stream]`` storage, ``buffer.batch_size`` trained rows."""
+    ndim = 2 if recurrent(cfg) else 1
     if cfg.buffer.memmap:
         scratch = cfg.buffer.scratch_dir or tempfile.mkdtemp(prefix="cadiff_rb_")
-        storage = LazyMemmapStorage(cfg.buffer.size, scratch_dir=scratch)
+        storage = LazyMemmapStorage(cfg.buffer.size, scratch_dir=scratch, ndim=ndim)
     else:
-        storage = LazyTensorStorage(cfg.buffer.size)
-    return TensorDictReplayBuffer(storage=storage, batch_size=cfg.buffer.batch_size)
+        storage = LazyTensorStorage(cfg.buffer.size, ndim=ndim)
+    if not recurrent(cfg):
+        return TensorDictReplayBuffer(storage=storage, batch_size=cfg.buffer.batch_size)
+    sampler = BlockSampler(burn_in=cfg.buffer.burn_in, targets=cfg.buffer.block_targets)
+    rows = cfg.buffer.batch_size // sampler.targets * sampler.block_len
+    return TensorDictReplayBuffer(storage=storage, sampler=sampler, batch_size=rows)
+
+
+def sample(buffer: TensorDictReplayBuffer, batch_size: int | None = None) -> TensorDictBase:
+    """One replay batch of ``batch_size`` trained transitions (default: the buffer's):
+    ``[batch_size]`` transitions, or ``[blocks, block_len]`` blocks of which the last
+    ``targets`` rows are trained on."""
+    sampler = buffer.sampler
+    if not isinstance(sampler, BlockSampler):
+        return buffer.sample(batch_size)
+    rows = None if batch_size is None else batch_size // sampler.targets * sampler.block_len
+    return buffer.sample(rows).reshape(-1, sampler.block_len)
 
 
 #: Entries written by the acting policy that the update recomputes: not stored.
 EPHEMERAL_KEYS = (keys.STATE_DENOISED, keys.LATENT, "loc", "scale", "collector")
+#: The recurrent encoder's carried state, and the guidance an update recomputes for "next".
+_RECURRENT_EPHEMERAL = (
+    keys.RECURRENT_STATE,
+    keys.RECURRENT_STATE_OUT,
+    (keys.NEXT, keys.RECURRENT_STATE),
+    (keys.NEXT, keys.PREV_STATE_DENOISED),
+    (keys.NEXT, keys.PREV_ACTION),
+)
 
 
-def storable(data: TensorDictBase) -> TensorDictBase:
-    """Flatten a collector batch to transitions; drop what the update recomputes and the
-    clean copies (evaluation only: no training code may read them, docs/method.md §1)."""
-    data = data.reshape(-1)
+def storable(data: TensorDictBase, *, streams: bool = False) -> TensorDictBase:
+    """A collector batch as the replay buffer stores it: flattened to transitions, or with
+    ``streams`` as ``[stream, time]`` (the recurrent encoder's blocks); without what the
+    update recomputes and the clean copies (evaluation only: no training code may read them,
+    docs/method.md §1)."""
     clean = [k for k in data.keys(True, True) if keys.is_clean_key(k)]
-    return data.exclude(*EPHEMERAL_KEYS, *[(keys.NEXT, k) for k in EPHEMERAL_KEYS], *clean)
+    drop = [*EPHEMERAL_KEYS, *[(keys.NEXT, k) for k in EPHEMERAL_KEYS], *clean]
+    if not streams:
+        return data.reshape(-1).exclude(*drop)
+    data = data if data.ndim == 2 else data.reshape(1, -1)
+    return data.exclude(*drop, *_RECURRENT_EPHEMERAL)
 
 
 def build_optimizer(agent, lr: float, beta1: float = 0.9) -> torch.optim.Optimizer:

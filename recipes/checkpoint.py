@@ -25,6 +25,7 @@ IDENTITY_FIELDS = (
     "reward_noise",
     "delta",
     "history",
+    "encoder",
     "obs_dim",
     "action_dim",
     "state_dim",

@@ -57,6 +57,9 @@ class BufferConfig:
     batch_size: int = 64  # paper: 64
     memmap: bool = False  # memory-mapped storage (for 1e6 transitions on small RAM)
     scratch_dir: str | None = None  # where the memmap lives (None: a temp dir)
+    # recurrent encoder: blocks of burn_in context + block_targets trained rows (docs/encoder.md)
+    burn_in: int = 16
+    block_targets: int = 8  # batch_size must be a multiple
 
 
 @dataclass
@@ -65,7 +68,10 @@ class NetworkConfig:
     critic_hidden: int | Literal["auto"] = "auto"  # critic width ("auto": hidden; crossq 1024)
     encoder_hidden: int = 64  # GRU width of the encoder zeta
     latent_dim: int = 16  # size of the causal state s_tilde / s_hat
-    history: int = 16  # encoder window H (docs/encoder.md: velocity R² 0.95 at noise 0.5)
+    # zeta: a GRU carried over the episode, trained on replayed blocks, or a GRU over a
+    # stored window of `history` steps (docs/encoder.md)
+    encoder: Literal["recurrent", "window"] = "recurrent"
+    history: int = 16  # window encoder's H (docs/encoder.md: velocity R² 0.95 at noise 0.5)
 
 
 @dataclass
@@ -262,6 +268,8 @@ _MIN_INT = {
     "collector.init_random_frames": 0,
     "buffer.batch_size": 1,
     "buffer.size": 1,
+    "buffer.burn_in": 0,
+    "buffer.block_targets": 1,
     "env.norm_frames": 2,
     "network.hidden": 1,
     "network.encoder_hidden": 1,
@@ -380,6 +388,20 @@ def validate(cfg: Any) -> None:
         f"expected 'delta' or an int in [1, adm.num_steps={cfg.adm.num_steps}], got {k0!r}",
     )
     parts = components(cfg.variant, cfg.bisim.form)
+    if parts.encoder and cfg.network.encoder == "recurrent":
+        _require(
+            buf.batch_size % buf.block_targets == 0,
+            "buffer.batch_size",
+            f"must be a multiple of buffer.block_targets={buf.block_targets} (the recurrent "
+            f"encoder trains on blocks), got {buf.batch_size}",
+        )
+        per_stream = first // col.num_workers
+        _require(
+            per_stream >= buf.burn_in + buf.block_targets,
+            "buffer.burn_in",
+            f"burn_in + block_targets = {buf.burn_in + buf.block_targets} steps exceed the "
+            f"{per_stream} steps per stream available at the first update",
+        )
     _require(
         cfg.zeta_grad != "bisim" or (parts.encoder and parts.bisim is not None),
         "zeta_grad",

@@ -18,7 +18,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-from cadiff_torchrl import history_from_trajectory, keys
+from cadiff_torchrl import RecurrentGRUEncoder, history_from_trajectory, keys
 
 
 @torch.no_grad()
@@ -40,10 +40,7 @@ def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: fl
         is_init[0] = True
         s_hat = td.get(agent.policy_key)
         if agent.encoder is not None:
-            window = history_from_trajectory(
-                td.get(keys.OBSERVATION_CLEAN), td.get(keys.ACTION), is_init, history=history
-            )
-            z_clean = agent.encoder.module(window)
+            z_clean = _clean_latents(agent.encoder.module, td, is_init, history)
             s_tilde = td.get(keys.LATENT)
             add("tilde", (s_tilde - z_clean).pow(2).sum())
             add("hat", (s_hat - z_clean).pow(2).sum())
@@ -73,6 +70,15 @@ def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: fl
     if "r" in sums:
         out["reward_mse_ratio"] = sums["r_hat"] / max(sums["r"], 1e-12)
     return out
+
+
+def _clean_latents(net, td: TensorDictBase, is_init: torch.Tensor, history: int) -> torch.Tensor:
+    """zeta on the episode's clean observations (and its actions), as acting applies it."""
+    clean = td.get(keys.OBSERVATION_CLEAN)
+    if isinstance(net, RecurrentGRUEncoder):
+        prev = torch.cat([torch.zeros_like(td.get(keys.ACTION)[:1]), td.get(keys.ACTION)[:-1]])
+        return net.latent(net.sequence(clean[None], prev[None], is_init[None])[0])
+    return net(history_from_trajectory(clean, td.get(keys.ACTION), is_init, history=history))
 
 
 def _eps_error_at_delta(theta, z_clean: torch.Tensor, td: TensorDictBase) -> torch.Tensor:

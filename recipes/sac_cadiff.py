@@ -26,7 +26,7 @@ if __package__ in (None, ""):  # run as a script: make `recipes` importable
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
@@ -46,6 +46,8 @@ from recipes.builders import (
     derive_seed,
     env_factory,
     fit_env_stats,
+    recurrent,
+    sample,
     seed_everything,
     storable,
 )
@@ -95,6 +97,7 @@ class Trainer:
             "reward_noise": float(cfg.env.reward_noise),
             "delta": str(cfg.adm.delta),
             "history": int(cfg.network.history),
+            "encoder": str(cfg.network.encoder),
         }
         # TD3 updates the actor and the targets every 2nd update, CrossQ its actor every 3rd
         self.policy_delay = algo_setting(cfg, "policy_delay")
@@ -146,7 +149,7 @@ class Trainer:
     def update(self, diagnose: bool = False) -> dict[str, float]:
         """One gradient step; with ``diagnose``, also the gradient each loss sends into zeta."""
         agent = self.agent
-        batch = self.buffer.sample().to(self.cfg.device)
+        batch = sample(self.buffer).to(self.cfg.device)
         agent.before_update(batch, self.updates)
         losses = self.loss_fn(batch)
         for name, value in losses.items():
@@ -278,9 +281,13 @@ class Trainer:
         self.segment += 1
         return stopped
 
+    def store(self, data: TensorDictBase) -> None:
+        """Extend the replay buffer with a collector batch (or rollout)."""
+        self.buffer.extend(storable(data, streams=recurrent(self.cfg)))
+
     def _after_batch(self, data: TensorDict, metrics: dict[str, float]) -> None:
         cfg = self.cfg
-        self.buffer.extend(storable(data))
+        self.store(data)
         self.frames += data.numel()
         logged: dict[str, float] = {}
         if self.frames >= cfg.collector.init_random_frames:

@@ -10,7 +10,14 @@ from tensordict import TensorDict
 
 from cadiff_torchrl import keys
 from recipes.agent import Agent
-from recipes.builders import EnvStats, build_env, storable
+from recipes.builders import (
+    EnvStats,
+    build_env,
+    build_replay_buffer,
+    recurrent,
+    sample,
+    storable,
+)
 from recipes.sac_cadiff import make_config
 from recipes.variants import VARIANT_SPECS
 
@@ -54,10 +61,18 @@ def agent_and_batch(variant: str, tmp_path: Path, *extra: str):
     env = build_env(cfg, PENDULUM, seed=0)
     with torch.no_grad():
         data = env.rollout(40, agent.policy(), break_when_any_done=False)
-    batch = storable(data)
+    batch = replay_batch(cfg, data)
     agent.before_update(batch, 0)  # theta's delta from the latent-noise estimate
     _fit_denoisers(agent, batch)
     return agent, batch
+
+
+def replay_batch(cfg, data):
+    """One batch of the recipe's replay buffer holding the rollout ``data``: transitions, or
+    the recurrent encoder's ``[blocks, block_len]`` blocks (``BlockSampler``)."""
+    buffer = build_replay_buffer(cfg)
+    buffer.extend(storable(data, streams=recurrent(cfg)))
+    return sample(buffer)
 
 
 def _fit_denoisers(agent, batch, steps: int = 30) -> None:
@@ -71,15 +86,15 @@ def _fit_denoisers(agent, batch, steps: int = 30) -> None:
         return
     with torch.no_grad():
         rl_batch, _ = front(batch)
+        batch, _, s_tilde_next = front.causal_states(batch)  # the trained transitions
     guide = {
         keys.PREV_STATE_DENOISED: rl_batch.get(front.out_key),
         keys.PREV_ACTION: batch["action"],
     }
     nxt = batch.get("next")
     x_state = nxt.get(keys.OBSERVATION)  # DMBP: theta on the raw observation
-    if front.encoder is not None:
-        with torch.no_grad():
-            x_state = front.encoder(nxt.select(*front.encoder.in_keys)).get(keys.LATENT)
+    if s_tilde_next is not None:
+        x_state = s_tilde_next
     inputs = {
         front.adm_state_loss: {"x": x_state},
         front.adm_reward_loss: {"x": nxt.get(keys.REWARD)},

@@ -51,15 +51,18 @@ def test_stored_guidance_is_the_previous_s_hat_and_the_update_recomputes_s_hat(
     torch.testing.assert_close(td[1:][keys.PREV_STATE_DENOISED], s_hat[:-1])  # the previous step's
     torch.testing.assert_close(td[1:][keys.PREV_ACTION], td[:-1][keys.ACTION])
     assert s_hat[:-1].abs().sum() > 0
-    # the update's s_hat_t (from the stored window and guidance) is the acting-time one
-    batch = storable(td)
+    # the update's s_hat_t (from the stored steps and guidance) is the acting-time one: the
+    # rollout as one block from its reset, so no row lacks context
+    batch = storable(td, streams=True)
     with torch.no_grad():
-        recomputed = agent.frontend._causal(batch).get(keys.STATE_DENOISED)
-    torch.testing.assert_close(recomputed, s_hat.reshape(recomputed.shape))
+        _, td_t, _ = agent.frontend.causal_states(batch)
+    recomputed = td_t.get(keys.STATE_DENOISED)
+    burn_in = agent.frontend.burn_in
+    torch.testing.assert_close(recomputed, s_hat[burn_in:])
     # and it depends on that guidance: zero it and s_hat moves
     batch.set(keys.PREV_STATE_DENOISED, torch.zeros_like(batch.get(keys.PREV_STATE_DENOISED)))
     with torch.no_grad():
-        without = agent.frontend._causal(batch).get(keys.STATE_DENOISED)
+        without = agent.frontend.causal_states(batch)[1].get(keys.STATE_DENOISED)
     assert (without - recomputed).abs().max() > 1e-3
 
 

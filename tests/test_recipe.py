@@ -11,7 +11,7 @@ from recipe_helpers import PENDULUM, VARIANTS, agent_and_batch, tiny
 
 from cadiff_torchrl import keys
 from recipes.agent import Agent
-from recipes.builders import build_env, storable
+from recipes.builders import build_env
 from recipes.config import ConfigError
 from recipes.sac_cadiff import Trainer, main, make_config
 from recipes.variants import components
@@ -287,7 +287,7 @@ def test_delayed_actor_updates(tmp_path, algo, delay):
     trainer = Trainer(tiny(tmp_path, "sac", f"algo={algo}"))
     with torch.no_grad():
         data = trainer.eval_env().rollout(100, trainer.agent.policy(), break_when_any_done=False)
-    trainer.buffer.extend(storable(data))
+    trainer.store(data)
     loss = trainer.agent.rl_loss
 
     def snapshot(params):

@@ -12,6 +12,7 @@ from torchrl.envs import (
     DoubleToFloat,
     EnvBase,
     GymEnv,
+    InitTracker,
     ObservationNorm,
     ParallelEnv,
     RewardScaling,
@@ -92,6 +93,7 @@ def _make_single_env(
     device: str,
     normalisation: tuple[torch.Tensor, torch.Tensor, float] | None,
     history: int | None,
+    recurrent_state: int | None,
     guidance_dim: int | None,
 ) -> TransformedEnv:
     # Imported here so that spawned worker processes see the PyBullet registrations.
@@ -129,9 +131,15 @@ def _make_single_env(
         env.append_transform(RewardScaling(loc=0.0, scale=reward_scale, standard_normal=True))
     if history is not None:
         env.append_transform(HistoryWindow(history=history))
-    if guidance_dim is not None:
+    if recurrent_state is not None:
+        env.append_transform(InitTracker(init_key=keys.IS_INIT))
+        env.append_transform(
+            CarryForward(keys.RECURRENT_STATE_OUT, keys.RECURRENT_STATE, shape=(recurrent_state,))
+        )
+    if guidance_dim is not None or recurrent_state is not None:
         action_dim = base.action_spec.shape[-1]
         env.append_transform(CarryForward(keys.ACTION, keys.PREV_ACTION, shape=(action_dim,)))
+    if guidance_dim is not None:
         env.append_transform(
             CarryForward(keys.STATE_DENOISED, keys.PREV_STATE_DENOISED, shape=(guidance_dim,))
         )
@@ -152,13 +160,15 @@ def make_env(
     device: str = "cpu",
     normalisation: tuple[Sequence[float], Sequence[float], float] | None = None,
     history: int | None = None,
+    recurrent_state: int | None = None,
     guidance_dim: int | None = None,
 ) -> EnvBase:
     """Builds ``env_id`` as a P²OMDP with every transform the agent reads, in one place.
 
     GymEnv -> float32 -> mask -> clean copies -> noise -> ``RewardSum``
     (``episode_reward`` and, with clean copies, ``episode_reward_clean``, in raw units) ->
-    ``StepCounter`` -> [normalisation] -> [history window] -> [carried ADM guidance].
+    ``StepCounter`` -> [normalisation] -> [history window] -> [``InitTracker`` and the carried
+    encoder state] -> [carried previous action] -> [carried ADM guidance].
 
     Args:
         env_id: a Gymnasium id (PyBullet ids such as ``"HopperBulletEnv-v0"`` included).
@@ -174,8 +184,13 @@ def make_env(
             observation (and its clean copy, so evaluation compares like with like) and
             ``RewardScaling`` of the reward, both to standard-normal units.
         history: window length ``H``: appends a :class:`HistoryWindow` (the encoder's input).
-        guidance_dim: width of the denoised state ``s_hat``: appends two
-            :class:`CarryForward` that write the ADM guidance ``prev_state_denoised`` and
+        recurrent_state: hidden width of a recurrent encoder
+            (:func:`~cadiff_torchrl.modules.recurrent_encoder.make_recurrent_encoder`):
+            appends TorchRL's ``InitTracker`` (``is_init``) and a :class:`CarryForward` of its
+            state ``encoder_state_out`` -> ``encoder_state`` (zeros at reset), and the
+            carried ``prev_action`` it reads.
+        guidance_dim: width of the denoised state ``s_hat``: appends :class:`CarryForward`
+            transforms that write the ADM guidance ``prev_state_denoised`` and
             ``prev_action`` into every step.
 
     Examples:
@@ -188,10 +203,11 @@ def make_env(
     _check_args(pomdp, reward_std, num_envs)
     if pomdp is not None:
         ObservationMask.pomdp(env_id, pomdp)  # fail fast on an env without a preset
-    if guidance_dim is not None and (
-        isinstance(guidance_dim, bool) or not isinstance(guidance_dim, int) or guidance_dim < 1
-    ):
-        raise ValueError(f"guidance_dim must be an int >= 1 or None, got {guidance_dim!r}")
+    for name, value in (("guidance_dim", guidance_dim), ("recurrent_state", recurrent_state)):
+        if value is not None:
+            check_positive_int(name, value)
+    if history is not None and recurrent_state is not None:
+        raise ValueError("history (window encoder) and recurrent_state are exclusive, got both")
     norm = None if normalisation is None else _normalisation(normalisation)
     factory = functools.partial(
         _make_single_env,
@@ -204,6 +220,7 @@ def make_env(
         device=device,
         normalisation=norm,
         history=history,
+        recurrent_state=recurrent_state,
         guidance_dim=guidance_dim,
     )
     if num_envs == 1:

@@ -112,7 +112,12 @@ class LatentNoiseEstimator(nn.Module):
         noise = torch.randn(
             (*rows.shape[:-1], obs_dim), generator=generator, device=rows.device, dtype=rows.dtype
         )
-        response = latent_noise_response(encoder, rows, self.obs_noise_std.to(rows), noise)
+        return self.fold(latent_noise_response(encoder, rows, self.obs_noise_std.to(rows), noise))
+
+    @torch.no_grad()
+    def fold(self, response: Tensor) -> float:
+        """Fold encoder responses ``(*batch, d)`` to one draw of the observation noise (e.g.
+        :func:`latent_noise_response`) into the estimate; return it."""
         response = response.reshape(-1, response.shape[-1])
         if response.shape[-1] != self.noise_cov.shape[0]:
             raise ValueError(
