@@ -38,9 +38,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import kit
 import torch
 from kit import ModuleFlops, losses_backward, median_ms
+from tensordict import TensorDict
 from torch.profiler import profile
 
-from cadiff_torchrl import keys
+from cadiff_torchrl import RecurrentGRUEncoder, keys
 from recipes.builders import sample
 from recipes.sac_cadiff import Trainer
 
@@ -87,8 +88,11 @@ def _denoiser_parts(denoiser) -> list[torch.nn.Module] | None:
 
 def named_modules(trainer: Trainer) -> dict[str, torch.nn.Module | list[torch.nn.Module]]:
     agent = trainer.agent
+    zeta = agent.encoder
+    if isinstance(getattr(zeta, "module", None), RecurrentGRUEncoder):  # its update calls
+        zeta = [zeta.module.gru, zeta.module.head]  # `sequence`, which runs no module hooks
     out = {
-        "zeta": agent.encoder,
+        "zeta": zeta,
         "theta": _denoiser_parts(agent.theta),
         "phi": _denoiser_parts(agent.phi),
         "actor": agent.actor.module[0],  # SACLoss calls get_dist, which runs this module
@@ -125,11 +129,11 @@ def module_call_ms(trainer: Trainer, name: str, n: int, device: str) -> float:
             k = torch.full((rows,), max(den.delta, 1), device=dev)
             out = den.network(x, k, torch.randn(rows, d_s + d_a, device=dev))
         elif name == "actor":
-            td = batch.select().set(agent.policy_key, torch.randn(rows, d_s, device=dev))
+            td = TensorDict({}, [rows]).set(agent.policy_key, torch.randn(rows, d_s, device=dev))
             out = agent.actor.module[0](td)["loc"]
         else:  # both Q nets: SACLoss's stacked parameters, loaded with the public to_module
             loss = agent.rl_loss
-            td = batch.select().set(agent.policy_key, torch.randn(rows, d_s, device=dev))
+            td = TensorDict({}, [rows]).set(agent.policy_key, torch.randn(rows, d_s, device=dev))
             td.set(keys.ACTION, torch.rand(rows, d_a, device=dev) * 2 - 1)
             values = []
             for params in loss.qvalue_network_params.unbind(0):

@@ -89,12 +89,16 @@ class ModuleFlops(TorchDispatchMode):
 
         def pre(mod, args) -> None:
             enter()
+            if not torch.is_grad_enabled():  # no graph: the call has no backward to follow
+                return
             watched = _grad_tensors(args) + [p for p in mod.parameters() if p.requires_grad]
             if watched:  # backward leaves the module once its inputs' and weights' grads exist
                 self._handles.append(register_multi_grad_hook(watched, leave))
 
         def post(mod, args, output) -> None:
             leave()
+            if not torch.is_grad_enabled():
+                return
             if isinstance(output, TensorDictBase):  # its own outputs, not the entries it read
                 output = [output.get(k) for k in mod.out_keys]
             outs = _grad_tensors(output)

@@ -365,12 +365,10 @@ class CaDiffFrontEnd(nn.Module):
         """theta's input (or the RL state without theta) at the root or ``"next"`` of the
         transitions ``td``: the latent (else the observation), and with ``guidance`` the
         stored ADM guidance."""
-        if latent is not None:
-            entries = {keys.LATENT: latent}
-        else:
-            entries = {keys.OBSERVATION: td.get(keys.OBSERVATION)}
-        if guidance and self.theta is not None:
-            entries.update({k: td.get(k) for k in self.theta.in_keys[1:]})
+        state = latent if latent is not None else td.get(keys.OBSERVATION)
+        entries = {keys.LATENT if latent is not None else keys.OBSERVATION: state}
+        if guidance and self.theta is not None:  # stored guidance may be in half precision
+            entries.update({k: td.get(k).to(state.dtype) for k in self.theta.in_keys[1:]})
         return _td(entries, td)
 
     def _denoise_state(self, inputs: TensorDict) -> TensorDictBase:
@@ -476,19 +474,12 @@ def _guidance(state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
 def _target_and_prediction(
     denoiser, target_state, zeta_t, action, noise, steps, project=None, end_step=0
 ):
-    """Conditional samples guided by ``(s_hat_t, a)`` (detached target) and ``(zeta(o_t), a)``
-    (the prediction, with its graph to zeta), in one batched sampler call per step."""
-    n = target_state.shape[0]
-    both = conditional_samples(
-        denoiser,
-        torch.cat([target_state.detach(), zeta_t]),
-        torch.cat([action, action]),
-        torch.cat([noise, noise]),
-        num_steps=steps,
-        project=project,
-        end_step=end_step,
-    )
-    return both[:n].detach(), both[n:]
+    """Conditional samples guided by ``(s_hat_t, a)`` (the target, without a graph) and
+    ``(zeta(o_t), a)`` (the prediction, with its graph to zeta), from the same noise."""
+    kwargs = dict(num_steps=steps, project=project, end_step=end_step)
+    with torch.no_grad():
+        target = conditional_samples(denoiser, target_state.detach(), action, noise, **kwargs)
+    return target, conditional_samples(denoiser, zeta_t, action, noise, **kwargs)
 
 
 def _sample_diagnostics(samples: torch.Tensor, latents: torch.Tensor) -> dict[str, torch.Tensor]:

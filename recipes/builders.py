@@ -223,6 +223,7 @@ _RECURRENT_EPHEMERAL = (
     keys.RECURRENT_STATE,
     keys.RECURRENT_STATE_OUT,
     (keys.NEXT, keys.RECURRENT_STATE),
+    (keys.NEXT, keys.IS_INIT),
     (keys.NEXT, keys.PREV_STATE_DENOISED),
     (keys.NEXT, keys.PREV_ACTION),
 )
@@ -230,15 +231,18 @@ _RECURRENT_EPHEMERAL = (
 
 def storable(data: TensorDictBase, *, streams: bool = False) -> TensorDictBase:
     """A collector batch as the replay buffer stores it: flattened to transitions, or with
-    ``streams`` as ``[stream, time]`` (the recurrent encoder's blocks); without what the
-    update recomputes and the clean copies (evaluation only: no training code may read them,
-    docs/method.md §1)."""
+    ``streams`` as ``[stream, time]`` (the recurrent encoder's blocks, theta's stored guidance
+    in float16: docs/encoder.md); without what the update recomputes and the clean copies
+    (evaluation only: no training code may read them, docs/method.md §1)."""
     clean = [k for k in data.keys(True, True) if keys.is_clean_key(k)]
     drop = [*EPHEMERAL_KEYS, *[(keys.NEXT, k) for k in EPHEMERAL_KEYS], *clean]
     if not streams:
         return data.reshape(-1).exclude(*drop)
     data = data if data.ndim == 2 else data.reshape(1, -1)
-    return data.exclude(*drop, *_RECURRENT_EPHEMERAL)
+    data = data.exclude(*drop, *_RECURRENT_EPHEMERAL)
+    if keys.PREV_STATE_DENOISED in data:  # theta's guidance, O(1) values: half precision
+        data.set(keys.PREV_STATE_DENOISED, data.get(keys.PREV_STATE_DENOISED).half())
+    return data
 
 
 def build_optimizer(agent, lr: float, beta1: float = 0.9) -> torch.optim.Optimizer:

@@ -58,7 +58,14 @@ def test_stored_guidance_is_the_previous_s_hat_and_the_update_recomputes_s_hat(
         _, td_t, _ = agent.frontend.causal_states(batch)
     recomputed = td_t.get(keys.STATE_DENOISED)
     burn_in = agent.frontend.burn_in
-    torch.testing.assert_close(recomputed, s_hat[burn_in:])
+    # exactly acting's theta on the stored (float16) guidance...
+    stored = td.clone()
+    stored.set(keys.PREV_STATE_DENOISED, stored.get(keys.PREV_STATE_DENOISED).half().float())
+    with torch.no_grad():
+        acting = agent.frontend.theta(stored.exclude(keys.STATE_DENOISED))
+    torch.testing.assert_close(recomputed, acting.get(keys.STATE_DENOISED)[burn_in:])
+    # ...which is acting's s_hat up to that rounding
+    assert (recomputed - s_hat[burn_in:]).abs().max() < 1e-3
     # and it depends on that guidance: zero it and s_hat moves
     batch.set(keys.PREV_STATE_DENOISED, torch.zeros_like(batch.get(keys.PREV_STATE_DENOISED)))
     with torch.no_grad():

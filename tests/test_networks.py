@@ -118,3 +118,22 @@ def test_scalar_step_equals_the_step_repeated_per_row(cls, guidance_dim):
     per_row = net(x, torch.full((6,), 7), g, drop)
     shared = net(x, torch.tensor(7), g, drop)
     torch.testing.assert_close(shared, per_row)
+
+
+def test_guidance_shared_by_the_samples_equals_it_repeated_per_sample():
+    """The bisimulation's M samples share one guidance row (ResidualMLPScoreNet computes its
+    conditioning once); the result is the network on the repeated guidance, gradients too."""
+    torch.manual_seed(0)
+    net = ResidualMLPScoreNet(x_dim=4, guidance_dim=3)
+    for p in net.parameters():
+        torch.nn.init.normal_(p, std=0.3)
+    x = torch.randn(5, 2, 4)
+    g = torch.randn(5, 1, 3, requires_grad=True)
+    shared = net(x, torch.tensor(9), g)
+    repeated = net(x, torch.tensor(9), g.expand(5, 2, 3))
+    torch.testing.assert_close(shared, repeated)
+    (grad_shared,) = torch.autograd.grad(shared.square().sum(), g)
+    (grad_repeated,) = torch.autograd.grad(repeated.square().sum(), g)
+    torch.testing.assert_close(grad_shared, grad_repeated)
+    with pytest.raises(ValueError, match="shared guidance"):
+        net(x, torch.full((5, 2), 9), g)  # one step per row: not a shared conditioning

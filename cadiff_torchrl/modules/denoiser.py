@@ -346,7 +346,9 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         ``noise`` for two guidances couples their samples (common random numbers).
 
         Args:
-            guidance: ``(*batch, guidance_dim)`` or None for an unconditional network.
+            guidance: ``(*batch, guidance_dim)`` or None for an unconditional network; or
+                ``(*lead, 1, guidance_dim)`` shared by the samples of ``noise``
+                ``(*lead, M, x_dim)`` (a network with ``broadcasts_guidance``).
             noise: ``x^K``, standard normal, ``(*batch, x_dim)``.
             num_steps: DDIM network evaluations from ``K`` to ``end_step``.
             requires_grad: differentiable w.r.t. the guidance (and parameters, unless
@@ -360,14 +362,27 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         Returns:
             Samples in data units, ``(*batch, x_dim)``.
         """
-        self.check_inputs(noise, guidance)
         batch, d = noise.shape[:-1], noise.shape[-1]
-        n = batch.numel()
-        g = None if guidance is None else guidance.reshape(n, guidance.shape[-1])
+        g: Tensor | None
+        shared = guidance is not None and guidance.shape[:-1] != batch
+        if shared:  # (*batch, 1, g) guiding (*batch, M, d): the network broadcasts it
+            assert guidance is not None
+            if not getattr(self.network, "broadcasts_guidance", False) or self.guidance_weight:
+                raise ValueError(
+                    "guidance shared over the sample dim needs a network with "
+                    "broadcasts_guidance and guidance_weight 0; pass guidance of the noise's "
+                    f"batch shape {tuple(batch)}, got {tuple(guidance.shape)}"
+                )
+            self.check_inputs(noise, guidance.expand(*batch, guidance.shape[-1]))
+            x, g = noise, guidance
+        else:
+            self.check_inputs(noise, guidance)
+            n = batch.numel()
+            x, g = noise.reshape(n, d), None if guidance is None else guidance.reshape(n, -1)
         x0 = ddim_sample(
             self.network,
             self.schedule,
-            noise.reshape(n, d),
+            x,
             g,
             start_step=self.schedule.num_steps,
             num_steps=num_steps,

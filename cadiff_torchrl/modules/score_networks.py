@@ -80,6 +80,13 @@ class _Conditioning(nn.Module):
             return c + self.guidance_proj(g)
         return c.expand(n, c.shape[-1])
 
+    def shared(self, k: Tensor, g: Tensor) -> Tensor:
+        """The conditioning of guidance rows ``g`` ``(*batch, 1, g)`` that several inputs share
+        (broadcast over their sample dim): ``(*batch, 1, cond_dim)``; ``k`` is ``()``."""
+        args = k.float().reshape(-1, 1) * self.freqs
+        c = self.time_mlp(torch.cat([torch.cos(args), torch.sin(args)], dim=-1))
+        return c.reshape(*k.shape, c.shape[-1]) + self.guidance_proj(g)
+
 
 class _FiLMBlock(nn.Module):
     """Pre-norm residual MLP block with FiLM conditioning (scale, shift given)."""
@@ -142,10 +149,16 @@ class ResidualMLPScoreNet(nn.Module):
         nn.init.zeros_(self.out.weight)  # start at eps = 0: a calm first update
         nn.init.zeros_(self.out.bias)
 
+    #: Guidance of shape ``(*batch, 1, g)`` may be shared by ``x`` rows ``(*batch, M, x_dim)``
+    #: (the bisimulation's M samples): its conditioning then runs once per guidance row.
+    broadcasts_guidance = True
+
     def forward(
         self, x: Tensor, k: Tensor, guidance: Tensor | None = None, drop: Tensor | None = None
     ) -> Tensor:
         batch = x.shape[:-1]
+        if guidance is not None and drop is None and guidance.shape[:-1] != batch:
+            return self._shared_guidance(x, k, guidance)
         n = batch.numel()
         x2 = x.reshape(n, self.x_dim)
         k1 = k if k.dim() == 0 else k.reshape(n)
@@ -159,6 +172,25 @@ class ResidualMLPScoreNet(nn.Module):
         for i, block in enumerate(self.blocks):
             h = block(h, film[2 * i], film[2 * i + 1])
         return self.out(F.silu(self.out_norm(h))).reshape(*batch, self.x_dim)
+
+    def _shared_guidance(self, x: Tensor, k: Tensor, guidance: Tensor) -> Tensor:
+        """The forward of ``x`` ``(*batch, M, x_dim)`` with guidance ``(*batch, 1, g)`` and one
+        step ``k`` for all rows: the conditioning, its FiLM parameters and the guidance's
+        part of the input projection run on the guidance rows, the rest on every row."""
+        if k.dim() != 0 or guidance.shape[:-2] != x.shape[:-2] or guidance.shape[-2] != 1:
+            raise ValueError(
+                f"shared guidance must be (*batch, 1, g) for x (*batch, M, x_dim) and one step, "
+                f"got guidance {tuple(guidance.shape)}, x {tuple(x.shape)}, k {tuple(k.shape)}"
+            )
+        c = self.cond.shared(k, guidance)
+        w = self.in_proj.weight
+        h = F.linear(x, w[:, : self.x_dim]) + F.linear(
+            guidance, w[:, self.x_dim :], self.in_proj.bias
+        )
+        film = self.film(F.silu(c)).chunk(2 * len(self.blocks), dim=-1)
+        for i, block in enumerate(self.blocks):
+            h = block(h, film[2 * i], film[2 * i + 1])
+        return self.out(F.silu(self.out_norm(h)))
 
 
 class _ResBlock1d(nn.Module):

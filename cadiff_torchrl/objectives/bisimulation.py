@@ -114,7 +114,11 @@ def conditional_samples(
     """
     m = noise.shape[-2]
     guidance = torch.cat([state, action.to(state.dtype)], dim=-1).unsqueeze(-2)
-    guidance = guidance.expand(*guidance.shape[:-2], m, guidance.shape[-1])
+    shared = (
+        getattr(denoiser.network, "broadcasts_guidance", False) and not denoiser.guidance_weight
+    )
+    if not shared:  # a network that needs one guidance row per sample
+        guidance = guidance.expand(*guidance.shape[:-2], m, guidance.shape[-1])
     with frozen_parameters(denoiser.network):
         return denoiser.generate(
             guidance,
