@@ -354,10 +354,8 @@ class CaDiffFrontEnd(nn.Module):
         obs = blocks.get(keys.OBSERVATION)
         std = self.noise_estimator.obs_noise_std.to(obs)
         bumped = blocks.clone(False).set(keys.OBSERVATION, obs + std * torch.randn_like(obs))
-        return (
-            encode_blocks(net, bumped, self.burn_in)[0]
-            - encode_blocks(net, blocks, self.burn_in)[0]
-        )
+        response = encode_blocks(net, bumped, self.burn_in)[0]
+        return response - encode_blocks(net, blocks, self.burn_in)[0]
 
     def _state_inputs(
         self, td: TensorDictBase, latent: torch.Tensor | None, *, guidance: bool

@@ -117,18 +117,53 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "storable keeps the clean copies": (
         "recipes/builders.py",
-        "return data.exclude(*EPHEMERAL_KEYS, *[(keys.NEXT, k) for k in EPHEMERAL_KEYS], *clean)",
-        "return data.exclude(*EPHEMERAL_KEYS, *[(keys.NEXT, k) for k in EPHEMERAL_KEYS])",
+        "drop = [*EPHEMERAL_KEYS, *[(keys.NEXT, k) for k in EPHEMERAL_KEYS], *clean]",
+        "drop = [*EPHEMERAL_KEYS, *[(keys.NEXT, k) for k in EPHEMERAL_KEYS]]",
         ["tests/test_carry.py"],
     ),
     "update ignores the stored prev_state_denoised": (
         "cadiff_torchrl/frontend.py",
-        "        inputs = td.select(*self._causal_in_keys())\n",
-        "        inputs = td.select(*self._causal_in_keys())\n"
-        "        if keys.PREV_STATE_DENOISED in inputs.keys():\n"
-        "            prev = inputs.get(keys.PREV_STATE_DENOISED)\n"
-        "            inputs.set(keys.PREV_STATE_DENOISED, torch.zeros_like(prev))\n",
+        "entries.update({k: td.get(k).to(state.dtype) for k in self.theta.in_keys[1:]})",
+        "entries.update({k: 0 * td.get(k).to(state.dtype) for k in self.theta.in_keys[1:]})",
         ["tests/test_carry.py"],
+    ),
+    "recurrent encoder ignores resets": (
+        "cadiff_torchrl/modules/recurrent_encoder.py",
+        "if not bool(is_init[:, 1:].any()):",
+        "if True:",
+        ["tests/test_recurrent_encoder.py"],
+    ),
+    "recurrent state not carried": (
+        "cadiff_torchrl/envs/factory.py",
+        "CarryForward(keys.RECURRENT_STATE_OUT, keys.RECURRENT_STATE, shape=(recurrent_state,))",
+        'CarryForward("not_written", keys.RECURRENT_STATE, shape=(recurrent_state,))',
+        ["tests/test_recurrent_encoder.py"],
+    ),
+    "next latent reads o_t": (
+        "cadiff_torchrl/frontend.py",
+        "s_next, _ = net(rows.get((keys.NEXT, keys.OBSERVATION)), rows.get(keys.ACTION), h_t)",
+        "s_next, _ = net(rows.get(keys.OBSERVATION), rows.get(keys.ACTION), h_t)",
+        ["tests/test_recurrent_encoder.py"],
+    ),
+    "block sampler crosses the write cursor": (
+        "cadiff_torchrl/replay.py",
+        "oldest = (self._cursor + 1) % steps",
+        "oldest = 0",
+        ["tests/test_recurrent_encoder.py"],
+    ),
+    "recurrent latent-noise response is zero": (
+        "cadiff_torchrl/frontend.py",
+        "response = encode_blocks(net, bumped, self.burn_in)[0]",
+        "response = encode_blocks(net, blocks, self.burn_in)[0]",
+        [
+            "tests/test_recipe.py::test_before_update_sets_theta_delta_and_whitening_from_the_latent_noise"
+        ],
+    ),
+    "shared guidance drops its input projection": (
+        "cadiff_torchrl/modules/score_networks.py",
+        "h = F.linear(x, w_x) + F.linear(guidance, w_g, self.in_proj.bias)",
+        "h = F.linear(x, w_x) + self.in_proj.bias",
+        ["tests/test_networks.py"],
     ),
     "tweedie reads no score": (
         "cadiff_torchrl/diffusion/samplers.py",

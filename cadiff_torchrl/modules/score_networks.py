@@ -183,10 +183,8 @@ class ResidualMLPScoreNet(nn.Module):
                 f"got guidance {tuple(guidance.shape)}, x {tuple(x.shape)}, k {tuple(k.shape)}"
             )
         c = self.cond.shared(k, guidance)
-        w = self.in_proj.weight
-        h = F.linear(x, w[:, : self.x_dim]) + F.linear(
-            guidance, w[:, self.x_dim :], self.in_proj.bias
-        )
+        w_x, w_g = self.in_proj.weight.split([self.x_dim, self.guidance_dim], dim=1)
+        h = F.linear(x, w_x) + F.linear(guidance, w_g, self.in_proj.bias)
         film = self.film(F.silu(c)).chunk(2 * len(self.blocks), dim=-1)
         for i, block in enumerate(self.blocks):
             h = block(h, film[2 * i], film[2 * i + 1])
