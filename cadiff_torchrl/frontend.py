@@ -1,15 +1,19 @@
 """The CaDiff front-end: encoder ▸ theta (▸ phi) with their auxiliary losses, in front of any
 TorchRL off-policy loss (docs/method.md §4).
 
-One module, ``acting`` = encoder ▸ theta (whichever exist), maps a history window and the
-guidance ``(s_hat_{t-1}, a_{t-1})`` to ``s_tilde_t`` and ``s_hat_t``. It is applied
-identically when acting and, in an update, to the batch root (guided by the stored
-acting-time ``prev_state_denoised`` / ``prev_action`` written by
-:class:`~cadiff_torchrl.envs.carry.CarryForward`) and to ``"next"`` (guided by the
-recomputed ``s_hat_t`` and ``a_t``):
+Acting runs encoder ▸ theta ▸ actor (:meth:`CaDiffFrontEnd.policy`): zeta maps the
+observation history (a recurrent encoder's carried state, or a window) to ``s_tilde_t`` and
+theta denoises it guided by ``(s_hat_{t-1}, a_{t-1})``. An update applies the same zeta and
+theta to the batch root (guided by the stored acting-time ``prev_state_denoised`` /
+``prev_action`` written by :class:`~cadiff_torchrl.envs.carry.CarryForward`) and to
+``"next"`` (guided by the recomputed ``s_hat_t`` and ``a_t``):
 
     s_hat_t     = theta(zeta(o_t)     | stored s_hat_{t-1}, a_{t-1})
     s_hat_{t+1} = theta(zeta(o_{t+1}) | s_hat_t,            a_t)
+
+With a recurrent encoder the batch is ``(N, T)`` blocks of consecutive steps
+(:class:`~cadiff_torchrl.replay.BlockSampler`); the transitions are their rows after
+``burn_in`` (docs/encoder.md).
 
 :meth:`CaDiffFrontEnd.forward` turns a replay batch into (1) the batch a TorchRL loss
 (``SACLoss``, ``TD3Loss``, ``CrossQLoss``, ...) reads through its normal keys: the state
@@ -160,8 +164,6 @@ class CaDiffFrontEnd(nn.Module):
         if isinstance(burn_in, bool) or not isinstance(burn_in, int) or burn_in < 0:
             raise ValueError(f"burn_in must be an int >= 0, got {burn_in!r}")
         self.burn_in = burn_in
-        stages = [m for m in (encoder, theta) if m is not None]
-        self.acting = TensorDictSequential(*stages) if stages else None
         self.encoder_target: TensorDictModuleBase | None = None
         if isinstance(bisim_loss, PairwiseBisimulationLoss):
             self.encoder_target = copy_frozen(cast(TensorDictModuleBase, encoder))
@@ -172,8 +174,10 @@ class CaDiffFrontEnd(nn.Module):
         return state_key(encoder=self.encoder is not None, theta=self.theta is not None)
 
     def policy(self, actor: TensorDictModuleBase) -> TensorDictSequential:
-        """acting (encoder ▸ theta) ▸ ``actor``, as one TensorDictSequential."""
-        return TensorDictSequential(*[m for m in (self.acting, actor) if m is not None])
+        """encoder ▸ theta ▸ ``actor`` (whichever exist), as one flat TensorDictSequential."""
+        return TensorDictSequential(
+            *[m for m in (self.encoder, self.theta, actor) if m is not None]
+        )
 
     def module_groups(self) -> dict[str, list[nn.Parameter]]:
         """Trainable parameters by the names of the gradient table (docs/method.md §4)."""

@@ -27,8 +27,9 @@ def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: fl
 
     Returns:
         dict of floats: ``latent_mse_ratio``, ``latent_noise_true`` (with an encoder and
-        theta), ``obs_mse_ratio`` (theta on raw observations), ``reward_mse_ratio`` (with
-        phi); absent entries do not apply.
+        theta), ``encoder_burn_in_gap`` (recurrent encoder: RMS of an update's latent minus
+        acting's over the RMS latent), ``obs_mse_ratio`` (theta on raw observations),
+        ``reward_mse_ratio`` (with phi); absent entries do not apply.
     """
     sums: dict[str, float] = {}
 
@@ -41,6 +42,10 @@ def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: fl
         s_hat = td.get(agent.policy_key)
         if agent.encoder is not None:
             z_clean = _clean_latents(agent.encoder.module, td, is_init, history)
+            gap = _burn_in_gap(agent, td)
+            if gap is not None:
+                add("gap", gap[0])
+                add("gap_ref", gap[1])
             s_tilde = td.get(keys.LATENT)
             add("tilde", (s_tilde - z_clean).pow(2).sum())
             add("hat", (s_hat - z_clean).pow(2).sum())
@@ -65,6 +70,8 @@ def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: fl
             out["latent_mse_ratio"] = sums["hat"] / max(sums["tilde"], 1e-12)
         if "eps_err" in sums:
             out["eps_mse_at_delta"] = sums["eps_err"] / sums["latent_count"]
+    if "gap" in sums:
+        out["encoder_burn_in_gap"] = (sums["gap"] / max(sums["gap_ref"], 1e-12)) ** 0.5
     if "obs" in sums:
         out["obs_mse_ratio"] = sums["obs_hat"] / max(sums["obs"], 1e-12)
     if "r" in sums:
@@ -79,6 +86,22 @@ def _clean_latents(net, td: TensorDictBase, is_init: torch.Tensor, history: int)
         prev = torch.cat([torch.zeros_like(td.get(keys.ACTION)[:1]), td.get(keys.ACTION)[:-1]])
         return net.latent(net.sequence(clean[None], prev[None], is_init[None])[0])
     return net(history_from_trajectory(clean, td.get(keys.ACTION), is_init, history=history))
+
+
+def _burn_in_gap(agent, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """How far an update's latent (the recurrent encoder started ``burn_in`` steps back from a
+    zero state) is from acting's (carried from the episode start), on the episode's rows
+    ``t >= burn_in``: summed squared difference and summed squared acting latent."""
+    net, burn_in = agent.encoder.module, agent.frontend.burn_in
+    if not isinstance(net, RecurrentGRUEncoder) or td.shape[0] <= burn_in:
+        return None
+    prev = torch.cat([torch.zeros_like(td.get(keys.ACTION)[:1]), td.get(keys.ACTION)[:-1]])
+    width = burn_in + 1  # each row t with the burn_in rows before it
+    obs = td.get(keys.OBSERVATION).unfold(0, width, 1).movedim(-1, 1)
+    prev = prev.unfold(0, width, 1).movedim(-1, 1)
+    h = net.sequence(obs, prev, torch.zeros(obs.shape[:2], dtype=torch.bool))[:, -1]
+    acting = td.get(keys.LATENT)[burn_in:]
+    return (net.latent(h) - acting).pow(2).sum(), acting.pow(2).sum()
 
 
 def _eps_error_at_delta(theta, z_clean: torch.Tensor, td: TensorDictBase) -> torch.Tensor:

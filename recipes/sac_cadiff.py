@@ -152,11 +152,12 @@ class Trainer:
         batch = sample(self.buffer).to(self.cfg.device)
         agent.before_update(batch, self.updates)
         losses = self.loss_fn(batch)
-        for name, value in losses.items():
-            if not torch.isfinite(value):
-                raise FloatingPointError(
-                    f"{name} is {value.item()} at frame {self.frames}: stopping"
-                )
+        # every entry in one tensor: one device sync per update for the NaN check and the logs
+        values = torch.stack([v.detach().float() for v in losses.values()]).tolist()
+        logged = dict(zip(losses.keys(), values, strict=True))
+        for name, value in logged.items():
+            if not math.isfinite(value):
+                raise FloatingPointError(f"{name} is {value} at frame {self.frames}: stopping")
         names = [n for n in losses.keys() if n.startswith("loss_")]  # noqa: SIM118
         update_actor = self.updates % self.policy_delay == 0
         if not update_actor:  # the actor (and its temperature) wait for their turn
@@ -173,7 +174,7 @@ class Trainer:
             agent.target_updater.step()
         agent.after_update()
         self.updates += 1
-        return {**{k: float(v.detach()) for k, v in losses.items()}, **grads}
+        return {**logged, **grads}
 
     # ------------------------------------------------------------------ eval
     def eval_env(self) -> EnvBase:

@@ -196,7 +196,8 @@ def test_before_update_sets_theta_delta_and_whitening_from_the_latent_noise(tmp_
     torch.testing.assert_close(theta.unwhiten_map.matrix, w_inv)
     assert not torch.allclose(w, torch.eye(w.shape[0]))  # the latent noise is anisotropic
     # the acting policy and the update share that theta (one module, one buffer)
-    assert agent.frontend.acting[-1] is theta and agent.frontend.adm_state_loss.denoiser is theta
+    policy = list(agent.policy().module)
+    assert policy[1] is theta and agent.frontend.adm_state_loss.denoiser is theta
 
 
 def test_evaluation_diagnostics_measure_denoising_against_the_clean_copies(tmp_path):
@@ -210,6 +211,8 @@ def test_evaluation_diagnostics_measure_denoising_against_the_clean_copies(tmp_p
     quality = denoising_quality(agent, [episode], reward_scale=3.0, history=cfg.network.history)
     assert quality["latent_noise_true"] > 0 and quality["eps_mse_at_delta"] > 0
     assert quality["latent_mse_ratio"] != pytest.approx(1.0)  # theta changes the latent
+    # an update's latent (16 steps of context from a zero state) is near acting's, not equal
+    assert 0 < quality["encoder_burn_in_gap"] < 0.5
     agent.theta.set_delta(0)  # the identity: exactly the perturbed latent's error
     with torch.no_grad():
         episode = env.rollout(30, agent.policy(), break_when_any_done=True)

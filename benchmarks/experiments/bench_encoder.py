@@ -1,4 +1,5 @@
-"""Encoder zeta: window GRU (transforms) vs collector-carried TorchRL ``GRUModule``.
+"""Encoder zeta: the library's recurrent encoder (carried GRU, replayed blocks) vs the window
+GRU (transforms) vs TorchRL's ``GRUModule`` on ``SliceSampler`` slices.
 
 Measures, on this machine's CPU:
   1. acting cost at batch 1 (module only, and a full Pendulum-P env step + policy);
@@ -33,11 +34,14 @@ from torchrl.envs import CatTensors, GymEnv, InitTracker
 from torchrl.envs.transforms import LastAction
 from torchrl.modules import GRUModule, set_recurrent_mode
 
-from cadiff_torchrl import keys, make_env
+from cadiff_torchrl import BlockSampler, keys, make_env
 from cadiff_torchrl.envs.history import encoder_transforms, history_from_trajectory
 from cadiff_torchrl.modules.encoder import encode_transitions, make_encoder
+from cadiff_torchrl.modules.recurrent_encoder import RecurrentGRUEncoder, encode_blocks
 
 OBS, ACT, HIDDEN, LATENT, EP_LEN = 2, 1, 64, 16, 200
+#: (burn_in, targets) of the library's BlockSampler; the first is the recipe's default.
+BLOCKS = [(16, 8), (16, 16), (32, 8)]
 
 
 def timeit(fn: Callable[[], object], *, repeat: int) -> str:
@@ -89,6 +93,11 @@ def bench_acting(histories: list[int]) -> None:
     with torch.no_grad():
         us = timeit(lambda: zeta_a(td.clone(False)), repeat=1000)
     print(f"(a) GRUModule step                   module: {us} us")
+    net_c = RecurrentGRUEncoder(obs_dim=OBS, action_dim=ACT, hidden=HIDDEN, latent_dim=LATENT)
+    obs, prev, state = torch.zeros(1, OBS), torch.zeros(1, ACT), torch.zeros(1, HIDDEN)
+    with torch.no_grad():
+        us = timeit(lambda: net_c(obs, prev, state), repeat=1000)
+    print(f"(c) recurrent encoder step           module: {us} us")
     for h in histories:
         zeta_b = make_encoder(OBS, ACT, hidden=HIDDEN, latent_dim=LATENT)
         w = TensorDict({keys.HISTORY: torch.ones(h, OBS + ACT + 1)}, batch_size=[])
@@ -202,6 +211,46 @@ def fit_gru_module(train: TensorDict, test: TensorDict, steps: int, seed: int) -
         return r2(probe(zeta(test.clone())[keys.LATENT]), test["omega"])
 
 
+def fit_recurrent(
+    train: TensorDict, test: TensorDict, steps: int, seed: int, burn_in: int, targets: int
+) -> float:
+    """(c) the library's encoder: trained on ``BlockSampler`` blocks (``burn_in`` context rows,
+    loss on the last ``targets``), tested carried from each episode's start (acting)."""
+    torch.manual_seed(seed)
+    net = RecurrentGRUEncoder(obs_dim=OBS, action_dim=ACT, hidden=HIDDEN, latent_dim=LATENT)
+    probe = nn.Linear(LATENT, 1)
+    opt = torch.optim.Adam([*net.parameters(), *probe.parameters()], lr=3e-3)
+    sampler = BlockSampler(burn_in=burn_in, targets=targets)
+    rb = ReplayBuffer(
+        storage=LazyTensorStorage(train.numel(), ndim=2),
+        sampler=sampler,
+        batch_size=256 // targets * sampler.block_len,
+    )
+    rb.extend(_steps(train))  # [episode, time]: one stream per episode
+    for _ in range(steps):
+        blocks = rb.sample().reshape(-1, sampler.block_len)
+        z, _ = encode_blocks(net, blocks, burn_in)
+        loss = (probe(z) - blocks[:, burn_in:]["omega"]).square().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():  # carried from the episode start, as acting
+        test_steps = _steps(test)
+        h = net.sequence(test_steps[keys.OBSERVATION], test_steps[keys.PREV_ACTION],
+                         test_steps[keys.IS_INIT])  # fmt: skip
+        return r2(probe(net.latent(h)), test["omega"])
+
+
+def _steps(data: TensorDict) -> TensorDict:
+    """The stored steps the library's encoder reads (``[episode, time]``)."""
+    prev = data["gru_in"][..., OBS:]
+    return TensorDict(
+        {keys.OBSERVATION: data["obs"], keys.PREV_ACTION: prev, keys.IS_INIT: data["is_init"],
+         "omega": data["omega"]},
+        batch_size=data.batch_size,
+    )  # fmt: skip
+
+
 def bench_effect(noise: float, steps: int, histories: list[int], seeds: list[int]) -> None:
     print(f"\n== effect: R^2 of hidden angular velocity, Pendulum-P noise {noise}, "
           f"{steps} Adam steps x 256, 40 train / 10 test episodes, seeds {seeds} ==")  # fmt: skip
@@ -215,6 +264,13 @@ def bench_effect(noise: float, steps: int, histories: list[int], seeds: list[int
     scores = [fit_gru_module(train, test, steps, s) for s in seeds]
     dt = (time.perf_counter() - t0) / len(seeds)
     print(f"(a) GRUModule slices 32   R^2 = {_fmt(scores)}   fit {dt:5.1f} s")
+    for burn_in, targets in BLOCKS:
+        t0 = time.perf_counter()
+        scores = [fit_recurrent(train, test, steps, s, burn_in, targets) for s in seeds]
+        dt = (time.perf_counter() - t0) / len(seeds)
+        print(
+            f"(c) recurrent, blocks {burn_in}+{targets:<3d} R^2 = {_fmt(scores)}   fit {dt:5.1f} s"
+        )
 
 
 def _fmt(scores: list[float]) -> str:
@@ -242,6 +298,30 @@ def bench_training(histories: list[int]) -> None:
         (z[:, :-1].sum() + z[:, 1:].square().sum()).backward()
 
     fns: dict[str, Callable[[], object]] = {"(a) GRUModule [8, 33] + SliceSampler    ": step_a}
+    net_c = RecurrentGRUEncoder(obs_dim=OBS, action_dim=ACT, hidden=HIDDEN, latent_dim=LATENT)
+    for burn_in, targets in BLOCKS:
+        sampler = BlockSampler(burn_in=burn_in, targets=targets)
+        rb_c = ReplayBuffer(
+            storage=LazyTensorStorage(data.numel(), ndim=2),
+            sampler=sampler,
+            batch_size=256 // targets * sampler.block_len,
+        )
+        stored = _steps(data)
+        stored.set(("next", keys.OBSERVATION), torch.roll(stored[keys.OBSERVATION], -1, dims=1))
+        stored.set(keys.ACTION, data["action"])
+        rb_c.extend(stored)
+
+        def step_c(rb_c=rb_c, burn_in=burn_in, block_len=sampler.block_len) -> None:
+            blocks = rb_c.sample().reshape(-1, block_len)
+            z, h = encode_blocks(net_c, blocks, burn_in)  # 256 rows: zeta(o_t) with its graph
+            rows = blocks[:, burn_in:]
+            with torch.no_grad():  # zeta(o_{t+1}): one more step on the stored next obs
+                z_next, _ = net_c(rows["next", keys.OBSERVATION], rows[keys.ACTION], h)
+            (z.sum() + z_next.square().sum()).backward()
+
+        fns[
+            f"(c) recurrent, blocks {burn_in}+{targets:<2d} [{256 // targets}, {sampler.block_len}]"
+        ] = step_c
     for h in histories:
         win = history_from_trajectory(data["obs"], data["action"], data["is_init"], history=h)
         td = TensorDict(
