@@ -5,11 +5,15 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
+from contextvars import ContextVar
 
 import torch
 from torch import Tensor, nn
 
-__all__ = ["check_finite", "check_positive_int", "frozen_parameters"]
+__all__ = ["check_finite", "check_positive_int", "checked_once", "frozen_parameters"]
+
+#: False inside :func:`checked_once`: its inputs were checked on entry.
+_CHECKING: ContextVar[bool] = ContextVar("cadiff_checking", default=True)
 
 
 def check_positive_int(name: str, value: object) -> None:
@@ -25,10 +29,28 @@ def check_finite(name: str, t: Tensor) -> None:
     call, and a device sync on CUDA). Compiled training still stops on NaN: the recipe checks
     every loss outside the compiled region.
     """
-    if torch.compiler.is_compiling():
+    if torch.compiler.is_compiling() or not _CHECKING.get():
         return
     if not bool(torch.isfinite(t).all()):
         raise ValueError(f"{name} contains NaN or inf values; expected finite values.")
+
+
+@contextmanager
+def checked_once(name: str, tensors: list[Tensor]) -> Iterator[None]:
+    """Check ``tensors`` (the floating ones) once, then skip :func:`check_finite` inside.
+
+    For a computation whose every input is in ``tensors`` (an update on one replay batch):
+    one device sync instead of one per module call. A NaN made inside still reaches the
+    losses, which the recipe checks.
+    """
+    floats = [t.reshape(-1) for t in tensors if t.is_floating_point()]
+    if floats and _CHECKING.get():
+        check_finite(name, torch.cat(floats))
+    token = _CHECKING.set(False)
+    try:
+        yield
+    finally:
+        _CHECKING.reset(token)
 
 
 @contextmanager

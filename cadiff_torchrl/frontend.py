@@ -37,7 +37,7 @@ from torch import nn
 from torchrl.objectives import LossModule
 
 from cadiff_torchrl import keys
-from cadiff_torchrl._utils import check_positive_int, frozen_parameters
+from cadiff_torchrl._utils import check_positive_int, checked_once, frozen_parameters
 from cadiff_torchrl.modules.denoiser import AsyncDiffusionDenoiser
 from cadiff_torchrl.modules.encoder import WindowGRUEncoder
 from cadiff_torchrl.modules.latent_noise import LatentNoiseEstimator
@@ -234,6 +234,11 @@ class CaDiffFrontEnd(nn.Module):
         ``loss_adm_*`` and ``loss_bisim*`` entries (each reaching only its gradient-table
         groups) and detached diagnostics.
         """
+        leaves = [cast(torch.Tensor, t) for t in batch.values(True, True)]
+        with checked_once("replay batch", leaves):  # one finiteness check per update
+            return self._forward(batch)
+
+    def _forward(self, batch: TensorDictBase) -> tuple[TensorDict, TensorDict]:
         out: dict[str, torch.Tensor] = {}
         # 1. causal states: zeta on o_t (graph) and o_{t+1}, then theta (graph to zeta)
         blocks = batch
@@ -423,7 +428,7 @@ class CaDiffFrontEnd(nn.Module):
         )
         if self.phi is not None:
             reward = batch.get((keys.NEXT, keys.REWARD))
-            clip = functools.partial(torch.clamp, min=float(reward.min()), max=float(reward.max()))
+            clip = functools.partial(torch.clamp, min=reward.min(), max=reward.max())
             inputs["target_reward"], inputs["predicted_reward"] = _target_and_prediction(
                 self.phi,
                 s_hat_t,

@@ -165,6 +165,24 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "h = F.linear(x, w_x) + self.in_proj.bias",
         ["tests/test_networks.py"],
     ),
+    "the replay batch is never checked": (
+        "cadiff_torchrl/_utils.py",
+        "    if floats and _CHECKING.get():",
+        "    if False:",
+        [
+            "tests/test_frontend.py",
+            "tests/test_recipe.py::test_training_stops_on_a_non_finite_loss_or_batch",
+        ],
+    ),
+    "theta's delta read from a stale cache": (
+        "cadiff_torchrl/modules/denoiser.py",
+        'if getattr(self, "_delta_cache", (None, 0))[0] != version:',
+        'if not hasattr(self, "_delta_cache"):',
+        [
+            "tests/test_denoiser.py",
+            "tests/test_recipe.py::test_before_update_sets_theta_delta_and_whitening_from_the_latent_noise",
+        ],
+    ),
     "tweedie reads no score": (
         "cadiff_torchrl/diffusion/samplers.py",
         "x0 = (x_delta - scale * eps) / math.sqrt(abar[delta])",

@@ -157,3 +157,15 @@ def test_a_bisimulation_loss_needs_an_encoder_and_theta():
     zeta = make_encoder(OBS, ACT, hidden=16, latent_dim=LATENT)
     with pytest.raises(ValueError, match="theta=None"):
         CaDiffFrontEnd(encoder=zeta, bisim_loss=BisimulationLoss(c_r=0.005, c_s=0.99))
+
+
+def test_one_finiteness_check_per_update_and_the_checks_are_back_afterwards():
+    from cadiff_torchrl._utils import check_finite, checked_once
+
+    nan = torch.tensor([1.0, float("nan")])
+    with pytest.raises(ValueError, match="batch contains NaN"), checked_once("batch", [nan]):
+        pass
+    with checked_once("batch", [torch.ones(2), torch.zeros(3, dtype=torch.long)]):
+        check_finite("inner", nan)  # skipped: the inputs were checked on entry
+    with pytest.raises(ValueError, match="inner contains NaN"):
+        check_finite("inner", nan)  # and back on afterwards, also after an error

@@ -177,12 +177,21 @@ def test_auto_delta_uses_the_noise_std_in_normalised_units(tmp_path):
     assert agent.theta.delta != NoiseSchedule().delta_for_std(0.5)
 
 
-def test_training_stops_on_a_non_finite_loss(tmp_path):
+def test_training_stops_on_a_non_finite_loss_or_batch(tmp_path):
     trainer = Trainer(tiny(tmp_path, "sac"))
     _, batch = agent_and_batch("sac", tmp_path)
+    trainer.buffer.extend(batch)
+    critic = trainer.agent.rl_loss.qvalue_network_params
+    first = next(iter(critic.values(True, True)))
+    with torch.no_grad():
+        first.fill_(float("nan"))  # a diverged critic: every input finite, the losses are not
+    with pytest.raises(FloatingPointError, match=r"loss_\w+ is nan at frame 0: stopping"):
+        trainer.update()
+    # a non-finite replay batch is refused before any loss, naming it
+    trainer = Trainer(tiny(tmp_path, "sac"))
     batch.set(("next", "reward"), torch.full_like(batch.get(("next", "reward")), float("nan")))
     trainer.buffer.extend(batch)
-    with pytest.raises(FloatingPointError, match="loss_qvalue is nan"):
+    with pytest.raises(ValueError, match="replay batch contains NaN"):
         trainer.update()
 
 

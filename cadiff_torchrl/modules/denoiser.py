@@ -183,8 +183,14 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
 
     @property
     def delta(self) -> int:
-        """Noise intensity: the step ``x`` is read as (``delta_step`` buffer, as an int)."""
-        return int(self.delta_step)
+        """Noise intensity: the step ``x`` is read as (``delta_step`` buffer, as an int).
+
+        Cached by the buffer's version counter, which every in-place write (``set_delta``,
+        ``load_state_dict``) bumps: one device read per change, not per call."""
+        version = self.delta_step._version
+        if getattr(self, "_delta_cache", (None, 0))[0] != version:
+            self._delta_cache = (version, int(self.delta_step))
+        return self._delta_cache[1]
 
     def set_delta(self, delta: int) -> None:
         """Change ``delta`` (e.g. to a re-estimated perturbation scale), an int in ``[0, K]``."""
