@@ -17,6 +17,8 @@ ends too. Nothing of the hidden state is stored in the replay buffer.
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
@@ -70,14 +72,18 @@ class RecurrentGRUEncoder(nn.Module):
         return self.norm(self.head(h))
 
     def _rows(self, obs: Tensor, prev_action: Tensor) -> Tensor:
-        for name, value, width in (
-            ("observation", obs, self.obs_dim),
-            ("prev_action", prev_action, self.action_dim),
-        ):
+        named = (("observation", obs, self.obs_dim), ("prev_action", prev_action, self.action_dim))
+        for name, value, width in named:
             if value.shape[-1:] != (width,):
                 raise ValueError(f"{name} must have last dim {width}, got {tuple(value.shape)}")
-            check_finite(name, value)
-        return torch.cat([obs, prev_action.to(obs.dtype)], dim=-1)
+        rows = torch.cat([obs, prev_action.to(obs.dtype)], dim=-1)
+        try:
+            check_finite("rows", rows)  # one check; on failure, name the input
+        except ValueError:
+            for name, value, _ in named:
+                check_finite(name, value)
+            raise
+        return rows
 
     def forward(self, obs: Tensor, prev_action: Tensor, state: Tensor) -> tuple[Tensor, Tensor]:
         """One step (acting): ``(s_tilde_t, h_t)`` from ``o_t``, ``a_{t-1}`` and ``h_{t-1}``.
@@ -92,10 +98,12 @@ class RecurrentGRUEncoder(nn.Module):
             raise ValueError(
                 f"state must have shape {(*rows.shape[:-1], self.hidden)}, got {tuple(state.shape)}"
             )
-        batch = rows.shape[:-1]
-        flat = rows.reshape(-1, 1, rows.shape[-1])
-        _, h = self.gru(flat, state.reshape(1, -1, self.hidden).to(rows.dtype))
-        h = h.reshape(*batch, self.hidden)
+        weights = cast("list[Tensor]", self.gru.all_weights[0])  # w_ih, w_hh, b_ih, b_hh
+        h = torch.gru_cell(  # one step of self.gru, in half nn.GRU's ops
+            rows.reshape(-1, rows.shape[-1]),
+            state.reshape(-1, self.hidden).to(rows.dtype),
+            *weights,
+        ).reshape(*rows.shape[:-1], self.hidden)
         return self.latent(h), h
 
     def sequence(self, obs: Tensor, prev_action: Tensor, is_init: Tensor) -> Tensor:
