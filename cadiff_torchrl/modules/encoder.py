@@ -29,6 +29,16 @@ __all__ = [
 ]
 
 
+def check_encoder_sizes(**sizes: int) -> None:
+    """Every size an int >= 1, ``latent_dim`` >= 2 (the layer-normalised head)."""
+    for name, value in sizes.items():
+        check_positive_int(name, value)
+    if sizes["latent_dim"] < 2:
+        raise ValueError(
+            f"latent_dim must be >= 2 for a layer-normalised head, got {sizes['latent_dim']}"
+        )
+
+
 class WindowGRUEncoder(nn.Module):
     """GRU over a left-padded window; padded rows are skipped exactly.
 
@@ -61,18 +71,13 @@ class WindowGRUEncoder(nn.Module):
         num_layers: int = 1,
     ) -> None:
         super().__init__()
-        for name, value in (
-            ("obs_dim", obs_dim),
-            ("action_dim", action_dim),
-            ("hidden", hidden),
-            ("latent_dim", latent_dim),
-            ("num_layers", num_layers),
-        ):
-            check_positive_int(name, value)
-        if latent_dim < 2:
-            raise ValueError(
-                f"latent_dim must be >= 2 for a layer-normalised head, got {latent_dim}"
-            )
+        check_encoder_sizes(
+            obs_dim=obs_dim,
+            action_dim=action_dim,
+            hidden=hidden,
+            latent_dim=latent_dim,
+            num_layers=num_layers,
+        )
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.row_dim = history_row_dim(obs_dim, action_dim)
         self.hidden = hidden

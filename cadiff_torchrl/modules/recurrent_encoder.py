@@ -26,7 +26,8 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 
 from cadiff_torchrl import keys
-from cadiff_torchrl._utils import check_finite, check_positive_int
+from cadiff_torchrl._utils import check_finite
+from cadiff_torchrl.modules.encoder import check_encoder_sizes
 
 __all__ = ["RecurrentGRUEncoder", "encode_blocks", "make_recurrent_encoder"]
 
@@ -51,17 +52,9 @@ class RecurrentGRUEncoder(nn.Module):
         self, *, obs_dim: int, action_dim: int, hidden: int = 64, latent_dim: int = 16
     ) -> None:
         super().__init__()
-        for name, value in (
-            ("obs_dim", obs_dim),
-            ("action_dim", action_dim),
-            ("hidden", hidden),
-            ("latent_dim", latent_dim),
-        ):
-            check_positive_int(name, value)
-        if latent_dim < 2:
-            raise ValueError(
-                f"latent_dim must be >= 2 for a layer-normalised head, got {latent_dim}"
-            )
+        check_encoder_sizes(
+            obs_dim=obs_dim, action_dim=action_dim, hidden=hidden, latent_dim=latent_dim
+        )
         self.obs_dim, self.action_dim, self.hidden = obs_dim, action_dim, hidden
         self.gru = nn.GRU(obs_dim + action_dim, hidden, batch_first=True)
         self.head = nn.Linear(hidden, latent_dim)
