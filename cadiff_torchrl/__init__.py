@@ -22,7 +22,9 @@ from cadiff_torchrl.envs.history import (
     history_from_trajectory,
     next_history,
 )
+from cadiff_torchrl.envs.perturbation import Perturbation
 from cadiff_torchrl.envs.pomdp import POMDP_PRESETS
+from cadiff_torchrl.envs.seeding import PerturbedEnv, seed_transforms
 from cadiff_torchrl.envs.transforms import (
     CleanCopy,
     GaussianNoise,
@@ -76,6 +78,8 @@ __all__ = [
     "ObservationDropout",
     "ObservationMask",
     "PairwiseBisimulationLoss",
+    "Perturbation",
+    "PerturbedEnv",
     "RecurrentGRUEncoder",
     "ResidualMLPScoreNet",
     "UNet1DScoreNet",
@@ -102,5 +106,6 @@ __all__ = [
     "point_mass_w2",
     "policy_evaluation",
     "sample_mean_std",
+    "seed_transforms",
     "value_iteration",
 ]

@@ -223,6 +223,7 @@ _RECURRENT_EPHEMERAL = (
     keys.RECURRENT_STATE,
     keys.RECURRENT_STATE_OUT,
     (keys.NEXT, keys.RECURRENT_STATE),
+    (keys.NEXT, keys.RECURRENT_STATE_OUT),
     (keys.NEXT, keys.IS_INIT),
     (keys.NEXT, keys.PREV_STATE_DENOISED),
     (keys.NEXT, keys.PREV_ACTION),

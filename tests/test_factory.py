@@ -4,9 +4,23 @@ from __future__ import annotations
 
 import pytest
 import torch
-from torchrl.envs import ParallelEnv, check_env_specs
+from torchrl.envs import (
+    Compose,
+    DoubleToFloat,
+    GymEnv,
+    ParallelEnv,
+    TransformedEnv,
+    check_env_specs,
+)
 
-from cadiff_torchrl import CleanCopy, GaussianNoise, ObservationMask, keys, make_env
+from cadiff_torchrl import (
+    CleanCopy,
+    GaussianNoise,
+    ObservationMask,
+    Perturbation,
+    keys,
+    make_env,
+)
 
 HOPPER, PENDULUM = "HopperBulletEnv-v0", "Pendulum-v1"
 
@@ -22,13 +36,32 @@ def _rollout(env, steps=8, seed=0):
     return env.rollout(steps, break_when_any_done=False)
 
 
-def test_composition_order_mask_clean_noise():
-    env = make_env(PENDULUM, pomdp="P", obs_noise=0.1, reward_noise=0.1, seed=0)
-    kinds = [type(t) for t in env.transform]
-    order = [kinds.index(ObservationMask), kinds.index(CleanCopy), kinds.index(GaussianNoise)]
-    assert order == sorted(order)
-    assert env.observation_spec["observation_clean"].shape == (2,)
-    check_env_specs(env, seed=0)
+def test_make_env_fused_perturbation_equals_the_separate_composition():
+    fused = make_env(PENDULUM, pomdp="P", obs_noise=0.1, reward_noise=0.1, seed=0)
+    assert any(isinstance(t, Perturbation) for t in fused.transform)
+    separate = TransformedEnv(
+        GymEnv(PENDULUM),
+        Compose(
+            DoubleToFloat(),
+            ObservationMask.pomdp(PENDULUM, "P"),
+            CleanCopy(),
+            GaussianNoise(0.1),
+            GaussianNoise(0.1, in_keys=("reward",)),
+        ),
+    )
+    separate.set_seed(0)
+    for key in ("observation", "observation_clean"):
+        assert fused.observation_spec[key] == separate.observation_spec[key], key
+    for key in ("reward", "reward_clean"):
+        assert fused.full_reward_spec[key] == separate.full_reward_spec[key], key
+    a, b = _rollout(fused, 20), _rollout(separate, 20)
+    # the same physics and actions: the clean entries agree exactly, the noise is on top
+    assert torch.equal(a["observation_clean"], b["observation_clean"])
+    assert torch.equal(a["next", "reward_clean"], b["next", "reward_clean"])
+    obs_noise, reward_noise = _noise(a)
+    assert (obs_noise != 0).all() and (reward_noise != 0).all()
+    assert 0.03 < float(obs_noise.std()) < 0.2
+    check_env_specs(fused, seed=0)
 
 
 def test_hopper_pomdp_noise_specs_and_clean_return():
@@ -110,7 +143,7 @@ def test_per_dimension_obs_noise_is_respected():
 
 
 def test_per_dimension_obs_noise_of_wrong_length_raises():
-    with pytest.raises(ValueError, match=r"std has 3 entries .* last dimension 2"):
+    with pytest.raises(ValueError, match=r"obs_noise has 3 entries .* last dimension 2"):
         make_env(PENDULUM, pomdp="P", obs_noise=[0.1, 0.1, 0.1], seed=0)
 
 

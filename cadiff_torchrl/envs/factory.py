@@ -5,8 +5,8 @@ from __future__ import annotations
 import functools
 from collections.abc import Sequence
 
-import numpy as np
 import torch
+from torchrl._utils import seed_generator
 from torchrl.envs import (
     Compose,
     DoubleToFloat,
@@ -18,39 +18,29 @@ from torchrl.envs import (
     RewardScaling,
     RewardSum,
     StepCounter,
-    TransformedEnv,
 )
 
 from cadiff_torchrl import keys
 from cadiff_torchrl._utils import check_positive_int
 from cadiff_torchrl.envs.carry import CarryForward
 from cadiff_torchrl.envs.history import HistoryWindow
-from cadiff_torchrl.envs.transforms import (
-    CleanCopy,
-    GaussianNoise,
-    ObservationMask,
-    as_noise_scale,
-)
+from cadiff_torchrl.envs.perturbation import Perturbation
+from cadiff_torchrl.envs.seeding import PerturbedEnv
+from cadiff_torchrl.envs.transforms import ObservationMask, as_noise_scale
 
 _POMDP_KINDS = (None, "P", "V")
-#: Offsets that give the observation and reward noise independent random streams.
-_OBS_STREAM, _REWARD_STREAM = 0, 1
 
 
-def noise_generator(seed: int | None, worker: int, stream: int) -> torch.Generator:
-    """A private generator for one noise stream of one worker.
+def worker_seeds(seed: int, num_envs: int) -> list[int]:
+    """The seeds TorchRL's ``ParallelEnv.set_seed(seed)`` gives its workers, in order.
 
-    ``seed=None`` draws an OS-random seed, so unseeded envs never share noise.
-    Seeds are mixed with ``numpy.random.SeedSequence`` so that nearby seeds,
-    workers and streams give unrelated sequences.
+    ``make_env(num_envs=N, seed=s)`` seeds worker ``i`` with the ``i``-th of them, so that
+    ``env.set_seed(s)`` later reproduces the env as built.
     """
-    gen = torch.Generator()
-    if seed is None:
-        gen.seed()
-    else:
-        mixed = np.random.SeedSequence([seed, worker, stream]).generate_state(1, np.uint64)[0]
-        gen.manual_seed(int(mixed) & ((1 << 63) - 1))
-    return gen
+    seeds = [seed]
+    for _ in range(num_envs - 1):
+        seeds.append(seed_generator(seeds[-1]))
+    return seeds
 
 
 def _check_args(pomdp: str | None, reward_noise: torch.Tensor, num_envs: int) -> None:
@@ -88,34 +78,28 @@ def _make_single_env(
     obs_noise: torch.Tensor,
     reward_noise: torch.Tensor,
     seed: int | None,
-    worker: int,
     clean_copies: bool,
     device: str,
     normalisation: tuple[torch.Tensor, torch.Tensor, float] | None,
     history: int | None,
     recurrent_state: int | None,
     guidance_dim: int | None,
-) -> TransformedEnv:
+) -> PerturbedEnv:
     # Imported here so that spawned worker processes see the PyBullet registrations.
     import pybullet_envs_gymnasium  # noqa: F401
 
     base = GymEnv(env_id, device=device)
-    transforms: list = [DoubleToFloat()]
-    if pomdp is not None:
-        transforms.append(ObservationMask.pomdp(env_id, pomdp))
-    if clean_copies:
-        transforms.append(CleanCopy())
-    if obs_noise.any():
-        gen = noise_generator(seed, worker, _OBS_STREAM)
-        transforms.append(GaussianNoise(obs_noise, generator=gen))
-    if reward_noise.any():
-        gen = noise_generator(seed, worker, _REWARD_STREAM)
-        transforms.append(GaussianNoise(reward_noise, in_keys=(keys.REWARD,), generator=gen))
+    perturbation = Perturbation.pomdp(
+        env_id, pomdp, obs_std=obs_noise, reward_std=reward_noise, clean_copies=clean_copies
+    )
     reward_keys = [keys.REWARD, keys.REWARD_CLEAN] if clean_copies else [keys.REWARD]
-    transforms += [RewardSum(in_keys=reward_keys), StepCounter()]
-    env = TransformedEnv(base, Compose(*transforms))
+    transforms = [DoubleToFloat(), perturbation, RewardSum(in_keys=reward_keys), StepCounter()]
+    env = PerturbedEnv(base, Compose(*transforms))
     # reading the spec checks noise vectors / masks against the env now, not mid-run
-    obs_dim = env.observation_spec[keys.OBSERVATION].shape[-1]
+    try:
+        obs_dim = env.observation_spec[keys.OBSERVATION].shape[-1]
+    except ValueError as error:  # the transform names its own argument: say ours
+        raise ValueError(str(error).replace("obs_std", "obs_noise")) from None
     # what the agent reads, appended to the same Compose
     if normalisation is not None:
         loc, scale, reward_scale = normalisation
@@ -143,8 +127,8 @@ def _make_single_env(
         env.append_transform(
             CarryForward(keys.STATE_DENOISED, keys.PREV_STATE_DENOISED, shape=(guidance_dim,))
         )
-    if seed is not None:
-        env.set_seed(seed + worker)
+    if seed is not None:  # the physics and the noise stream together (None: fresh entropy)
+        env.set_seed(seed)
     return env
 
 
@@ -162,10 +146,11 @@ def make_env(
     history: int | None = None,
     recurrent_state: int | None = None,
     guidance_dim: int | None = None,
+    mp_start_method: str | None = None,
 ) -> EnvBase:
     """Builds ``env_id`` as a P²OMDP with every transform the agent reads, in one place.
 
-    GymEnv -> float32 -> mask -> clean copies -> noise -> ``RewardSum``
+    GymEnv -> float32 -> :class:`Perturbation` (mask -> clean copies -> noise) -> ``RewardSum``
     (``episode_reward`` and, with clean copies, ``episode_reward_clean``, in raw units) ->
     ``StepCounter`` -> [normalisation] -> [history window] -> [``InitTracker`` and the carried
     encoder state] -> [carried previous action] -> [carried ADM guidance].
@@ -176,8 +161,10 @@ def make_env(
         obs_noise: std of the Gaussian observation noise in raw units, a scalar or one value
             per kept observation dimension.
         reward_noise: std of the Gaussian reward noise.
-        seed: seeds the base env and the noise streams; ``None`` draws fresh randomness.
-        num_envs: ``> 1`` gives a ``ParallelEnv`` whose workers draw independent noise.
+        seed: seeds the base env and the noise stream, as ``env.set_seed(seed)`` does later
+            (the returned env is a :class:`PerturbedEnv`); ``None`` draws fresh randomness.
+        num_envs: ``> 1`` gives a ``ParallelEnv`` whose workers draw independent noise:
+            worker ``i`` is seeded as TorchRL's ``ParallelEnv.set_seed(seed)`` seeds it.
         clean_copies: keep ``"observation_clean"`` / ``("next", "reward_clean")`` for evaluation.
         device: device of the env's tensors.
         normalisation: ``(obs_loc, obs_scale, reward_scale)``: ``ObservationNorm`` on the
@@ -192,6 +179,8 @@ def make_env(
         guidance_dim: width of the denoised state ``s_hat``: appends :class:`CarryForward`
             transforms that write the ADM guidance ``prev_state_denoised`` and
             ``prev_action`` into every step.
+        mp_start_method: the ``ParallelEnv``'s start method with ``num_envs > 1``
+            (``"fork"``, ``"spawn"``; ``None``: TorchRL's default).
 
     Examples:
         >>> env = make_env("Pendulum-v1", pomdp="P", obs_noise=0.1, reward_noise=0.1, seed=0)
@@ -215,7 +204,6 @@ def make_env(
         pomdp=pomdp,
         obs_noise=obs_std,
         reward_noise=reward_std,
-        seed=seed,
         clean_copies=clean_copies,
         device=device,
         normalisation=norm,
@@ -224,10 +212,7 @@ def make_env(
         guidance_dim=guidance_dim,
     )
     if num_envs == 1:
-        return factory(worker=0)
-    env = ParallelEnv(
-        num_envs,
-        [functools.partial(factory, worker=i) for i in range(num_envs)],
-        device=device,
-    )
-    return env
+        return factory(seed=seed)
+    seeds = worker_seeds(seed, num_envs) if seed is not None else [None] * num_envs
+    workers = [functools.partial(factory, seed=s) for s in seeds]
+    return ParallelEnv(num_envs, workers, device=device, mp_start_method=mp_start_method)

@@ -1,8 +1,16 @@
 """Perturbation and masking transforms that turn an MDP into a P²OMDP (docs/method.md §1).
 
-Order inside an env: mask -> clean copies -> noise (see :func:`cadiff_torchrl.make_env`).
-All transforms also work appended to a replay buffer (``forward`` path) and inside
-``Compose``.
+Order inside an env: mask -> clean copies -> noise (see :func:`cadiff_torchrl.make_env`,
+which uses the fused :class:`~cadiff_torchrl.envs.perturbation.Perturbation`; these separate
+transforms are for composing by hand). All of them also work inside ``Compose`` and on
+stored data (a replay buffer's transform, ``forward``), where they act on each key at the
+root and under ``"next"``.
+
+Random transforms draw from a private stream (:mod:`cadiff_torchrl.envs.seeding`):
+OS-seeded in every process until ``set_seed``. Their configuration (noise scale, kept
+indices) is saved in ``state_dict``; loading one reconfigures the transform, data and
+specs alike, and a state dict without those entries (``EnvCreator`` shares only
+tensordicts) leaves the transform as built.
 """
 
 from __future__ import annotations
@@ -19,6 +27,7 @@ from torchrl.envs.transforms import ObservationTransform, Transform
 
 from cadiff_torchrl import keys
 from cadiff_torchrl.envs.pomdp import pomdp_indices
+from cadiff_torchrl.envs.seeding import RandomStream
 
 __all__ = ["CleanCopy", "GaussianNoise", "ObservationDropout", "ObservationMask", "UniformNoise"]
 
@@ -48,12 +57,68 @@ def _map_present(td: TensorDictBase, in_keys: Sequence[NestedKey], fn) -> Tensor
     return td
 
 
+def stored_keys(td: TensorDictBase, key: NestedKey, owner: str) -> list[NestedKey]:
+    """Where ``key`` lives in stored data: at the root and/or under ``"next"``.
+
+    Transition data keeps the reward only under ``"next"``; a key in neither place is an
+    error that names the transform and the key.
+    """
+    found = [k for k in (key, unravel_key(("next", key))) if k in td.keys(True, True)]
+    if not found:
+        raise KeyError(
+            f"{owner}: {key!r} is neither at the root nor under 'next' of the data "
+            f"(keys: {sorted(map(str, td.keys(True, True)))})"
+        )
+    return found
+
+
+def forget_specs(transform: Transform) -> None:
+    """Drops the specs cached by ``transform``'s env, so that they follow a reconfiguration."""
+    transform.empty_cache()
+    try:
+        env = transform.container
+    except AttributeError:  # not attached to an env
+        return
+    if env is not None:
+        env.empty_cache()
+
+
+class _ConfiguredTransform(Transform):
+    """Keeps configuration buffers in ``state_dict`` and applies them, whole, on load.
+
+    Subclasses list the buffer names in ``_config_names`` and apply loaded values in
+    :meth:`_reconfigure` (validated like constructor arguments). Entries absent from the
+    loaded dict keep their built value: ``EnvCreator`` shares only tensordicts and
+    TorchRL's ``ParallelEnv`` loads without ``strict``.
+    """
+
+    _config_names: tuple[str, ...] = ()
+
+    def _reconfigure(self, values: dict[str, Tensor]) -> None:
+        raise NotImplementedError
+
+    def _load_from_state_dict(
+        self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, errors
+    ) -> None:
+        names = {prefix + name: name for name in self._config_names}
+        loaded = {name: state_dict[key] for key, name in names.items() if key in state_dict}
+        rest = {k: v for k, v in state_dict.items() if k not in names}
+        own_missing: list[str] = []
+        super()._load_from_state_dict(
+            rest, prefix, local_metadata, strict, own_missing, unexpected_keys, errors
+        )
+        missing_keys.extend(k for k in own_missing if k not in names)
+        if loaded:
+            self._reconfigure(loaded)
+            forget_specs(self)
+
+
 def _unbounded_like(spec: TensorSpec) -> TensorSpec:
     """Additive noise leaves any box: the perturbed entry is unbounded, same shape/dtype."""
     return Unbounded(shape=spec.shape, device=spec.device, dtype=spec.dtype)
 
 
-class _AdditiveNoise(Transform):
+class _AdditiveNoise(_ConfiguredTransform):
     """Adds ``scale * eps`` to each in_key at reset and at every step.
 
     Subclasses define :meth:`_draw` (the standardised noise ``eps``). Keys missing
@@ -61,6 +126,8 @@ class _AdditiveNoise(Transform):
     """
 
     _scale_name = "scale"
+    _config_names = ("scale",)
+    scale: Tensor
 
     def __init__(
         self,
@@ -69,15 +136,33 @@ class _AdditiveNoise(Transform):
         in_keys: Sequence[NestedKey],
         generator: torch.Generator | None,
     ) -> None:
-        if generator is not None and not isinstance(generator, torch.Generator):
-            raise TypeError(f"generator must be a torch.Generator, got {type(generator).__name__}")
+        stream = RandomStream(generator)
         in_keys = list(in_keys)
         if not in_keys:
             raise ValueError("in_keys must name at least one entry")
         super().__init__(in_keys=in_keys, out_keys=list(in_keys))
         self.register_buffer("scale", as_noise_scale(scale, self._scale_name))
         self._identity = not bool(self.scale.any())
-        self.generator = generator
+        self._stream = stream
+
+    @property
+    def generator(self) -> torch.Generator:
+        return self._stream.generator
+
+    def set_seed(self, seed: int | None) -> None:
+        """Seeds this transform's noise stream (``None``: afresh from OS entropy)."""
+        self._stream.set_seed(seed)
+
+    def _reconfigure(self, values: dict[str, Tensor]) -> None:
+        scale = as_noise_scale(values["scale"], self._scale_name).to(self.scale.device)
+        self.scale = scale
+        self._identity = not bool(scale.any())
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        for key in self.in_keys:
+            for where in stored_keys(tensordict, key, type(self).__name__):
+                tensordict.set(where, self._apply_transform(tensordict.get(where)))
+        return tensordict
 
     def _draw(self, shape: torch.Size, device: torch.device) -> Tensor:
         raise NotImplementedError
@@ -95,8 +180,7 @@ class _AdditiveNoise(Transform):
         scale = self.scale
         if scale.numel() > 1:
             self._check_dim(value.shape[-1], "input")
-        device = value.device if self.generator is None else self.generator.device
-        eps = self._draw(value.shape, device)
+        eps = self._draw(value.shape, self.generator.device)
         if eps.device != value.device:
             eps = eps.to(value.device)
         if scale.device != value.device:
@@ -129,14 +213,14 @@ class GaussianNoise(_AdditiveNoise):
     """Gaussian perturbation ``x <- x + std * eps``, ``eps ~ N(0, I)`` (docs/method.md §1 step 4).
 
     Drawn fresh at every reset and step. Applied to ``"reward"`` it perturbs the next
-    tensordict's reward. Without a ``generator`` the global torch RNG is used, as in
-    TorchRL's own stochastic modules; ``ParallelEnv`` seeds each worker's global RNG
-    differently, so workers draw different noise.
+    tensordict's reward. Without a ``generator`` the transform draws from its own stream,
+    seeded from OS entropy in each process until :meth:`set_seed` (so forked and spawned
+    ``ParallelEnv`` workers never share noise); ``PerturbedEnv.set_seed`` seeds it.
 
     Args:
         std: noise scale, a scalar or one value per dimension of the last axis.
         in_keys: entries to perturb (``"observation"``, ``"reward"``, ...).
-        generator: optional private random stream.
+        generator: optional explicit generator, used as is (its owner seeds it).
 
     Examples:
         >>> from torchrl.envs import GymEnv, TransformedEnv
@@ -165,7 +249,7 @@ class UniformNoise(_AdditiveNoise):
     Args:
         scale: half-width, a scalar or one value per dimension.
         in_keys: entries to perturb.
-        generator: optional private random stream.
+        generator: optional explicit generator (see :class:`GaussianNoise`).
 
     Examples:
         >>> from torchrl.envs import GymEnv, TransformedEnv
@@ -185,7 +269,7 @@ class UniformNoise(_AdditiveNoise):
         return torch.rand(shape, generator=self.generator, device=device) * 2.0 - 1.0
 
 
-def _validated_keep(keep: Sequence[int]) -> tuple[int, ...]:
+def _validated_keep(keep: Sequence[int] | Tensor) -> tuple[int, ...]:
     if isinstance(keep, (str, bytes)) or not isinstance(keep, (Sequence, Tensor)):
         raise TypeError(f"keep must be a sequence of ints, got {type(keep).__name__}")
     values = [int(i) for i in (keep.tolist() if isinstance(keep, Tensor) else keep)]
@@ -198,7 +282,32 @@ def _validated_keep(keep: Sequence[int]) -> tuple[int, ...]:
     return tuple(values)
 
 
-class ObservationMask(ObservationTransform):
+def check_keep_dim(keep: Sequence[int], dim: int) -> None:
+    """Raises if an index of ``keep`` is out of range for an observation of width ``dim``."""
+    if max(keep) >= dim:
+        raise ValueError(
+            f"keep={list(keep)} has an index out of range for an observation of "
+            f"dimension {dim} (valid: 0..{dim - 1})"
+        )
+
+
+def mask_spec(spec: TensorSpec, keep: Sequence[int]) -> TensorSpec:
+    """``spec`` restricted to the ``keep`` indices of its last dim; box bounds are sliced."""
+    check_keep_dim(keep, spec.shape[-1])
+    shape = (*spec.shape[:-1], len(keep))
+    idx = list(keep)
+    if isinstance(spec, Bounded):
+        return Bounded(
+            low=spec.space.low[..., idx],
+            high=spec.space.high[..., idx],
+            shape=shape,
+            device=spec.device,
+            dtype=spec.dtype,
+        )
+    return Unbounded(shape=shape, device=spec.device, dtype=spec.dtype)
+
+
+class ObservationMask(_ConfiguredTransform, ObservationTransform):
     """Keeps the listed indices of the last observation dim, in the given order (method.md §1).
 
     The observation spec shrinks accordingly; box bounds are sliced, not lost.
@@ -206,6 +315,9 @@ class ObservationMask(ObservationTransform):
     Args:
         keep: indices to keep, e.g. ``(0, 1)`` for Pendulum-P.
         in_keys: observation entries to mask.
+
+    On stored data (a replay buffer's transform) both the observation and the next
+    observation are masked.
 
     Raises:
         ValueError: for empty, duplicate or negative indices (at construction) and for
@@ -218,6 +330,9 @@ class ObservationMask(ObservationTransform):
         torch.Size([2])
     """
 
+    _config_names = ("keep_index",)
+    keep_index: Tensor
+
     def __init__(
         self, keep: Sequence[int], *, in_keys: Sequence[NestedKey] = (keys.OBSERVATION,)
     ) -> None:
@@ -227,6 +342,18 @@ class ObservationMask(ObservationTransform):
         self._max_index = max(self.keep)
         self.register_buffer("keep_index", torch.tensor(self.keep, dtype=torch.long))
 
+    def _reconfigure(self, values: dict[str, Tensor]) -> None:
+        self.keep = _validated_keep(values["keep_index"])
+        self._max_index = max(self.keep)
+        device = self.keep_index.device
+        self.keep_index = torch.tensor(self.keep, dtype=torch.long, device=device)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        for key in self.in_keys:
+            for where in stored_keys(tensordict, key, "ObservationMask"):
+                tensordict.set(where, self._apply_transform(tensordict.get(where)))
+        return tensordict
+
     @classmethod
     def pomdp(
         cls, env_id: str, kind: str, *, in_keys: Sequence[NestedKey] = (keys.OBSERVATION,)
@@ -234,16 +361,9 @@ class ObservationMask(ObservationTransform):
         """The "-P" (positions/angles) or "-V" (velocities) preset of ``env_id``."""
         return cls(pomdp_indices(env_id, kind), in_keys=in_keys)
 
-    def _check_dim(self, dim: int) -> None:
-        if max(self.keep) >= dim:
-            raise ValueError(
-                f"keep={list(self.keep)} has an index out of range for an observation of "
-                f"dimension {dim} (valid: 0..{dim - 1})"
-            )
-
     def _apply_transform(self, obs: Tensor) -> Tensor:
         if obs.shape[-1] <= self._max_index:
-            self._check_dim(obs.shape[-1])
+            check_keep_dim(self.keep, obs.shape[-1])
         index = self.keep_index
         if index.device != obs.device:
             index = index.to(obs.device)
@@ -255,22 +375,8 @@ class ObservationMask(ObservationTransform):
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         for key in self.in_keys:
             if key in observation_spec.keys(True, True):
-                observation_spec[key] = self._mask_spec(observation_spec[key])
+                observation_spec[key] = mask_spec(observation_spec[key], self.keep)
         return observation_spec
-
-    def _mask_spec(self, observation_spec: TensorSpec) -> TensorSpec:
-        self._check_dim(observation_spec.shape[-1])
-        shape = (*observation_spec.shape[:-1], len(self.keep))
-        idx = list(self.keep)
-        if isinstance(observation_spec, Bounded):
-            return Bounded(
-                low=observation_spec.space.low[..., idx],
-                high=observation_spec.space.high[..., idx],
-                shape=shape,
-                device=observation_spec.device,
-                dtype=observation_spec.dtype,
-            )
-        return Unbounded(shape=shape, device=observation_spec.device, dtype=observation_spec.dtype)
 
     def __repr__(self) -> str:
         return f"ObservationMask(keep={list(self.keep)}, in_keys={self.in_keys})"
@@ -303,6 +409,15 @@ class CleanCopy(Transform):
     def _apply_transform(self, value: Tensor) -> Tensor:
         return value.clone()
 
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """On stored data: copies each key at the root and under ``"next"`` (transition
+        data keeps the reward only there)."""
+        for in_key, out_key in zip(self.in_keys, self.out_keys, strict=True):
+            for where in stored_keys(tensordict, in_key, "CleanCopy"):
+                target = out_key if where == in_key else unravel_key(("next", out_key))
+                tensordict.set(target, tensordict.get(where).clone())
+        return tensordict
+
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase):
         for in_key, out_key in zip(self.in_keys, self.out_keys, strict=True):
             value = tensordict_reset.get(in_key, default=None)
@@ -329,16 +444,32 @@ def _clean_key(key: NestedKey) -> NestedKey:
     return unravel_key((*path[:-1], f"{path[-1]}{keys.CLEAN_SUFFIX}"))
 
 
+def _with_zero(spec: TensorSpec) -> TensorSpec:
+    """A bounded spec widened so that a dropped (zeroed) entry stays inside it."""
+    if not isinstance(spec, Bounded):
+        return spec
+    zero = torch.zeros((), dtype=spec.space.low.dtype, device=spec.space.low.device)
+    return Bounded(
+        low=torch.minimum(spec.space.low, zero),
+        high=torch.maximum(spec.space.high, zero),
+        shape=spec.shape,
+        device=spec.device,
+        dtype=spec.dtype,
+    )
+
+
 class ObservationDropout(Transform):
     """Zeroes each observation dimension independently with probability ``p`` per step.
 
-    Beyond the paper (DMBP evaluates it). Applied at reset and step.
+    Beyond the paper (DMBP evaluates it). Applied at reset and step. A bounded observation
+    spec is widened to include the written 0. Draws from its own stream like
+    :class:`GaussianNoise` (``set_seed``).
 
     Args:
         p: drop probability in [0, 1).
         in_keys: observation entries (one, if ``mask_key`` is given).
         mask_key: if given, the boolean keep-mask (True = observed) is written there.
-        generator: optional private random stream.
+        generator: optional explicit generator (see :class:`GaussianNoise`).
 
     Examples:
         >>> from torchrl.envs import GymEnv, TransformedEnv
@@ -354,6 +485,7 @@ class ObservationDropout(Transform):
         mask_key: NestedKey | None = None,
         generator: torch.Generator | None = None,
     ) -> None:
+        stream = RandomStream(generator)
         if isinstance(p, bool) or not isinstance(p, (int, float)):
             raise TypeError(f"p must be a float, got {type(p).__name__}")
         if not (math.isfinite(p) and 0.0 <= p < 1.0):
@@ -364,14 +496,22 @@ class ObservationDropout(Transform):
         super().__init__(in_keys=in_keys, out_keys=list(in_keys))
         self.p = float(p)
         self.mask_key = mask_key
-        self.generator = generator
+        self._stream = stream
+
+    @property
+    def generator(self) -> torch.Generator:
+        return self._stream.generator
+
+    def set_seed(self, seed: int | None) -> None:
+        """Seeds this transform's stream (``None``: afresh from OS entropy)."""
+        self._stream.set_seed(seed)
 
     def _apply_transform(self, obs: Tensor) -> Tensor:
         return self._drop(obs)[0]
 
     def _drop(self, obs: Tensor) -> tuple[Tensor, Tensor]:
-        device = self.generator.device if self.generator is not None else obs.device
-        u = torch.rand(obs.shape, generator=self.generator, device=device).to(obs.device)
+        gen = self.generator
+        u = torch.rand(obs.shape, generator=gen, device=gen.device).to(obs.device)
         kept = u >= self.p
         return obs * kept.to(obs.dtype), kept
 
@@ -387,12 +527,21 @@ class ObservationDropout(Transform):
         return next_tensordict
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self._call(tensordict)
+        for key in self.in_keys:
+            stored_keys(tensordict, key, "ObservationDropout")  # present somewhere, or raise
+        self._call(tensordict)
+        nested = tensordict.get("next", default=None)
+        if isinstance(nested, TensorDictBase):
+            self._call(nested)
+        return tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase):
         return self._call(tensordict_reset)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        for key in self.in_keys:
+            if key in observation_spec.keys(True, True):
+                observation_spec[key] = _with_zero(observation_spec[key])
         if self.mask_key is not None:
             obs_spec = observation_spec[self.in_keys[0]]
             observation_spec[self.mask_key] = Binary(
