@@ -104,7 +104,14 @@ def main() -> None:
     n, batched_steps = args.num_envs, max(args.steps // args.num_envs, 50)
     batched = {
         f"ParallelEnv({n}) bare": ParallelEnv(n, bare_env),
+        f"ParallelEnv({n}) + empty TransformedEnv": TransformedEnv(
+            ParallelEnv(n, bare_env), Compose()
+        ),
         f"ParallelEnv({n}) fused inside": ParallelEnv(n, fused_env),
+        f"ParallelEnv({n}) fused outside": TransformedEnv(
+            ParallelEnv(n, bare_env),
+            Perturbation.pomdp(ENV_ID, "P", obs_std=NOISE, reward_std=NOISE),
+        ),
         f"make_env(num_envs={n})": make_env(
             ENV_ID, pomdp="P", obs_noise=NOISE, reward_noise=NOISE, num_envs=n
         ),
@@ -120,12 +127,13 @@ def main() -> None:
     for env in batched.values():
         env.close()
     fused_over_floor = single["fused Perturbation"] / single["empty TransformedEnv"] - 1
-    stack_share = (
-        1 - per_batch[f"ParallelEnv({n}) bare"] / per_batch[f"ParallelEnv({n}) fused inside"]
-    )
+    bare = per_batch[f"ParallelEnv({n}) bare"]
+    wrapped = per_batch[f"ParallelEnv({n}) + empty TransformedEnv"]
+    inside, outside = (per_batch[f"ParallelEnv({n}) fused {w}"] for w in ("inside", "outside"))
     print(
         f"\ntargets: fused over the empty wrapper {fused_over_floor:+.1%} (<= +10 %); "
-        f"the perturbation's share of a {n}-worker batched step {stack_share:.1%} (<= 5 %)"
+        f"the perturbation's share of a {n}-worker batched step: in the workers "
+        f"{1 - bare / inside:.1%}, on the batch {1 - wrapped / outside:.1%} (<= 5 %)"
     )
 
 

@@ -111,8 +111,8 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "CarryForward writes zeros": (
         "cadiff_torchrl/envs/carry.py",
-        "next_tensordict.set(self.out_keys[0], value.detach().to(self.dtype))",
-        "next_tensordict.set(self.out_keys[0], self._zeros(next_tensordict))",
+        "next_tensordict.set(self.out_keys[0], value)\n",
+        "next_tensordict.set(self.out_keys[0], self._zeros(next_tensordict))\n",
         ["tests/test_carry.py"],
     ),
     "storable keeps the clean copies": (
@@ -213,6 +213,54 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "ACTOR_LOSSES = ()",
         ["tests/test_gradient_table.py::test_each_loss_reaches_exactly_its_table_parameters"],
     ),
+    "CarryForward source not declared a state (ParallelEnv does not ship it)": (
+        "cadiff_torchrl/envs/carry.py",
+        "state_spec[self.in_keys[0]] = self._spec(input_spec)",
+        "pass",
+        ["tests/test_transform_checklist.py -k by_hand"],
+    ),
+    "forked processes keep an inherited unseeded stream": (
+        "cadiff_torchrl/envs/seeding.py",
+        "if self._generator is None or (not self._seeded and self._pid != os.getpid()):",
+        "if self._generator is None:",
+        ["tests/test_seeding.py"],
+    ),
+    "set_seed does not reach the transforms": (
+        "cadiff_torchrl/envs/seeding.py",
+        "        seed_transforms(self, seed)\n        return next_seed",
+        "        return next_seed",
+        ["tests/test_seeding.py"],
+    ),
+    "make_env workers share one seed": (
+        "cadiff_torchrl/envs/factory.py",
+        "workers = [functools.partial(factory, seed=s) for s in seeds]",
+        "workers = [functools.partial(factory, seed=seed) for s in seeds]",
+        ["tests/test_seeding.py", "tests/test_factory.py"],
+    ),
+    "a loaded state dict leaves the transform as built": (
+        "cadiff_torchrl/envs/transforms.py",
+        "            self._reconfigure(loaded)\n",
+        "            pass\n",
+        ["tests/test_transform_checklist.py -k state_dict"],
+    ),
+    "dropout keeps a box that excludes 0": (
+        "cadiff_torchrl/envs/transforms.py",
+        "observation_spec[key] = _with_zero(observation_spec[key])",
+        "pass",
+        ["tests/test_transform_checklist.py -k zero"],
+    ),
+    "stored data: only the root is transformed": (
+        "cadiff_torchrl/envs/transforms.py",
+        'found = [k for k in (key, unravel_key(("next", key))) if k in td.keys(True, True)]',
+        "found = [k for k in (key,) if k in td.keys(True, True)]",
+        ["tests/test_transform_checklist.py"],
+    ),
+    "fused perturbation drops the reward noise": (
+        "cadiff_torchrl/envs/perturbation.py",
+        "            td.set(key, self._noise(reward, self.reward_std))\n",
+        "            pass\n",
+        ["tests/test_factory.py"],
+    ),
 }
 
 
@@ -226,7 +274,9 @@ def run(name: str, path: str, old: str, new: str, tests: list[str]) -> bool:
     file.write_text(source.replace(old, new))
     try:
         # slow (learning) tests included: some mechanisms only show in what is learned
-        cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-m", "slow or not slow", *tests]
+        # a selector may carry its own pytest options ("tests/x.py -k name")
+        selectors = [arg for selector in tests for arg in selector.split()]
+        cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-m", "slow or not slow", *selectors]
         result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     finally:
         file.write_text(source)

@@ -7,6 +7,7 @@ Real TorchRL classes throughout: ``ParallelEnv`` (fork and spawn), ``EnvCreator`
 from __future__ import annotations
 
 import functools
+import multiprocessing
 
 import pytest
 import torch
@@ -27,6 +28,7 @@ from cadiff_torchrl import (
     make_env,
     seed_transforms,
 )
+from cadiff_torchrl.envs.seeding import RandomStream
 
 PENDULUM = "Pendulum-v1"
 START_METHODS = ["fork", pytest.param("spawn", marks=pytest.mark.slow)]
@@ -185,3 +187,27 @@ def test_dropout_masks_differ_across_forked_workers():
     finally:
         env.close()
     assert not torch.equal(td["kept"][0], td["kept"][1])
+
+
+_INHERITED = RandomStream()
+
+
+def _draw_from_the_inherited_stream(_: int) -> list[float]:
+    return torch.randn(8, generator=_INHERITED.generator).tolist()
+
+
+def test_an_unseeded_stream_inherited_by_forked_processes_is_reseeded_in_each():
+    parent_state = _INHERITED.generator.get_state()  # drawn here, before the fork
+    with multiprocessing.get_context("fork").Pool(2) as pool:
+        first, second = pool.map(_draw_from_the_inherited_stream, [0, 1])
+    _INHERITED.generator.set_state(parent_state)
+    parent = torch.randn(8, generator=_INHERITED.generator).tolist()
+    assert first != parent and second != parent and first != second
+
+
+def test_a_seeded_stream_is_the_same_in_every_process():
+    stream = RandomStream()
+    stream.set_seed(7)
+    a = torch.randn(4, generator=stream.generator)
+    stream.set_seed(7)
+    assert torch.equal(torch.randn(4, generator=stream.generator), a)

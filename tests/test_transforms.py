@@ -26,6 +26,7 @@ from cadiff_torchrl import (
     ObservationMask,
     UniformNoise,
 )
+from cadiff_torchrl.envs.pomdp import MUJOCO_PRESETS
 
 PENDULUM, HOPPER = "Pendulum-v1", "HopperBulletEnv-v0"
 
@@ -184,8 +185,9 @@ def test_pomdp_preset_dimensions(env_id, kind, dim):
     assert len(ObservationMask.pomdp(env_id, kind).keep) == dim
 
 
-@pytest.mark.parametrize("env_id", sorted(POMDP_PRESETS))
+@pytest.mark.parametrize("env_id", sorted(set(POMDP_PRESETS) - set(MUJOCO_PRESETS)))
 def test_pomdp_presets_are_disjoint_cover_and_keep_base_values(env_id):
+    # (the MuJoCo presets: tests/test_mujoco_presets.py, skipped without mujoco)
     obs_dim, presets = POMDP_PRESETS[env_id]
     p, v = set(presets["P"]), set(presets["V"])
     assert not p & v

@@ -6,6 +6,7 @@ import functools
 from collections.abc import Sequence
 
 import torch
+from gymnasium.error import DependencyNotInstalled
 from torchrl._utils import seed_generator
 from torchrl.envs import (
     Compose,
@@ -88,7 +89,13 @@ def _make_single_env(
     # Imported here so that spawned worker processes see the PyBullet registrations.
     import pybullet_envs_gymnasium  # noqa: F401
 
-    base = GymEnv(env_id, device=device)
+    try:
+        base = GymEnv(env_id, device=device)
+    except DependencyNotInstalled as error:  # e.g. the MuJoCo tasks without mujoco
+        raise ImportError(
+            f"{env_id} needs an optional dependency ({error}); for Gymnasium's MuJoCo tasks: "
+            'pip install -e ".[mujoco]"'
+        ) from error
     perturbation = Perturbation.pomdp(
         env_id, pomdp, obs_std=obs_noise, reward_std=reward_noise, clean_copies=clean_copies
     )

@@ -120,15 +120,18 @@ class Perturbation(_ConfiguredTransform):
         gen = self.generator
         eps = torch.randn(value.shape, generator=gen, device=gen.device, dtype=value.dtype)
         if eps.device != value.device:
-            eps = eps.to(value.device)
-        return value + std.to(value.device) * eps
+            eps, std = eps.to(value.device), std.to(value.device)
+        return torch.addcmul(value, std, eps)  # value + std * eps, one kernel
 
     def _observation(self, td: TensorDictBase, key=_OBS, clean_key=_OBS_CLEAN) -> None:
         obs = td.get(key)
         if self.keep is not None:
             if obs.shape[-1] <= max(self.keep):
                 check_keep_dim(self.keep, obs.shape[-1])
-            obs = obs.index_select(-1, self.keep_index.to(obs.device))
+            index = self.keep_index
+            obs = obs.index_select(
+                -1, index if index.device == obs.device else index.to(obs.device)
+            )
         if self.clean_copies:
             # the noisy value is a new tensor, so the clean copy may share the masked one
             td.set(clean_key, obs if (self._obs_noisy or self.keep is not None) else obs.clone())
