@@ -8,6 +8,7 @@ import pybullet_envs_gymnasium  # noqa: F401  (registers the Bullet ids)
 import pytest
 import torch
 from tensordict import TensorDict
+from test_transform_checklist import TRANSFORMS as CHECKLIST
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs import (
     Compose,
@@ -30,13 +31,10 @@ from cadiff_torchrl.envs.pomdp import MUJOCO_PRESETS
 
 PENDULUM, HOPPER = "Pendulum-v1", "HopperBulletEnv-v0"
 
+#: the separate perturbation transforms of the checklist, on Pendulum and Hopper here
 TRANSFORMS = {
-    "gaussian_obs": lambda: GaussianNoise(0.1),
-    "gaussian_reward": lambda: GaussianNoise(0.1, in_keys=("reward",)),
-    "uniform": lambda: UniformNoise(0.1),
-    "mask": lambda: ObservationMask((0, 1)),
-    "clean": lambda: CleanCopy(),
-    "dropout": lambda: ObservationDropout(0.3, mask_key="obs_mask"),
+    name: CHECKLIST[name]
+    for name in ("gaussian_obs", "gaussian_reward", "uniform", "mask", "clean", "dropout")
 }
 
 

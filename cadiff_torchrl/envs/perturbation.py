@@ -19,7 +19,7 @@ from torchrl.data import Composite
 
 from cadiff_torchrl import keys
 from cadiff_torchrl.envs.pomdp import pomdp_indices
-from cadiff_torchrl.envs.seeding import RandomStream
+from cadiff_torchrl.envs.seeding import RandomStream, RandomTransformMixin
 from cadiff_torchrl.envs.transforms import (
     _ConfiguredTransform,
     _unbounded_like,
@@ -36,7 +36,7 @@ _OBS, _REWARD = keys.OBSERVATION, keys.REWARD
 _OBS_CLEAN, _REWARD_CLEAN = keys.OBSERVATION_CLEAN, keys.REWARD_CLEAN
 
 
-class Perturbation(_ConfiguredTransform):
+class Perturbation(RandomTransformMixin, _ConfiguredTransform):
     """Masks ``"observation"``, keeps clean copies, then adds Gaussian noise to both entries.
 
     At reset and at every step: ``observation <- observation[..., keep]``;
@@ -107,14 +107,6 @@ class Perturbation(_ConfiguredTransform):
             if name in values:
                 setattr(self, name, as_noise_scale(values[name], name).to(self.obs_std.device))
         self._refresh()
-
-    @property
-    def generator(self) -> torch.Generator:
-        return self._stream.generator
-
-    def set_seed(self, seed: int | None) -> None:
-        """Seeds the noise stream (``None``: afresh from OS entropy)."""
-        self._stream.set_seed(seed)
 
     def _noise(self, value: Tensor, std: Tensor) -> Tensor:
         gen = self.generator

@@ -21,7 +21,7 @@ import torch
 from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.transforms import Compose, Transform
 
-__all__ = ["PerturbedEnv", "RandomStream", "derive_seed", "seed_transforms"]
+__all__ = ["PerturbedEnv", "RandomStream", "RandomTransformMixin", "derive_seed", "seed_transforms"]
 
 
 def derive_seed(seed: int, *path: int) -> int:
@@ -65,6 +65,20 @@ class RandomStream:
         gen = torch.Generator()
         gen.manual_seed(derive_seed(seed))
         self._generator, self._seeded = gen, True
+
+
+class RandomTransformMixin:
+    """What a random transform exposes of its :class:`RandomStream` (``self._stream``)."""
+
+    _stream: RandomStream
+
+    @property
+    def generator(self) -> torch.Generator:
+        return self._stream.generator
+
+    def set_seed(self, seed: int | None) -> None:
+        """Seeds this transform's stream (``None``: afresh from OS entropy)."""
+        self._stream.set_seed(seed)
 
 
 def _random_transforms(env: EnvBase) -> list[Transform]:

@@ -27,7 +27,7 @@ from torchrl.envs.transforms import ObservationTransform, Transform
 
 from cadiff_torchrl import keys
 from cadiff_torchrl.envs.pomdp import pomdp_indices
-from cadiff_torchrl.envs.seeding import RandomStream
+from cadiff_torchrl.envs.seeding import RandomStream, RandomTransformMixin
 
 __all__ = ["CleanCopy", "GaussianNoise", "ObservationDropout", "ObservationMask", "UniformNoise"]
 
@@ -118,7 +118,7 @@ def _unbounded_like(spec: TensorSpec) -> TensorSpec:
     return Unbounded(shape=spec.shape, device=spec.device, dtype=spec.dtype)
 
 
-class _AdditiveNoise(_ConfiguredTransform):
+class _AdditiveNoise(RandomTransformMixin, _ConfiguredTransform):
     """Adds ``scale * eps`` to each in_key at reset and at every step.
 
     Subclasses define :meth:`_draw` (the standardised noise ``eps``). Keys missing
@@ -144,14 +144,6 @@ class _AdditiveNoise(_ConfiguredTransform):
         self.register_buffer("scale", as_noise_scale(scale, self._scale_name))
         self._identity = not bool(self.scale.any())
         self._stream = stream
-
-    @property
-    def generator(self) -> torch.Generator:
-        return self._stream.generator
-
-    def set_seed(self, seed: int | None) -> None:
-        """Seeds this transform's noise stream (``None``: afresh from OS entropy)."""
-        self._stream.set_seed(seed)
 
     def _reconfigure(self, values: dict[str, Tensor]) -> None:
         scale = as_noise_scale(values["scale"], self._scale_name).to(self.scale.device)
@@ -458,7 +450,7 @@ def _with_zero(spec: TensorSpec) -> TensorSpec:
     )
 
 
-class ObservationDropout(Transform):
+class ObservationDropout(RandomTransformMixin, Transform):
     """Zeroes each observation dimension independently with probability ``p`` per step.
 
     Beyond the paper (DMBP evaluates it). Applied at reset and step. A bounded observation
@@ -497,14 +489,6 @@ class ObservationDropout(Transform):
         self.p = float(p)
         self.mask_key = mask_key
         self._stream = stream
-
-    @property
-    def generator(self) -> torch.Generator:
-        return self._stream.generator
-
-    def set_seed(self, seed: int | None) -> None:
-        """Seeds this transform's stream (``None``: afresh from OS entropy)."""
-        self._stream.set_seed(seed)
 
     def _apply_transform(self, obs: Tensor) -> Tensor:
         return self._drop(obs)[0]
