@@ -72,6 +72,14 @@ def stored_keys(td: TensorDictBase, key: NestedKey, owner: str) -> list[NestedKe
     return found
 
 
+def apply_to_stored(transform: Transform, td: TensorDictBase) -> TensorDictBase:
+    """``transform._apply_transform`` on each of its in_keys at the root and under "next"."""
+    for key in transform.in_keys:
+        for where in stored_keys(td, key, type(transform).__name__):
+            td.set(where, transform._apply_transform(td.get(where)))
+    return td
+
+
 def forget_specs(transform: Transform) -> None:
     """Drops the specs cached by ``transform``'s env, so that they follow a reconfiguration."""
     transform.empty_cache()
@@ -151,10 +159,7 @@ class _AdditiveNoise(RandomTransformMixin, _ConfiguredTransform):
         self._identity = not bool(scale.any())
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        for key in self.in_keys:
-            for where in stored_keys(tensordict, key, type(self).__name__):
-                tensordict.set(where, self._apply_transform(tensordict.get(where)))
-        return tensordict
+        return apply_to_stored(self, tensordict)
 
     def _draw(self, shape: torch.Size, device: torch.device) -> Tensor:
         raise NotImplementedError
@@ -341,10 +346,7 @@ class ObservationMask(_ConfiguredTransform, ObservationTransform):
         self.keep_index = torch.tensor(self.keep, dtype=torch.long, device=device)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        for key in self.in_keys:
-            for where in stored_keys(tensordict, key, "ObservationMask"):
-                tensordict.set(where, self._apply_transform(tensordict.get(where)))
-        return tensordict
+        return apply_to_stored(self, tensordict)
 
     @classmethod
     def pomdp(
