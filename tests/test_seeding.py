@@ -69,11 +69,13 @@ def test_set_seed_twice_on_one_make_env_env_gives_identical_perturbed_rollouts()
     assert not torch.isin(_noise(c), _noise(a)).any()
 
 
-def test_make_env_seed_is_what_set_seed_reproduces():
-    built = _rollout(pendulum_p(seed=3))
-    env = pendulum_p(seed=0)
-    env.set_seed(3)
-    assert torch.equal(_rollout(env)["observation"], built["observation"])
+def test_same_seed_at_construction_replays_and_set_seed_is_another_stream():
+    built, again = _rollout(pendulum_p(seed=3), 200), _rollout(pendulum_p(seed=3), 200)
+    assert torch.equal(built["observation"], again["observation"])  # asked to: same seed
+    reseeded = pendulum_p(seed=0)
+    reseeded.set_seed(3)  # a training env reseeded as TorchRL's scripts do
+    noise = _noise(_rollout(reseeded, 200))
+    assert abs(_correlation(noise, _noise(built))) < 0.2
 
 
 def test_noise_does_not_draw_from_the_global_rng():
@@ -211,3 +213,21 @@ def test_a_seeded_stream_is_the_same_in_every_process():
     a = torch.randn(4, generator=stream.generator)
     stream.set_seed(7)
     assert torch.equal(torch.randn(4, generator=stream.generator), a)
+
+
+def test_torchrl_script_pattern_train_reseeded_and_eval_only_built_do_not_share_noise():
+    # TorchRL's SAC script: both ParallelEnvs from the same env_maker(seed=0); only the
+    # training one gets set_seed(0)
+    def batched():
+        return ParallelEnv(2, EnvCreator(functools.partial(pendulum_p, 0)), mp_start_method="fork")
+
+    train, evaluation = batched(), batched()
+    try:
+        train.set_seed(0)
+        train_noise, eval_noise = _noise(_rollout(train, 200)), _noise(_rollout(evaluation, 200))
+    finally:
+        train.close()
+        evaluation.close()
+    for i in range(2):
+        for j in range(2):
+            assert abs(_correlation(train_noise[i], eval_noise[j])) < 0.2, (i, j)

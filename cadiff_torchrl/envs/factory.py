@@ -19,6 +19,7 @@ from torchrl.envs import (
     RewardScaling,
     RewardSum,
     StepCounter,
+    TransformedEnv,
 )
 
 from cadiff_torchrl import keys
@@ -26,18 +27,21 @@ from cadiff_torchrl._utils import check_positive_int
 from cadiff_torchrl.envs.carry import CarryForward
 from cadiff_torchrl.envs.history import HistoryWindow
 from cadiff_torchrl.envs.perturbation import Perturbation
-from cadiff_torchrl.envs.seeding import PerturbedEnv
+from cadiff_torchrl.envs.seeding import PerturbedEnv, derive_seed, seed_transforms
 from cadiff_torchrl.envs.transforms import ObservationMask, as_noise_scale
 
 _POMDP_KINDS = (None, "P", "V")
 
 
-def worker_seeds(seed: int, num_envs: int) -> list[int]:
-    """The seeds TorchRL's ``ParallelEnv.set_seed(seed)`` gives its workers, in order.
+#: Stream tag of the noise seeded at construction (``make_env(seed=s)``), apart from the
+#: noise that ``env.set_seed(s)`` seeds: a training env reseeded with ``set_seed(s)`` never
+#: replays the noise of an evaluation env built with ``seed=s`` and never reseeded.
+_BUILD_STREAM = 1
 
-    ``make_env(num_envs=N, seed=s)`` seeds worker ``i`` with the ``i``-th of them, so that
-    ``env.set_seed(s)`` later reproduces the env as built.
-    """
+
+def worker_seeds(seed: int, num_envs: int) -> list[int]:
+    """The seeds TorchRL's ``ParallelEnv.set_seed(seed)`` gives its workers, in order:
+    ``make_env(num_envs=N, seed=s)`` builds worker ``i`` with the ``i``-th of them."""
     seeds = [seed]
     for _ in range(num_envs - 1):
         seeds.append(seed_generator(seeds[-1]))
@@ -134,8 +138,9 @@ def _make_single_env(
         env.append_transform(
             CarryForward(keys.STATE_DENOISED, keys.PREV_STATE_DENOISED, shape=(guidance_dim,))
         )
-    if seed is not None:  # the physics and the noise stream together (None: fresh entropy)
-        env.set_seed(seed)
+    if seed is not None:  # the physics, and the noise on its own stream (None: fresh entropy)
+        TransformedEnv.set_seed(env, seed)
+        seed_transforms(env, derive_seed(seed, _BUILD_STREAM))
     return env
 
 
@@ -168,8 +173,11 @@ def make_env(
         obs_noise: std of the Gaussian observation noise in raw units, a scalar or one value
             per kept observation dimension.
         reward_noise: std of the Gaussian reward noise.
-        seed: seeds the base env and the noise stream, as ``env.set_seed(seed)`` does later
-            (the returned env is a :class:`PerturbedEnv`); ``None`` draws fresh randomness.
+        seed: seeds the base env and the noise: the same seed gives the same perturbed
+            trajectory. The returned env is a :class:`PerturbedEnv`, whose ``set_seed(s)``
+            seeds physics and noise too, the noise on another stream than ``seed=s`` at
+            construction (so a reseeded training env never replays an evaluation env built
+            with the same seed). ``None`` draws fresh randomness.
         num_envs: ``> 1`` gives a ``ParallelEnv`` whose workers draw independent noise:
             worker ``i`` is seeded as TorchRL's ``ParallelEnv.set_seed(seed)`` seeds it.
         clean_copies: keep ``"observation_clean"`` / ``("next", "reward_clean")`` for evaluation.
