@@ -261,6 +261,12 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "            pass\n",
         ["tests/test_factory.py"],
     ),
+    "construction seeds the noise like set_seed": (
+        "cadiff_torchrl/envs/factory.py",
+        "seed_transforms(env, derive_seed(seed, _BUILD_STREAM))",
+        "seed_transforms(env, seed)",
+        ["tests/test_seeding.py"],
+    ),
 }
 
 
