@@ -143,7 +143,7 @@ def test_make_env_workers_never_share_noise(start_method, seed):
 @pytest.mark.parametrize("start_method", START_METHODS)
 def test_client_parallel_env_of_seeded_make_env_after_set_seed(start_method):
     # a client script: every worker built with the same seed, then set_seed on the batch
-    env = ParallelEnv(2, EnvCreator(functools.partial(pendulum_p, 0)), mp_start_method=start_method)
+    env = ParallelEnv(2, EnvCreator(lambda: pendulum_p(0)), mp_start_method=start_method)
     try:
         check_env_specs(env, seed=3)
         env.set_seed(3)
