@@ -89,8 +89,11 @@ def _denoiser_parts(denoiser) -> list[torch.nn.Module] | None:
 def named_modules(trainer: Trainer) -> dict[str, torch.nn.Module | list[torch.nn.Module]]:
     agent = trainer.agent
     zeta = agent.encoder
-    if isinstance(getattr(zeta, "module", None), RecurrentGRUEncoder):  # its update calls
-        zeta = [zeta.module.gru, zeta.module.head]  # `sequence`, which runs no module hooks
+    if isinstance(getattr(zeta, "module", None), RecurrentGRUEncoder):
+        # the update's block pass (`sequence`) runs no hooks of the encoder itself: watch its
+        # GRU and head; its forward (one `torch.gru_cell` step: the next latent) the encoder
+        net = zeta.module
+        zeta = [net.gru, net.head, net]
     out = {
         "zeta": zeta,
         "theta": _denoiser_parts(agent.theta),
