@@ -95,6 +95,7 @@ class Perturbation(RandomTransformMixin, _ConfiguredTransform):
         if self.reward_std.numel() != 1:
             raise ValueError(f"reward_std must be a scalar, got {self.reward_std.tolist()}")
         self.keep = tuple(self.keep_index.tolist()) or None
+        self._max_index = max(self.keep) if self.keep else -1
         self._obs_noisy = bool(self.obs_std.any())
         self._reward_noisy = bool(self.reward_std.any())
 
@@ -118,7 +119,7 @@ class Perturbation(RandomTransformMixin, _ConfiguredTransform):
     def _observation(self, td: TensorDictBase, key=_OBS, clean_key=_OBS_CLEAN) -> None:
         obs = td.get(key)
         if self.keep is not None:
-            if obs.shape[-1] <= max(self.keep):
+            if obs.shape[-1] <= self._max_index:
                 check_keep_dim(self.keep, obs.shape[-1])
             index = self.keep_index
             obs = obs.index_select(

@@ -89,7 +89,7 @@ def _random_transforms(env: EnvBase) -> list[Transform]:
         if isinstance(transform, Compose):
             for t in transform.transforms:
                 visit(t)
-        elif callable(getattr(transform, "set_seed", None)):
+        elif isinstance(transform, RandomTransformMixin):
             found.append(transform)
 
     while isinstance(env, TransformedEnv):
