@@ -100,8 +100,8 @@ def _losses():
     return {
         "sac": _sac(),
         "adm": ADMLoss(theta),
-        "bisim_paper": BisimulationLoss(c_r=0.005, c_s=0.99),  # on drawn samples (M = 2)
-        "bisim_pairwise": PairwiseBisimulationLoss(c_r=0.005, c_s=0.99),
+        "bisim_paper": BisimulationLoss(),  # on drawn samples (M = 2)
+        "bisim_pairwise": PairwiseBisimulationLoss(),
         "dbc": DBCBisimulationLoss(
             encoder,
             GaussianTransitionModel(latent_dim=LATENT, action_dim=ACT),

@@ -50,7 +50,14 @@ from cadiff_torchrl.objectives.bisimulation import (
 )
 from cadiff_torchrl.objectives.dbc import DBCBisimulationLoss
 
-__all__ = ["ACTOR_LOSSES", "ZETA_GRAD", "CaDiffFrontEnd", "backward", "state_key"]
+__all__ = [
+    "ACTOR_LOSSES",
+    "ZETA_GRAD",
+    "CaDiffFrontEnd",
+    "backward",
+    "nearest_neighbour_ratio",
+    "state_key",
+]
 
 #: Which losses train the encoder: all its table rows, the critic only, or the bisimulation
 #: only (the paper's Alg. 1).
@@ -88,8 +95,8 @@ def backward(
 
 
 def state_key(*, encoder: bool, theta: bool) -> str:
-    """The entry the RL loss's actor and critic read: ``s_hat`` with theta, else ``s_tilde``
-    with an encoder, else the observation."""
+    """The entry the RL loss's actor and critic read: ``s_hat`` with theta on the path, else
+    ``s_tilde`` with an encoder, else the observation."""
     if theta:
         return keys.STATE_DENOISED
     return keys.LATENT if encoder else keys.OBSERVATION
@@ -114,6 +121,13 @@ class CaDiffFrontEnd(nn.Module):
         noise_every: updates between two latent-noise estimates.
         whiten_reg: ridge of the whitening from the noise estimate.
         target_tau: soft-update rate of the pairwise form's target encoder.
+        state_on_path: the RL loss reads theta's ``s_hat`` (True) or the encoder's
+            ``s_tilde`` (False: theta still runs, for its guidance and the bisimulation
+            target, and trains on its ADM objective, but no policy or critic reads it).
+        reward_on_path: the critic's TD target reads phi's ``r_hat`` (True) or the observed
+            reward (False: phi still trains and serves the bisimulation).
+        estimate_delta: with ``noise_estimator``, set theta's delta from the latent-noise
+            estimate (False: theta keeps its delta; the estimate serves the whitening only).
         burn_in: with a recurrent encoder (:func:`make_recurrent_encoder`), the context rows
             at the start of each replayed block (``BlockSampler``): the batch is ``(N, T)``
             blocks and the losses train on ``[:, burn_in:]``.
@@ -139,6 +153,9 @@ class CaDiffFrontEnd(nn.Module):
         noise_every: int = 10,
         whiten_reg: float = 0.1,
         target_tau: float = 0.005,
+        state_on_path: bool = True,
+        reward_on_path: bool = True,
+        estimate_delta: bool = True,
         burn_in: int = 0,
     ) -> None:
         super().__init__()
@@ -164,6 +181,8 @@ class CaDiffFrontEnd(nn.Module):
         if isinstance(burn_in, bool) or not isinstance(burn_in, int) or burn_in < 0:
             raise ValueError(f"burn_in must be an int >= 0, got {burn_in!r}")
         self.burn_in = burn_in
+        self.state_on_path, self.reward_on_path = bool(state_on_path), bool(reward_on_path)
+        self.estimate_delta = bool(estimate_delta)
         self.encoder_target: TensorDictModuleBase | None = None
         if isinstance(bisim_loss, PairwiseBisimulationLoss):
             self.encoder_target = copy_frozen(cast(TensorDictModuleBase, encoder))
@@ -171,7 +190,8 @@ class CaDiffFrontEnd(nn.Module):
     @property
     def out_key(self) -> str:
         """The entry the RL loss's actor and critic read (:func:`state_key`)."""
-        return state_key(encoder=self.encoder is not None, theta=self.theta is not None)
+        on_path = self.theta is not None and self.state_on_path
+        return state_key(encoder=self.encoder is not None, theta=on_path)
 
     def policy(self, actor: TensorDictModuleBase) -> TensorDictSequential:
         """encoder ▸ theta ▸ ``actor`` (whichever exist), as one flat TensorDictSequential."""
@@ -210,9 +230,10 @@ class CaDiffFrontEnd(nn.Module):
         if self.theta.whitened:
             w, w_inv, std = self.noise_estimator.whitening(self.whiten_reg)
             self.theta.set_whitening(w, w_inv)
-        sched = self.theta.schedule
-        top = sched.noise_to_signal(sched.num_steps)
-        self.theta.set_delta(sched.delta_for_std(min(std, top)))
+        if self.estimate_delta:
+            sched = self.theta.schedule
+            top = sched.noise_to_signal(sched.num_steps)
+            self.theta.set_delta(sched.delta_for_std(min(std, top)))
 
     @torch.no_grad()
     def after_update(self) -> None:
@@ -245,7 +266,8 @@ class CaDiffFrontEnd(nn.Module):
         batch, td_t, s_tilde_next = self.causal_states(blocks)
         s_tilde_t = td_t.get(keys.LATENT) if self.encoder is not None else None
         nxt, action = batch.get(keys.NEXT), batch.get(keys.ACTION)
-        s_hat_t = td_t.get(self.out_key)
+        rl_state = td_t.get(self.out_key)
+        s_hat_t = td_t.get(keys.STATE_DENOISED) if self.theta is not None else rl_state
         next_in = self._state_inputs(nxt, s_tilde_next, guidance=False)
         if self.theta is not None:
             next_in.set(keys.PREV_STATE_DENOISED, s_hat_t.detach())
@@ -279,14 +301,15 @@ class CaDiffFrontEnd(nn.Module):
                     s_bar = self.encode(blocks, self.encoder_target, with_next=False)[1]
             out.update(self._bisim(batch, td_next, s_hat_t.detach(), zeta_t, r_hat, s_bar))
         # 5. what the RL loss reads (the critic's graph to zeta unless zeta_grad=bisim)
-        rl_state = s_hat_t if self.zeta_grad != "bisim" else s_hat_t.detach()
+        if self.zeta_grad == "bisim":
+            rl_state = rl_state.detach()
         rl_batch = _td(
             {
                 self.out_key: rl_state,
                 keys.ACTION: action,
                 keys.NEXT: {
                     self.out_key: td_next.get(self.out_key),
-                    keys.REWARD: r_hat,
+                    keys.REWARD: r_hat if self.reward_on_path else reward,
                     keys.DONE: nxt.get(keys.DONE),
                     keys.TERMINATED: nxt.get(keys.TERMINATED),
                 },
@@ -311,7 +334,10 @@ class CaDiffFrontEnd(nn.Module):
         function acting applied (docs/method.md §4).
         """
         batch, s_tilde_t, s_tilde_next = self.encode(batch)
-        td_t = self._denoise_state(self._state_inputs(batch, s_tilde_t, guidance=True))
+        # theta off the path: its s_hat_t carries no graph (nothing differentiates through it)
+        graph = torch.no_grad() if not self.state_on_path else nullcontext()
+        with graph:
+            td_t = self._denoise_state(self._state_inputs(batch, s_tilde_t, guidance=True))
         return batch, td_t, s_tilde_next
 
     def encode(
@@ -490,10 +516,31 @@ def _target_and_prediction(
 
 
 def _sample_diagnostics(samples: torch.Tensor, latents: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Do conditional samples ``(N, M, d)`` lie on the data? Norm and per-dim batch spread,
-    each as a ratio to the observed next latents ``(N, d)``."""
+    """Do conditional samples ``(N, M, d)`` lie on the data? ``sample_nn_ratio``
+    (:func:`nearest_neighbour_ratio` against the observed next latents ``(N, d)``) and the
+    per-dim batch spread as a ratio to theirs."""
     s = samples.detach()[..., 0, :].reshape(-1, samples.shape[-1])
     z = latents.detach().reshape(-1, latents.shape[-1])
-    norm = s.norm(dim=-1).mean() / z.norm(dim=-1).mean().clamp_min(1e-8)
     spread = s.std(0).mean() / z.std(0).mean().clamp_min(1e-8)
-    return {"sample_norm_ratio": norm, "sample_spread_ratio": spread}
+    return {"sample_nn_ratio": nearest_neighbour_ratio(s, z), "sample_spread_ratio": spread}
+
+
+def nearest_neighbour_ratio(samples: torch.Tensor, data: torch.Tensor) -> torch.Tensor:
+    """How far samples lie from the data, relative to how far the data lie from each other.
+
+    ``data`` ``(N, d)`` is split into a reference half (even rows) and a held-out half (odd
+    rows); ``samples`` ``(N, d)`` are paired with the data row by row and only the held-out
+    rows' samples are read. Returns ``mean_i min_j |s_i - z_ref_j| / mean_i min_j |z_i -
+    z_ref_j|`` over the held-out ``i``: about 1 when each sample lies as close to the data as a
+    real held-out point, well above 1 for samples off the data (an untrained network's). A
+    norm ratio cannot fail that way: samples projected onto the latent's sphere have the
+    latents' norm whatever they are."""
+    if samples.shape != data.shape or data.dim() != 2 or data.shape[0] < 2:
+        raise ValueError(
+            f"samples and data must both be (N >= 2, d), got {tuple(samples.shape)} and "
+            f"{tuple(data.shape)}"
+        )
+    reference, held_out = data[0::2], data[1::2]
+    sample_distance = torch.cdist(samples[1::2], reference).min(-1).values.mean()
+    data_distance = torch.cdist(held_out, reference).min(-1).values.mean()
+    return sample_distance / data_distance.clamp_min(1e-8)

@@ -34,6 +34,7 @@ from cadiff_torchrl import (
 from cadiff_torchrl.frontend import CaDiffFrontEnd, backward, state_key
 from recipes.algos import make_rl_parts, rl_groups
 from recipes.builders import EnvStats, state_dim
+from recipes.settings import ESTIMATED, known_noise, resolve
 from recipes.variants import Components, components, gradient_table
 
 
@@ -50,6 +51,7 @@ class Agent(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.parts: Components = components(cfg.variant, cfg.bisim.form)
+        self.settings = resolve(cfg)  # theta's and phi's delta, whitening, what RL reads
         self.table = gradient_table(cfg.zeta_grad)
         self.obs_dim, self.action_dim = stats.obs_dim, stats.action_dim
         self.state_dim = state_dim(cfg, stats.obs_dim)
@@ -65,17 +67,20 @@ class Agent(nn.Module):
             encoder = make_encoder(
                 self.obs_dim, self.action_dim, hidden=net.encoder_hidden, latent_dim=net.latent_dim
             )
-        obs_noise = torch.as_tensor(cfg.env.obs_noise) / torch.tensor(stats.obs_scale)
+        obs_std, reward_std = known_noise(cfg)
+        obs_noise = torch.as_tensor(obs_std) / torch.tensor(stats.obs_scale)
         theta = self._state_denoiser(obs_noise)
-        phi = self._reward_denoiser(stats)
+        phi = self._reward_denoiser(reward_std / stats.reward_scale)
+        settings = self.settings
         estimator = None  # theta's delta follows the latent noise zeta passes (docs/diffusion.md)
-        if self.parts.theta == "latent" and self.parts.denoise_state and cfg.adm.delta == "auto":
+        if settings.get("theta.noise_estimate"):
             estimator = LatentNoiseEstimator(
                 latent_dim=self.state_dim,
                 obs_noise_std=obs_noise.tolist(),
                 momentum=cfg.adm.noise_momentum,
             )
-        key = state_key(encoder=encoder is not None, theta=theta is not None)
+        state_on_path = bool(settings.get("theta.on_path", True))
+        key = state_key(encoder=encoder is not None, theta=theta is not None and state_on_path)
         rl = make_rl_parts(
             cfg, in_key=key, state_dim=self.state_dim, action_spec=stats.action_spec(cfg.device)
         )
@@ -96,6 +101,9 @@ class Agent(nn.Module):
             noise_every=cfg.adm.noise_every,
             whiten_reg=cfg.adm.whiten_reg,
             target_tau=cfg.bisim.target_tau,
+            state_on_path=state_on_path,
+            reward_on_path=bool(settings.get("phi.on_path", True)),
+            estimate_delta=settings.get("theta.delta") == ESTIMATED,
             burn_in=cfg.buffer.burn_in if net.encoder == "recurrent" else 0,
         )
         self._actor_params: list[nn.Parameter] | None = None
@@ -130,13 +138,11 @@ class Agent(nn.Module):
         kind, adm = self.parts.theta, self.cfg.adm
         if kind is None:
             return None
-        delta = adm.delta
-        if not self.parts.denoise_state:
-            delta = 0  # a generator only (no_obs_denoise)
-        elif delta == "auto" and kind == "raw":  # known: the normalised observation noise
-            delta = NoiseSchedule(num_steps=adm.num_steps).delta_for_std(float(obs_noise.mean()))
-        elif delta == "auto":
+        delta = self.settings["theta.delta"]  # 0 for no_obs_denoise: a generator only
+        if delta == ESTIMATED:
             delta = 0  # the latent estimate replaces it at the first update
+        elif not isinstance(delta, int):  # raw observations: the normalised known noise
+            delta = NoiseSchedule(num_steps=adm.num_steps).delta_for_std(float(obs_noise.mean()))
         latent = kind == "latent"
         # the encoder's head is a LayerNorm: clean latents lie on its output sphere
         project = nn.LayerNorm(self.state_dim, elementwise_affine=False) if latent else None
@@ -146,16 +152,16 @@ class Agent(nn.Module):
             out_key=keys.STATE_DENOISED,
             delta=delta,
             project=project,
-            whiten=latent and self.parts.denoise_state and adm.whiten,
+            whiten=self.settings["theta.whiten"],
         )
 
-    def _reward_denoiser(self, stats: EnvStats) -> AsyncDiffusionDenoiser | None:
+    def _reward_denoiser(self, reward_noise: float) -> AsyncDiffusionDenoiser | None:
+        """phi, with ``reward_noise`` the known reward std in normalised units."""
         if not self.parts.phi:
             return None
-        delta = self.cfg.adm.reward_delta
-        if delta == "auto":
-            std = self.cfg.env.reward_noise / stats.reward_scale
-            delta = NoiseSchedule(num_steps=self.cfg.adm.num_steps).delta_for_std(std)
+        delta = self.settings["phi.delta"]
+        if not isinstance(delta, int):
+            delta = NoiseSchedule(num_steps=self.cfg.adm.num_steps).delta_for_std(reward_noise)
         return self._denoiser(
             x_dim=1, in_key=keys.REWARD, out_key=keys.REWARD_DENOISED, delta=delta
         )
@@ -177,7 +183,9 @@ class Agent(nn.Module):
         gamma = cfg.optim.gamma
         if form == "paper":
             return BisimulationLoss(
-                c_r=cfg.bisim.c_r, c_s=cfg.bisim.c_s, reward=phi is not None, gamma=gamma
+                state_weight=cfg.bisim.state_weight,
+                reward_weight=cfg.bisim.reward_weight,
+                reward=phi is not None,
             )
         if form == "pairwise":
             return PairwiseBisimulationLoss(c_r=cfg.bisim.c_r, c_s=cfg.bisim.c_s, gamma=gamma)

@@ -1,8 +1,10 @@
 """Typed config of ``recipes/sac_cadiff.py`` (hydra structured configs), presets and checks.
 
-Defaults: the paper's hyperparameters (docs/method.md §5, Table II) on HopperBulletEnv-v0-P with
-noise 0.5, on a frame budget that finishes on a laptop CPU. Presets (``preset=...``):
-``paper`` (600k iterations, replay 1e6) and ``pendulum`` (fast CPU sanity task).
+Defaults: our CaDiff (docs/method.md §6: the paper's SAC hyperparameters, our measured choices
+for the denoisers and the encoder) on HopperBulletEnv-v0-P with noise 0.5, on a frame budget
+that finishes on a laptop CPU. Presets (``preset=...``): ``paper`` (the paper's CaDiff, Table
+II and Algorithm 1, 600k iterations) and ``pendulum`` (fast CPU sanity task).
+``recipes/settings.py`` resolves a config into the settings a run uses.
 """
 
 from __future__ import annotations
@@ -38,6 +40,10 @@ class EnvConfig:
     pomdp: Literal["P", "V"] | None = "P"  # None (full obs), "P" (positions), "V" (velocities)
     obs_noise: float = 0.5  # std of the Gaussian observation noise (raw units)
     reward_noise: float = 0.5  # std of the Gaussian reward noise (raw units)
+    # noise the env brings itself (raw units, not added by the library), declared so that
+    # delta=auto and the latent-noise estimate see it (variances add to the noise above)
+    own_obs_noise: float = 0.0
+    own_reward_noise: float = 0.0
     norm_frames: int = 1000  # random frames used to fit observation/reward normalisation
 
 
@@ -77,10 +83,17 @@ class NetworkConfig:
 @dataclass
 class ADMConfig:
     num_steps: int = 500  # diffusion steps K (paper: 500, linear schedule)
-    delta: int | Literal["auto"] = "auto"  # theta's noise intensity ("auto": latent estimate)
-    reward_delta: int | Literal["auto"] = "auto"  # phi's ("auto": reward_noise / reward scale)
-    sampler: Literal["tweedie", "ddim"] = "tweedie"  # posterior mean (one call) or DDIM
-    sampling_steps: int = 2  # DDIM steps on the acting/update path
+    delta: int | Literal["auto"] = "auto"  # theta's noise intensity only ("auto": latent estimate)
+    reward_delta: int | Literal["auto"] = "auto"  # phi's ("auto": known reward std / reward scale)
+    # denoising on the acting/update path: posterior mean (one call), DDIM or DDPM from delta
+    sampler: Literal["tweedie", "ddim", "ddpm"] = "tweedie"
+    sampling_steps: int = 2  # DDIM / DDPM steps on the acting/update path
+    # what the RL loss reads (docs/method.md §6): theta's s_hat or the encoder's s_tilde, phi's
+    # r_hat or the observed reward. Off by default: on the path they made their inputs worse
+    # (docs/recipe.md); they still train and serve the bisimulation. DMBP's raw-observation
+    # denoiser is always on the path (the variant is that denoising).
+    latent_on_path: bool = False
+    reward_on_path: bool = False
     network: Literal["mlp", "unet"] = "mlp"  # the score network
     hidden: int = 64  # score network width (docs/diffusion.md: best quality per FLOP)
     k0: int | Literal["delta"] = 1  # term A's lowest step (paper: 1; "delta": delta + 1)
@@ -89,15 +102,19 @@ class ADMConfig:
     guidance_weight: float = 0.0  # classifier-free guidance weight w at sampling
     noise_every: int = 10  # updates between two latent-noise estimates (delta=auto)
     noise_momentum: float = 0.05  # EMA weight of a new latent-noise estimate
-    whiten: bool = True  # theta denoises the latent whitened by the noise covariance estimate
+    # theta denoises the latent whitened by the latent-noise covariance estimate (the estimate
+    # runs whenever delta=auto or whiten=true; a fixed delta is then in whitened units)
+    whiten: bool = True
     whiten_reg: float = 0.1  # ridge of that whitening (relative to the mean noise variance)
 
 
 @dataclass
 class BisimConfig:
     form: Literal["paper", "pairwise"] = "paper"  # s_hat_t vs zeta(o_t), or Theorem 1's metric
-    c_r: float = 0.005  # reward weight (Theorem 1: c_r + c_s < 1)
-    c_s: float = 0.99  # next-state weight (Theorem 1: c_s >= optim.gamma)
+    state_weight: float = 0.5  # paper form: L_BS = state_weight E[W] (eq. 12: 1/2)
+    reward_weight: float = 0.5  # paper form: L_BR = reward_weight E[W] (eq. 12: 1/2)
+    c_r: float = 0.005  # pairwise form's reward weight (Theorem 1: c_r + c_s < 1)
+    c_s: float = 0.99  # pairwise form's next-state weight (Theorem 1: c_s >= optim.gamma)
     num_samples: int = 2  # M conditional samples per distribution
     generation_steps: int = 2  # DDIM steps of a conditional sample, from x^K
     weight: float | Literal["auto"] = "auto"  # multiplier of the bisimulation losses; "auto": 1 or
@@ -113,7 +130,9 @@ class OptimConfig:
     tau: float = 0.005  # target soft-update rate
     target_entropy: float | Literal["auto"] = "auto"  # "auto": -action_dim (paper prints 0.2)
     utd_ratio: float = 1.0  # gradient updates per collected frame
-    max_grad_norm: float = 10.0
+    # per-group gradient-norm clip (ours: a critic spike must not shrink the other groups'
+    # steps; docs/method.md §6); None: no clipping (the paper)
+    max_grad_norm: float | None = 10.0
     policy_delay: int | Literal["auto"] = "auto"  # updates per actor update (td3 2, crossq 3)
 
 
@@ -149,6 +168,7 @@ class Config:
     threads: int = 1  # torch intra-op threads (1 is fastest for these small nets on CPU)
     resume: str | None = None  # path of a checkpoint to continue from
     stop_after_frames: int | None = None  # stop (with a checkpoint) at this frame count
+    code_commit: str | None = None  # git commit of the code (None: read from git at start)
     env: EnvConfig = field(default_factory=EnvConfig)
     collector: CollectorConfig = field(default_factory=CollectorConfig)
     buffer: BufferConfig = field(default_factory=BufferConfig)
@@ -166,10 +186,34 @@ class Config:
 #: Presets: overrides on top of Config (``preset=<name>``).
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
+    # The paper's CaDiff (Table II, Algorithm 1; docs/method.md §6 lists what it leaves open)
     "paper": {
-        "adm": {"network": "unet"},  # Table II: U-Net score network
+        "zeta_grad": "bisim",  # Alg. 1: zeta trained by L_BS + L_BR only
+        "adm": {
+            "network": "unet",
+            "num_steps": 500,
+            "delta": 2,  # "noise intensity of observation and reward: 2", no estimate
+            "reward_delta": 2,
+            "whiten": False,
+            "sampler": "ddpm",  # the reverse process from x^delta: DDPM steps delta -> 0
+            "sampling_steps": 2,
+            "latent_on_path": True,
+            "reward_on_path": True,
+            "k0": 1,
+            "term_a_weight": 1.0,
+            "low_step_fraction": 0.0,
+            "guidance_weight": 0.0,
+        },
+        "bisim": {"form": "paper", "state_weight": 0.5, "reward_weight": 0.5, "weight": 1.0},
+        "optim": {
+            "lr": 3e-4,
+            "gamma": 0.99,
+            "tau": 0.005,
+            "target_entropy": 0.2,  # as printed (docs/method.md §6)
+            "max_grad_norm": None,
+        },
         "collector": {"total_frames": 600_000, "init_random_frames": 10_000},
-        "buffer": {"size": 1_000_000, "memmap": True},
+        "buffer": {"size": 1_000_000, "batch_size": 64, "memmap": True},
         "eval": {"every_frames": 20_000, "episodes": 10},
         "checkpoint": {"every_frames": 50_000},
     },
@@ -291,10 +335,13 @@ _MIN_INT = {
 _FLOAT_RANGE = {
     "env.obs_noise": (0.0, math.inf, True, False),
     "env.reward_noise": (0.0, math.inf, True, False),
+    "env.own_obs_noise": (0.0, math.inf, True, False),
+    "env.own_reward_noise": (0.0, math.inf, True, False),
+    "bisim.state_weight": (0.0, math.inf, False, False),
+    "bisim.reward_weight": (0.0, math.inf, False, False),
     "optim.gamma": (0.0, 1.0, False, False),
     "optim.tau": (0.0, 1.0, False, True),
     "optim.utd_ratio": (0.0, math.inf, False, False),
-    "optim.max_grad_norm": (0.0, math.inf, False, False),
     "bisim.target_tau": (0.0, 1.0, False, True),
     "adm.low_step_fraction": (0.0, 1.0, True, True),
     "adm.term_a_weight": (0.0, math.inf, True, False),
@@ -408,10 +455,11 @@ def validate(cfg: Any) -> None:
         f"'bisim' trains zeta by the bisimulation loss alone, which variant={cfg.variant!r} "
         "does not have (the encoder would never learn)",
     )
-    try:
-        check_bisimulation_weights(cfg.bisim.c_r, cfg.bisim.c_s, cfg.optim.gamma)
-    except ValueError as err:
-        raise ConfigError(f"bisim.c_r/c_s: {err}") from None
+    if parts.bisim == "pairwise":  # c_r, c_s weigh the pairwise form only
+        try:
+            check_bisimulation_weights(cfg.bisim.c_r, cfg.bisim.c_s, cfg.optim.gamma)
+        except ValueError as err:
+            raise ConfigError(f"bisim.c_r/c_s: {err}") from None
     for name, ok, expected in (
         ("optim.policy_delay", lambda v: _is_int(v) and v >= 1, "an int >= 1"),
         ("network.critic_hidden", lambda v: _is_int(v) and v >= 1, "an int >= 1"),
@@ -422,6 +470,12 @@ def validate(cfg: Any) -> None:
         _require(
             value == "auto" or ok(value), name, f"expected 'auto' or {expected}, got {value!r}"
         )
+    clip = cfg.optim.max_grad_norm
+    _require(
+        clip is None or (_is_number(clip) and 0 < clip < math.inf),
+        "optim.max_grad_norm",
+        f"expected null (no clipping) or a number > 0, got {clip!r}",
+    )
     target = cfg.optim.target_entropy
     _require(
         target == "auto" or isinstance(target, int | float),

@@ -6,9 +6,16 @@ episodes we can measure what training cannot see:
 * latent denoising (issue M1): ``MSE(s_hat, zeta(clean window)) / MSE(s_tilde, zeta(clean
   window))`` (< 1: theta moves the latent toward the clean one), and the true latent noise
   ``RMS(s_tilde - zeta(clean window))`` next to the training-time estimate;
-* theta's noise-prediction error at ``k = delta`` on clean latents diffused to ``delta``
-  (``eps_mse_at_delta``; 1 = predicts nothing);
-* reward denoising (M2): ``MSE(r_hat, r_clean) / MSE(r, r_clean)`` in normalised units.
+* theta's noise-prediction error at the step its sampler reads (``theta.read_step``: delta + 1
+  for Tweedie, delta for DDIM/DDPM) on clean latents diffused to that step
+  (``eps_mse_at_read_step``; 1 = predicts nothing);
+* reward denoising (M2): ``MSE(r_hat, r_clean) / MSE(r, r_clean)`` in normalised units;
+* both ratios again with the 2-step DDIM chain from delta in place of the configured sampler
+  (``*_mse_ratio_ddim``, on the same episodes and guidance; absent when DDIM is configured).
+
+The ratios measure what theta and phi do, whether or not the RL loss reads their outputs
+(``adm.latent_on_path``, ``adm.reward_on_path``): off the path they say what putting them on
+it would do to the actor's and the critic's inputs.
 
 Only this module and evaluation read clean keys; no loss does.
 """
@@ -39,7 +46,7 @@ def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: fl
     for td in episodes:
         is_init = torch.zeros(td.shape[0], dtype=torch.bool)
         is_init[0] = True
-        s_hat = td.get(agent.policy_key)
+        s_hat = td.get(keys.STATE_DENOISED if agent.theta is not None else agent.policy_key)
         if agent.encoder is not None:
             z_clean = _clean_latents(agent.encoder.module, td, is_init, history)
             gap = _burn_in_gap(agent, td)
@@ -49,9 +56,13 @@ def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: fl
             s_tilde = td.get(keys.LATENT)
             add("tilde", (s_tilde - z_clean).pow(2).sum())
             add("hat", (s_hat - z_clean).pow(2).sum())
+            if agent.theta is not None and agent.theta.sampler != "ddim":
+                guidance = _stored_guidance(td, s_tilde)
+                s_ddim = agent.theta.denoise(s_tilde, guidance, sampler="ddim")
+                add("hat_ddim", (s_ddim - z_clean).pow(2).sum())
             add("latent_count", torch.tensor(s_tilde.numel()))
             if agent.theta is not None and agent.theta.delta > 0:
-                add("eps_err", _eps_error_at_delta(agent.theta, z_clean, td))
+                add("eps_err", _eps_error_at_read_step(agent.theta, z_clean, td))
         elif agent.theta is not None:  # DMBP: theta on the raw observation
             obs, clean = td.get(keys.OBSERVATION), td.get(keys.OBSERVATION_CLEAN)
             add("obs", (obs - clean).pow(2).sum())
@@ -63,20 +74,33 @@ def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: fl
             r_hat = agent.phi.denoise(reward, guidance)
             add("r", (reward - clean).pow(2).sum())
             add("r_hat", (r_hat - clean).pow(2).sum())
+            if agent.phi.sampler != "ddim":
+                r_ddim = agent.phi.denoise(reward, guidance, sampler="ddim")
+                add("r_hat_ddim", (r_ddim - clean).pow(2).sum())
     out: dict[str, float] = {}
     if "tilde" in sums:
         out["latent_noise_true"] = (sums["tilde"] / sums["latent_count"]) ** 0.5
         if agent.theta is not None:
             out["latent_mse_ratio"] = sums["hat"] / max(sums["tilde"], 1e-12)
+        if "hat_ddim" in sums:
+            out["latent_mse_ratio_ddim"] = sums["hat_ddim"] / max(sums["tilde"], 1e-12)
         if "eps_err" in sums:
-            out["eps_mse_at_delta"] = sums["eps_err"] / sums["latent_count"]
+            out["eps_mse_at_read_step"] = sums["eps_err"] / sums["latent_count"]
     if "gap" in sums:
         out["encoder_burn_in_gap"] = (sums["gap"] / max(sums["gap_ref"], 1e-12)) ** 0.5
     if "obs" in sums:
         out["obs_mse_ratio"] = sums["obs_hat"] / max(sums["obs"], 1e-12)
     if "r" in sums:
         out["reward_mse_ratio"] = sums["r_hat"] / max(sums["r"], 1e-12)
+    if "r_hat_ddim" in sums:
+        out["reward_mse_ratio_ddim"] = sums["r_hat_ddim"] / max(sums["r"], 1e-12)
     return out
+
+
+def _stored_guidance(td: TensorDictBase, like: torch.Tensor) -> torch.Tensor:
+    """theta's guidance as acting used it: the carried ``(s_hat_{t-1}, a_{t-1})``."""
+    state, action = td.get(keys.PREV_STATE_DENOISED), td.get(keys.PREV_ACTION)
+    return torch.cat([state.to(like.dtype), action.to(like.dtype)], dim=-1)
 
 
 def _clean_latents(net, td: TensorDictBase, is_init: torch.Tensor, history: int) -> torch.Tensor:
@@ -104,17 +128,18 @@ def _burn_in_gap(agent, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]
     return (net.latent(h) - acting).pow(2).sum(), acting.pow(2).sum()
 
 
-def _eps_error_at_delta(theta, z_clean: torch.Tensor, td: TensorDictBase) -> torch.Tensor:
-    """Summed squared noise-prediction error of theta at ``k = delta`` on *clean* latents
-    diffused to ``delta`` (per dim, 1 = predicts nothing): the step its chain starts from."""
-    delta = theta.delta
+def _eps_error_at_read_step(theta, z_clean: torch.Tensor, td: TensorDictBase) -> torch.Tensor:
+    """Summed squared noise-prediction error of theta at ``k = theta.read_step`` on *clean*
+    latents diffused to that step (per dim, 1 = predicts nothing): the prediction its sampler
+    relies on (Tweedie reads ``delta + 1``, the chains start at ``delta``)."""
+    step = theta.read_step
     x0 = theta.to_diffusion(z_clean, 0)
     eps = torch.randn(x0.shape, generator=torch.Generator().manual_seed(0)).to(x0)
-    x_k = theta.schedule.add_noise(x0, eps, delta)
+    x_k = theta.schedule.add_noise(x0, eps, step)
     guidance = torch.cat(
         [td.get(keys.PREV_STATE_DENOISED), td.get(keys.PREV_ACTION).to(x0.dtype)], -1
     )
-    pred = theta.network(x_k, torch.full((), delta, device=x0.device), guidance)
+    pred = theta.network(x_k, torch.full((), step, device=x0.device), guidance)
     return (pred - eps).pow(2).sum()
 
 

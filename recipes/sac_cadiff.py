@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import functools
 import math
+import subprocess
 import sys
 import time
+import warnings
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -53,6 +55,7 @@ from recipes.builders import (
 )
 from recipes.config import PRESETS, register_configs, structured, validate
 from recipes.diagnostics import denoising_quality, zeta_gradients
+from recipes.settings import nothing_to_denoise
 
 
 def make_config(preset: str = "default", overrides: list[str] | None = None) -> DictConfig:
@@ -62,11 +65,35 @@ def make_config(preset: str = "default", overrides: list[str] | None = None) -> 
     return cfg
 
 
+def code_commit() -> str:
+    """The git commit the recipe runs from (``+dirty`` with uncommitted changes), or
+    ``"unknown"`` outside a git checkout."""
+    root = Path(__file__).resolve().parents[1]
+
+    def git(*args: str) -> str:
+        return subprocess.run(
+            ["git", "-C", str(root), *args], capture_output=True, text=True, check=True
+        ).stdout.strip()
+
+    try:
+        commit = git("rev-parse", "HEAD")
+        dirty = git(
+            "status", "--porcelain", "--untracked-files=no", "--", "cadiff_torchrl", "recipes"
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return f"{commit}+dirty" if dirty else commit
+
+
 class Trainer:
     """One run: the agent, its optimiser, replay buffer, logger and counters."""
 
     def __init__(self, cfg: DictConfig) -> None:
         validate(cfg)
+        if cfg.code_commit is None:
+            cfg.code_commit = code_commit()
+        for message in nothing_to_denoise(cfg):
+            warnings.warn(message, UserWarning, stacklevel=2)
         self.cfg = cfg
         seed_everything(cfg.seed)
         torch.set_num_threads(cfg.threads)
@@ -166,9 +193,11 @@ class Trainer:
         grads = zeta_gradients(agent, losses, weights) if diagnose else {}
         self.optimizer.zero_grad(set_to_none=True)
         agent.backward(losses, weights)
-        for group in self.optimizer.param_groups:  # per module group: a large critic
-            # gradient must not shrink the actor's, the ADM's or the encoder's steps
-            torch.nn.utils.clip_grad_norm_(group["params"], self.cfg.optim.max_grad_norm)
+        clip = self.cfg.optim.max_grad_norm
+        for group in self.optimizer.param_groups if clip is not None else ():
+            # per module group: a large critic gradient must not shrink the actor's, the
+            # ADM's or the encoder's steps (ours; preset=paper does not clip)
+            torch.nn.utils.clip_grad_norm_(group["params"], clip)
         self.optimizer.step()
         if agent.target_updater is not None and update_actor:
             agent.target_updater.step()

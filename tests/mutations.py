@@ -267,6 +267,61 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "seed_transforms(env, seed)",
         ["tests/test_seeding.py"],
     ),
+    # issue 20: diagnostics that can fail, the paper's weights, what the RL path reads
+    "sample diagnostic compares the data with itself": (
+        "cadiff_torchrl/frontend.py",
+        "sample_distance = torch.cdist(samples[1::2], reference)",
+        "sample_distance = torch.cdist(held_out, reference)",
+        ["tests/test_diagnostics.py"],
+    ),
+    "score error read at delta, not where the sampler reads": (
+        "recipes/diagnostics.py",
+        "    step = theta.read_step\n",
+        "    step = theta.delta\n",
+        ["tests/test_diagnostics.py"],
+    ),
+    "low-step error stops at k*": (
+        "cadiff_torchrl/objectives/adm.py",
+        "low = (k <= self.denoiser.read_step)",
+        "low = (k <= self.denoiser.start_step)",
+        ["tests/test_diagnostics.py"],
+    ),
+    "paper bisimulation weighted by c/2 again": (
+        "cadiff_torchrl/objectives/bisimulation.py",
+        'out[f"loss_bisim_{name}"] = weight * w2.mean()',
+        'out[f"loss_bisim_{name}"] = 0.5 * weight * w2.mean()',
+        ["tests/test_bisimulation_loss.py"],
+    ),
+    "theta on the RL path by default": (
+        "recipes/config.py",
+        "    latent_on_path: bool = False\n",
+        "    latent_on_path: bool = True\n",
+        ["tests/test_settings.py"],
+    ),
+    "critic reads phi's reward off the path": (
+        "cadiff_torchrl/frontend.py",
+        "keys.REWARD: r_hat if self.reward_on_path else reward,",
+        "keys.REWARD: r_hat,",
+        ["tests/test_settings.py"],
+    ),
+    "a fixed delta is re-estimated anyway": (
+        "cadiff_torchrl/frontend.py",
+        "        if self.estimate_delta:\n",
+        "        if True:\n",
+        ["tests/test_settings.py"],
+    ),
+    "the env's own noise is not declared to the denoisers": (
+        "recipes/settings.py",
+        "return math.hypot(env.obs_noise, env.own_obs_noise), math.hypot(",
+        "return math.hypot(env.obs_noise, 0.0 * env.own_obs_noise), math.hypot(",
+        ["tests/test_settings.py"],
+    ),
+    "the paper preset trains zeta with the critic": (
+        "recipes/config.py",
+        '"zeta_grad": "bisim",  # Alg. 1',
+        '"zeta_grad": "both",  # Alg. 1',
+        ["tests/test_settings.py"],
+    ),
 }
 
 

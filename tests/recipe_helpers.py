@@ -85,12 +85,10 @@ def _fit_denoisers(agent, batch, steps: int = 30) -> None:
     if not losses:
         return
     with torch.no_grad():
-        rl_batch, _ = front(batch)
-        batch, _, s_tilde_next = front.causal_states(batch)  # the trained transitions
-    guide = {
-        keys.PREV_STATE_DENOISED: rl_batch.get(front.out_key),
-        keys.PREV_ACTION: batch["action"],
-    }
+        batch, td_t, s_tilde_next = front.causal_states(batch)  # the trained transitions
+    # the front-end's guidance: theta's s_hat_t (on the RL path or not), else the RL state
+    state = keys.STATE_DENOISED if front.theta is not None else front.out_key
+    guide = {keys.PREV_STATE_DENOISED: td_t.get(state), keys.PREV_ACTION: batch["action"]}
     nxt = batch.get("next")
     x_state = nxt.get(keys.OBSERVATION)  # DMBP: theta on the raw observation
     if s_tilde_next is not None:

@@ -40,15 +40,26 @@ def _paper_batch(seed: int = 0, requires_grad: bool = True) -> TensorDict:
 
 
 # ------------------------------------------------------------------ paper form
-def test_paper_loss_is_weighted_half_w2_of_the_sample_moments():
+@pytest.mark.parametrize("weights", [{}, {"state_weight": 0.2, "reward_weight": 3.0}])
+def test_paper_loss_is_its_weight_times_w2_of_the_sample_moments(weights):
+    """Eq. (12): L_BS = L_BR = 1/2 E[W2] by default (not Theorem 1's C_s/2, C_r/2)."""
     td = _paper_batch()
-    out = BisimulationLoss(c_r=0.005, c_s=0.99)(td)
-    for name, weight in (("state", 0.99), ("reward", 0.005)):
+    out = BisimulationLoss(**weights)(td)
+    for name in ("state", "reward"):
+        weight = weights.get(f"{name}_weight", 0.5)
         t, p = td[f"target_{name}"], td[f"predicted_{name}"].detach()
         # by hand: |m1 - m2|^2 + |s1 - s2|^2 with unbiased per-dim stds over the M samples
         w2 = ((t.mean(1) - p.mean(1)).pow(2) + (t.std(1) - p.std(1)).pow(2)).sum(-1).sqrt()
         torch.testing.assert_close(out[f"w2_{name}"], w2.mean())
-        torch.testing.assert_close(out[f"loss_bisim_{name}"], 0.5 * weight * w2.mean())
+        torch.testing.assert_close(out[f"loss_bisim_{name}"], weight * w2.mean())
+
+
+@pytest.mark.parametrize(
+    "bad", [{"state_weight": 0.0}, {"reward_weight": -1.0}, {"state_weight": True}]
+)
+def test_paper_loss_rejects_weights_that_are_not_positive(bad):
+    with pytest.raises(ValueError, match=next(iter(bad))):
+        BisimulationLoss(**bad)
 
 
 def test_paper_loss_std_term_counts():
@@ -56,7 +67,7 @@ def test_paper_loss_std_term_counts():
     base = torch.randn(B, M, D, generator=torch.Generator().manual_seed(3))
     centred = base - base.mean(1, keepdim=True)
     td = TensorDict({"target_state": centred, "predicted_state": 3.0 * centred}, [B])
-    out = BisimulationLoss(c_r=0.005, c_s=0.99, reward=False)(td)
+    out = BisimulationLoss(reward=False)(td)
     expected = (2.0 * centred.std(1)).pow(2).sum(-1).sqrt().mean()
     torch.testing.assert_close(out["w2_state"], expected)
     assert float(expected) > 0.5
@@ -66,7 +77,7 @@ def test_paper_loss_gradient_reaches_only_the_predictions_and_input_is_unchanged
     td = _paper_batch()
     td["target_state"].requires_grad_(True)
     before = td.clone()
-    out = BisimulationLoss(c_r=0.005, c_s=0.99)(td)
+    out = BisimulationLoss()(td)
     (out["loss_bisim_state"] + out["loss_bisim_reward"]).backward()
     assert td["target_state"].grad is None
     assert td["predicted_state"].grad.abs().sum() > 0
@@ -75,7 +86,7 @@ def test_paper_loss_gradient_reaches_only_the_predictions_and_input_is_unchanged
 
 
 def test_paper_loss_is_zero_for_identical_samples_and_set_keys_renames():
-    loss = BisimulationLoss(c_r=0.005, c_s=0.99, reward=False)
+    loss = BisimulationLoss(reward=False)
     loss.set_keys(target_state="a", predicted_state="b")
     x = torch.randn(B, M, D)
     out = loss(TensorDict({"a": x, "b": x.clone()}, [B]))
@@ -109,7 +120,7 @@ def test_paper_loss_is_zero_for_identical_samples_and_set_keys_renames():
 )
 def test_paper_loss_bad_inputs_raise(entries, error, match):
     with pytest.raises(error, match=match):
-        BisimulationLoss(c_r=0.005, c_s=0.99, reward=False)(TensorDict(entries, [B]))
+        BisimulationLoss(reward=False)(TensorDict(entries, [B]))
 
 
 # ------------------------------------------------------------------ weights

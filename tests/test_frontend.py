@@ -69,7 +69,7 @@ def parts():
         phi=phi,
         adm_state_loss=ADMLoss(theta),
         adm_reward_loss=ADMLoss(phi),
-        bisim_loss=BisimulationLoss(c_r=0.005, c_s=0.99),
+        bisim_loss=BisimulationLoss(),
     )
     sac = _sac(frontend.out_key, env.action_spec)
     with torch.no_grad():
@@ -153,10 +153,10 @@ def test_bad_arguments_name_the_parameter(kwargs, name):
 
 def test_a_bisimulation_loss_needs_an_encoder_and_theta():
     with pytest.raises(ValueError, match="needs an encoder"):
-        CaDiffFrontEnd(bisim_loss=BisimulationLoss(c_r=0.005, c_s=0.99))
+        CaDiffFrontEnd(bisim_loss=BisimulationLoss())
     zeta = make_encoder(OBS, ACT, hidden=16, latent_dim=LATENT)
     with pytest.raises(ValueError, match="theta=None"):
-        CaDiffFrontEnd(encoder=zeta, bisim_loss=BisimulationLoss(c_r=0.005, c_s=0.99))
+        CaDiffFrontEnd(encoder=zeta, bisim_loss=BisimulationLoss())
 
 
 def test_one_finiteness_check_per_update_and_the_checks_are_back_afterwards():

@@ -28,7 +28,12 @@ from recipes.variants import components
         ("adm.delta=501", "adm.delta"),
         ("adm.delta=-1", "adm.delta"),
         ("env.obs_noise=-0.1", "env.obs_noise"),
-        ("bisim.c_r=1.5", "bisim.c_r/c_s"),
+        ("bisim.c_r=1.5 bisim.form=pairwise", "bisim.c_r/c_s"),
+        ("bisim.state_weight=0", "bisim.state_weight"),
+        ("bisim.reward_weight=-1", "bisim.reward_weight"),
+        ("optim.max_grad_norm=0", "optim.max_grad_norm"),
+        ("env.own_obs_noise=-0.1", "env.own_obs_noise"),
+        ("env.own_reward_noise=-0.1", "env.own_reward_noise"),
         ("bisim.form=foo", "bisim.form"),
         ("zeta_grad=encoder", "zeta_grad"),
         ("adm.whiten_reg=0", "adm.whiten_reg"),
@@ -48,7 +53,7 @@ from recipes.variants import components
     ],
 )
 def test_bad_config_fails_before_training_naming_the_field(tmp_path, override, field):
-    cfg = tiny(tmp_path, "cadiff", override)
+    cfg = tiny(tmp_path, "cadiff", *override.split())
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
         main(cfg)
     assert not any(tmp_path.iterdir())  # nothing was built or written
@@ -64,7 +69,9 @@ def test_weights_outside_theorem_1_warn_but_run(tmp_path):
     from recipes.config import validate
 
     with pytest.warns(UserWarning, match="Theorem 1"):
-        validate(tiny(tmp_path, "cadiff", "bisim.c_r=0.5", "bisim.c_s=0.495"))
+        validate(
+            tiny(tmp_path, "cadiff", "bisim.form=pairwise", "bisim.c_r=0.5", "bisim.c_s=0.495")
+        )
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
@@ -218,8 +225,11 @@ def test_evaluation_diagnostics_measure_denoising_against_the_clean_copies(tmp_p
     with torch.no_grad():
         episode = env.rollout(30, agent.policy(), break_when_any_done=True)
     quality = denoising_quality(agent, [episode], reward_scale=3.0, history=cfg.network.history)
-    assert quality["latent_noise_true"] > 0 and quality["eps_mse_at_delta"] > 0
+    assert quality["latent_noise_true"] > 0 and quality["eps_mse_at_read_step"] > 0
     assert quality["latent_mse_ratio"] != pytest.approx(1.0)  # theta changes the latent
+    # the same theta with the 2-step DDIM chain: another estimate, on the same episodes
+    assert quality["latent_mse_ratio_ddim"] != pytest.approx(quality["latent_mse_ratio"])
+    assert quality["reward_mse_ratio_ddim"] != pytest.approx(quality["reward_mse_ratio"])
     # an update's latent (16 steps of context from a zero state) is near acting's, not equal
     assert 0 < quality["encoder_burn_in_gap"] < 0.5
     agent.theta.set_delta(0)  # the identity: exactly the perturbed latent's error
@@ -227,6 +237,7 @@ def test_evaluation_diagnostics_measure_denoising_against_the_clean_copies(tmp_p
         episode = env.rollout(30, agent.policy(), break_when_any_done=True)
     quality = denoising_quality(agent, [episode], reward_scale=3.0, history=cfg.network.history)
     assert quality["latent_mse_ratio"] == pytest.approx(1.0)
+    assert quality["latent_mse_ratio_ddim"] == pytest.approx(1.0)
 
 
 @pytest.mark.slow

@@ -202,6 +202,13 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         return min(self.delta + self.score_offset, self.schedule.num_steps)
 
     @property
+    def read_step(self) -> int:
+        """The highest step at which the sampler evaluates the network: ``score_step`` for
+        ``"tweedie"``, ``k*`` for the DDIM and DDPM chains. Diagnostics of the noise
+        prediction the denoiser relies on look here (and below)."""
+        return self.score_step if self.sampler == "tweedie" else self.start_step
+
+    @property
     def start_step(self) -> int:
         """``k*``: where the reverse chain starts (``delta`` unless set explicitly)."""
         return self._resolve_start(self._explicit_start)
@@ -272,6 +279,7 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         *,
         generator: torch.Generator | None = None,
         requires_grad: bool = False,
+        sampler: SamplerName | None = None,
     ) -> Tensor:
         """Denoise ``x`` of shape ``(*batch, x_dim)`` given guidance ``(*batch, guidance_dim)``.
 
@@ -280,11 +288,15 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
             guidance: guidance ``y`` or None for an unconditional network.
             generator: overrides the module's generator for this call.
             requires_grad: reparameterised sample, differentiable w.r.t. the inputs.
+            sampler: overrides the module's sampler for this call (diagnostics compare them).
 
         Returns:
             Denoised value, same shape as ``x``; ``x`` itself when ``delta == 0``.
         """
         self.check_inputs(x, guidance)
+        sampler = self.sampler if sampler is None else sampler
+        if sampler not in ("ddim", "ddpm", "tweedie"):
+            raise ValueError(f"sampler must be 'ddim', 'ddpm' or 'tweedie', got {sampler!r}.")
         delta, k_star = self.delta, self.start_step  # read the buffer once
         if delta == 0 and k_star == 0:
             return x  # docs/method.md §2: delta = 0 is the identity
@@ -293,7 +305,7 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         n = batch.numel()
         xd = self.to_diffusion(x.reshape(n, x.shape[-1]), delta)
         g = None if guidance is None else guidance.reshape(n, guidance.shape[-1])
-        if self.sampler == "tweedie":  # one call at delta: no SDEdit jump, no chain
+        if sampler == "tweedie":  # one call at delta: no SDEdit jump, no chain
             x0 = tweedie_denoise(
                 self.network,
                 self.schedule,
@@ -308,7 +320,7 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
             return self.from_diffusion(x0).reshape(*batch, x.shape[-1])
         with torch.set_grad_enabled(requires_grad):
             x_start = diffuse_forward(self.schedule, xd, delta, k_star, generator=gen)
-        if self.sampler == "ddim":
+        if sampler == "ddim":
             x0 = ddim_sample(
                 self.network,
                 self.schedule,

@@ -79,7 +79,8 @@ class ADMLoss(LossModule):
     ``(*batch, x_dim)`` and the guidance entries (concatenated on the last dim,
     detached). Output: TensorDict with ``loss_adm`` and detached diagnostics
     ``adm_term_a``, ``adm_term_b`` and ``adm_low_step_mse`` (term A's per-dim noise-prediction
-    error on the draws with ``k <= k*``, the steps the sampler uses; 1 = predicts nothing).
+    error on the draws with ``k <= denoiser.read_step``, the steps the sampler evaluates the
+    network at, ``delta + 1`` included for ``"tweedie"``; 1 = predicts nothing).
 
     Example:
         >>> from tensordict import TensorDict
@@ -272,6 +273,7 @@ class ADMLoss(LossModule):
         )
 
     def _low_step_mse(self, err: Tensor, k: Tensor) -> Tensor:
-        """Mean per-dim squared error over rows with ``k <= k*`` (0 when there are none)."""
-        low = (k <= self.denoiser.start_step).to(err.dtype).unsqueeze(-1)
+        """Mean per-dim squared error over rows with ``k <= denoiser.read_step`` (the steps
+        the sampler evaluates the network at; 0 when there are none)."""
+        low = (k <= self.denoiser.read_step).to(err.dtype).unsqueeze(-1)
         return (err * low).sum() / (low.sum() * err.shape[-1]).clamp_min(1.0)

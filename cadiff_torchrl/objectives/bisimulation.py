@@ -5,7 +5,8 @@ Two forms, both taking what they compare as inputs (the caller draws the samples
 * ``BisimulationLoss`` (the paper's form, ``bisim.form=paper``): for each transition, W2
   between theta's (phi's) *conditional predictions* of the next latent (reward) guided by
   ``(s_hat_t, a_t)`` (the target) and by ``(zeta(o_t), a_t)`` (the prediction, whose graph
-  reaches zeta through the guidance): ``L_BS = C_s/2 E[W2]``, ``L_BR = C_r/2 E[W2]``.
+  reaches zeta through the guidance): ``L_BS = 1/2 E[W2]``, ``L_BR = 1/2 E[W2]`` (eq. 12's
+  weights; Theorem 1's ``C_r``, ``C_s`` define the metric and the pairwise form).
 * ``PairwiseBisimulationLoss`` (``bisim.form=pairwise``, Theorem 1's metric): on pairs
   ``(i, j)`` of the batch, regress ``|zeta_i - zeta_j|`` onto the detached target
   ``C_r |r_hat_i - r_hat_j| + C_s W2(P_i, P_j)``, whose fixed point is the bisimulation
@@ -155,23 +156,24 @@ def _check_samples(name: NestedKey, value: Tensor | None, batch: torch.Size) -> 
 class BisimulationLoss(LossModule):
     """The paper's CaDiff bisimulation losses ``loss_bisim_state`` and ``loss_bisim_reward``.
 
-    ``L_BS = C_s/2 E[W2(P(s_{t+1} | s_hat_t, a_t), P(s_{t+1} | zeta(o_t), a_t))]`` and the same
-    for the reward with ``C_r`` (Definition 3's weights; their sum is half the
-    sampled-action estimate of ``d(s_hat_t, o_t)``). Targets are detached; the predictions
-    carry the caller's graph (to zeta, through the guidance).
+    ``L_BS = state_weight E[W2(P(s_{t+1} | s_hat_t, a_t), P(s_{t+1} | zeta(o_t), a_t))]`` and
+    the same for the reward with ``reward_weight``; both weights are 1/2 by default, as the
+    paper prints its two losses (eq. 12). Definition 3's ``C_r`` and ``C_s`` are not these
+    weights: with ``C_r = 0.005`` they would switch ``L_BR`` off; they belong to
+    :class:`PairwiseBisimulationLoss`. Targets are detached; the predictions carry the
+    caller's graph (to zeta, through the guidance).
 
     Args:
-        c_r: reward weight in (0, 1).
-        c_s: state weight in (0, 1).
+        state_weight: weight of ``E[W2]`` in ``loss_bisim_state``, > 0.
+        reward_weight: weight of ``E[W2]`` in ``loss_bisim_reward``, > 0.
         reward: compute ``loss_bisim_reward`` (False: only the state term).
-        gamma: warn unless ``c_s >= gamma`` and ``c_r + c_s < 1`` (Theorem 1).
 
     Input keys (``set_keys``), each ``(*batch, M, d)``: ``target_state`` /
     ``predicted_state`` (theta's samples of the next latent), ``target_reward`` /
     ``predicted_reward`` (phi's samples of the reward, ``d = 1``).
 
     Example:
-        >>> loss = BisimulationLoss(c_r=0.005, c_s=0.99)
+        >>> loss = BisimulationLoss()
         >>> td = TensorDict({"target_state": torch.randn(8, 2, 4),
         ...     "predicted_state": torch.randn(8, 2, 4, requires_grad=True),
         ...     "target_reward": torch.randn(8, 2, 1),
@@ -202,11 +204,16 @@ class BisimulationLoss(LossModule):
     tensor_keys: _AcceptedKeys
 
     def __init__(
-        self, *, c_r: float, c_s: float, reward: bool = True, gamma: float | None = None
+        self, *, state_weight: float = 0.5, reward_weight: float = 0.5, reward: bool = True
     ) -> None:
         super().__init__()
-        check_bisimulation_weights(c_r, c_s, gamma)
-        self.c_r, self.c_s, self.reward = float(c_r), float(c_s), bool(reward)
+        for name, value in (("state_weight", state_weight), ("reward_weight", reward_weight)):
+            if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
+                raise ValueError(f"{name} must be a number > 0, got {value!r}")
+            if not math.isfinite(value):
+                raise ValueError(f"{name} must be finite, got {value!r}")
+        self.state_weight, self.reward_weight = float(state_weight), float(reward_weight)
+        self.reward = bool(reward)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -227,9 +234,9 @@ class BisimulationLoss(LossModule):
         k = self.tensor_keys
         batch = tensordict.batch_size
         out: dict[str, Tensor] = {}
-        terms = [("state", k.target_state, k.predicted_state, self.c_s)]
+        terms = [("state", k.target_state, k.predicted_state, self.state_weight)]
         if self.reward:
-            terms.append(("reward", k.target_reward, k.predicted_reward, self.c_r))
+            terms.append(("reward", k.target_reward, k.predicted_reward, self.reward_weight))
         for name, target_key, pred_key, weight in terms:
             target = _check_samples(target_key, tensordict.get(target_key, None), batch)
             pred = _check_samples(pred_key, tensordict.get(pred_key, None), batch)
@@ -239,7 +246,7 @@ class BisimulationLoss(LossModule):
                     f"{tuple(pred.shape)} must have the same shape"
                 )
             w2 = samples_w2(target.detach(), pred)
-            out[f"loss_bisim_{name}"] = 0.5 * weight * w2.mean()  # paper eq. (12)
+            out[f"loss_bisim_{name}"] = weight * w2.mean()  # paper eq. (12): 1/2 E[W]
             out[f"w2_{name}"] = w2.detach().mean()
         return TensorDict(out, batch_size=[])
 

@@ -1,0 +1,160 @@
+"""What a config resolves to: every ``"auto"`` and every rule that ties two fields, in one place.
+
+:func:`resolve` flattens a run's config into the settings that are actually used (theta's and
+phi's delta, whitening, what the RL loss reads, what trains zeta, the learning rates...). The
+agent builds its denoisers from it, the trainer warns from :func:`nothing_to_denoise`, and
+the tests compare it field by field: ``preset=paper`` against the paper's Table II, and each
+override against the defaults (an override changes only the settings it names).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from recipes.algos import algo_setting
+from recipes.variants import components, gradient_table
+
+#: theta's delta on the latent with ``adm.delta=auto``: re-estimated from the latent noise.
+ESTIMATED = "estimated from the latent noise"
+#: theta's delta on raw observations, or phi's, with ``auto``: from the known noise std.
+FROM_NOISE = "from the known noise std"
+
+
+def known_noise(cfg) -> tuple[float, float]:
+    """``(observation std, reward std)`` in raw units that the denoisers are told about: the
+    noise the library adds (``env.obs_noise``, ``env.reward_noise``) and the noise the env
+    brings itself (``env.own_obs_noise``, ``env.own_reward_noise``), independent, so their
+    variances add."""
+    env = cfg.env
+    return math.hypot(env.obs_noise, env.own_obs_noise), math.hypot(
+        env.reward_noise, env.own_reward_noise
+    )
+
+
+def resolve(cfg) -> dict[str, Any]:
+    """The settings one run uses, as a flat ``{name: value}`` dict (JSON-friendly values).
+
+    Denoiser entries (``theta.*``, ``phi.*``) appear only when the variant builds that
+    denoiser; ``theta.delta`` / ``phi.delta`` is an int or :data:`ESTIMATED` /
+    :data:`FROM_NOISE`.
+    """
+    parts = components(cfg.variant, cfg.bisim.form)
+    adm, bisim, optim = cfg.adm, cfg.bisim, cfg.optim
+    obs_std, reward_std = known_noise(cfg)
+    out: dict[str, Any] = {
+        "variant": cfg.variant,
+        "algo": cfg.algo,
+        "env.name": cfg.env.name,
+        "env.pomdp": cfg.env.pomdp,
+        "env.obs_noise": float(cfg.env.obs_noise),
+        "env.reward_noise": float(cfg.env.reward_noise),
+        "collector.total_frames": int(cfg.collector.total_frames),
+        "buffer.size": int(cfg.buffer.size),
+        "buffer.batch_size": int(cfg.buffer.batch_size),
+        "optim.lr": float(algo_setting(cfg, "lr")),  # every optimiser group
+        "optim.adam_beta1": float(algo_setting(cfg, "adam_beta1")),
+        "optim.gamma": float(optim.gamma),
+        "optim.tau": float(optim.tau),
+        "optim.target_entropy": (
+            "-action_dim" if optim.target_entropy == "auto" else float(optim.target_entropy)
+        ),
+        "optim.max_grad_norm": None if optim.max_grad_norm is None else float(optim.max_grad_norm),
+        "optim.policy_delay": int(algo_setting(cfg, "policy_delay")),
+        "encoder": cfg.network.encoder if parts.encoder else None,
+    }
+    table = gradient_table(cfg.zeta_grad)
+    losses = ["loss_qvalue", *parts.bisim_terms]
+    out["zeta.trained_by"] = (
+        tuple(n for n in losses if "encoder" in table[n]) if parts.encoder else ()
+    )
+    if parts.theta is not None:
+        latent = parts.theta == "latent"
+        delta: int | str = 0 if not parts.denoise_state else adm.delta
+        if delta == "auto":
+            delta = ESTIMATED if latent else FROM_NOISE
+        estimate = latent and parts.denoise_state and (adm.delta == "auto" or adm.whiten)
+        out.update(
+            {
+                "theta.input": parts.theta,
+                "theta.objective": "adm" if parts.asynchronous else "plain",
+                "theta.network": adm.network,
+                "theta.delta": delta,
+                "theta.known_obs_noise": obs_std,
+                "theta.noise_estimate": estimate,
+                "theta.whiten": latent and parts.denoise_state and bool(adm.whiten),
+                "theta.sampler": adm.sampler,
+                "theta.sampling_steps": int(adm.sampling_steps),
+                "theta.on_path": parts.denoise_state and (bool(adm.latent_on_path) or not latent),
+            }
+        )
+    if parts.phi:
+        out.update(
+            {
+                "phi.network": adm.network,
+                "phi.delta": FROM_NOISE if adm.reward_delta == "auto" else int(adm.reward_delta),
+                "phi.known_reward_noise": reward_std,
+                "phi.sampler": adm.sampler,
+                "phi.sampling_steps": int(adm.sampling_steps),
+                "phi.on_path": bool(adm.reward_on_path),
+            }
+        )
+    if parts.theta is not None or parts.phi:
+        out.update(
+            {
+                "adm.num_steps": int(adm.num_steps),
+                "adm.schedule": "linear",
+                "adm.guidance_dropout": 0.5,  # ADMLoss's default: the paper's p = 1/2
+                "adm.guidance_weight": float(adm.guidance_weight),
+                "adm.k0": adm.k0,
+                "adm.term_a_weight": float(adm.term_a_weight),
+                "adm.low_step_fraction": float(adm.low_step_fraction),
+            }
+        )
+    out["bisim.form"] = parts.bisim
+    if parts.bisim == "paper":
+        out["bisim.state_weight"] = float(bisim.state_weight)
+        if "loss_bisim_reward" in parts.bisim_terms:
+            out["bisim.reward_weight"] = float(bisim.reward_weight)
+    if parts.bisim == "pairwise":
+        out["bisim.c_r"], out["bisim.c_s"] = float(bisim.c_r), float(bisim.c_s)
+    if parts.bisim in ("paper", "pairwise"):
+        weight = bisim.weight
+        if weight == "auto":
+            weight = cfg.network.latent_dim if parts.bisim == "pairwise" else 1.0
+        out["bisim.weight"] = float(weight)
+        out["bisim.num_samples"] = int(bisim.num_samples)
+        out["bisim.generation_steps"] = int(bisim.generation_steps)
+    return out
+
+
+def nothing_to_denoise(cfg) -> list[str]:
+    """One message per denoiser that has nothing to denoise in this config (its input
+    carries no known noise, or its delta is fixed at 0): it is then the identity, and with
+    theta so are both paper-form bisimulation terms."""
+    settings = resolve(cfg)
+    messages = []
+    auto = (ESTIMATED, FROM_NOISE)
+    theta_delta = settings.get("theta.delta")
+    denoises = components(cfg.variant, cfg.bisim.form).denoise_state  # not the ablation
+    if denoises and (
+        theta_delta == 0 or (theta_delta in auto and settings["theta.known_obs_noise"] == 0)
+    ):
+        bisim = (
+            "; both paper-form bisimulation terms are identically 0"
+            if settings["bisim.form"] == "paper"
+            else ""
+        )
+        messages.append(
+            "theta has nothing to denoise (env.obs_noise = env.own_obs_noise = 0 with "
+            f"adm.delta=auto, or adm.delta=0): it is the identity{bisim}. For an env that "
+            "brings its own sensor noise, declare its std with env.own_obs_noise"
+        )
+    phi_delta = settings.get("phi.delta")
+    if phi_delta == 0 or (phi_delta in auto and settings["phi.known_reward_noise"] == 0):
+        messages.append(
+            "phi has nothing to denoise (env.reward_noise = env.own_reward_noise = 0 with "
+            "adm.reward_delta=auto, or adm.reward_delta=0): it is the identity. For an env "
+            "with its own reward noise, declare its std with env.own_reward_noise"
+        )
+    return messages
