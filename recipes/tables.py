@@ -2,6 +2,7 @@
 
     python recipes/tables.py runs/                  # prints both tables (markdown)
     python recipes/tables.py runs/ --plots plots/   # + learning-curve PNGs (needs matplotlib)
+    python recipes/tables.py runs/ --until 15000    # only the evaluations up to 15k frames
 
 Reads every ``<run>/config.yaml`` and ``<run>/scalars/eval/return_clean.csv`` (CSV
 logger). Table 1: clean return per task x variant (mean ± std over seeds), final and
@@ -16,21 +17,28 @@ from __future__ import annotations
 import argparse
 import csv
 import statistics
+import sys
 from collections import defaultdict
 from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script: make `recipes` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from omegaconf import OmegaConf
 
 
-def read_runs(root: Path) -> list[dict]:
-    """One record per run: its config fields and (frames, return) curve."""
+def read_runs(root: Path, until: int | None = None) -> list[dict]:
+    """One record per run: its config fields and (frames, return) curve; with ``until``, the
+    evaluations at frames <= ``until`` only (a longer run's prefix, where segments and
+    evaluations are seeded by frame count: the same evaluations a run of ``until`` frames
+    makes)."""
     runs = []
     for cfg_path in sorted(root.rglob("config.yaml")):
         curve_path = cfg_path.parent / "scalars" / "eval" / "return_clean.csv"
         if not curve_path.is_file():
             continue
         cfg = OmegaConf.load(cfg_path)
-        curve = _read_scalar(curve_path)
+        curve = _read_scalar(curve_path, until)
         if curve:
             runs.append(
                 {
@@ -41,14 +49,40 @@ def read_runs(root: Path) -> list[dict]:
                     "seed": cfg.seed,
                     "curve": curve,
                     "scalars": cfg_path.parent / "scalars",
+                    "until": until,
                 }
             )
     return runs
 
 
+def _is_paper_method(cfg) -> bool:
+    """Whether ``cfg`` runs the method of ``preset=paper`` (its adm, bisim, optim and
+    zeta_grad fields; the budget and the task may differ)."""
+    from recipes.config import PRESETS
+
+    paper = PRESETS["paper"]
+    method = {k: v for k, v in paper.items() if k in ("zeta_grad", "adm", "bisim", "optim")}
+    flat = OmegaConf.to_container(OmegaConf.create(method))
+    assert isinstance(flat, dict)
+    for group, values in flat.items():
+        fields = values if isinstance(values, dict) else {None: values}
+        for name, value in fields.items():
+            path = group if name is None else f"{group}.{name}"
+            if OmegaConf.select(cfg, path, default="<absent>") != value:
+                return False
+    return True
+
+
 def variant_label(cfg) -> str:
-    """``variant``, plus the bisimulation form / zeta_grad where they are not the defaults."""
+    """``variant``, plus ``paper`` for the paper's method (``preset=paper``), else the
+    bisimulation form / zeta_grad / k0 where they are not the defaults and ``on-path`` for
+    denoisers the RL loss reads (every run before issue 20: the field did not exist)."""
+    if _is_paper_method(cfg):
+        return f"{cfg.variant}[paper]"
     extra = []
+    on_path = OmegaConf.select(cfg, "adm.latent_on_path", default=True)
+    if on_path and cfg.variant in ("cadiff", "no_reward_denoise"):
+        extra.append("on-path")
     form = OmegaConf.select(cfg, "bisim.form", default="paper")
     if form != "paper" and cfg.variant in ("cadiff", "no_obs_denoise", "no_reward_denoise"):
         extra.append(str(form))
@@ -61,11 +95,12 @@ def variant_label(cfg) -> str:
     return cfg.variant + (f"[{','.join(extra)}]" if extra else "")
 
 
-def _read_scalar(path: Path) -> list[tuple[int, float]]:
+def _read_scalar(path: Path, until: int | None = None) -> list[tuple[int, float]]:
     if not path.is_file():
         return []
     with path.open() as f:
-        return [(int(float(step)), float(value)) for step, value in csv.reader(f)]
+        rows = [(int(float(step)), float(value)) for step, value in csv.reader(f)]
+    return [r for r in rows if until is None or r[0] <= until]
 
 
 def _mean_std(values: list[float]) -> str:
@@ -85,13 +120,13 @@ def _table(rows: dict, row_names: list, col_names: list, corner: str) -> str:
     return "\n".join(lines)
 
 
-def variant_table(runs: list[dict], *, average: bool = False) -> str:
-    """Clean return per (task, noise) x variant: the final evaluation, or (``average``) the
-    mean over all of a run's evaluations."""
+def variant_table(runs: list[dict], *, average: bool = False, last: int = 1) -> str:
+    """Clean return per (task, noise) x variant: the mean of the ``last`` evaluations (1: the
+    final one), or (``average``) the mean over all of a run's evaluations."""
     rows: dict = defaultdict(lambda: defaultdict(list))
     for run in runs:
         values = [v for _, v in run["curve"]]
-        value = statistics.mean(values) if average else values[-1]
+        value = statistics.mean(values if average else values[-last:])
         rows[f"{run['task']} noise={run['noise']}"][run["variant"]].append(value)
     variants = sorted({run["variant"] for run in runs})
     return _table(rows, sorted(rows), variants, "task")
@@ -99,39 +134,61 @@ def variant_table(runs: list[dict], *, average: bool = False) -> str:
 
 #: Mechanism columns: (heading, how a run's logged scalars reduce to one number).
 def _final(name: str):
-    return lambda s: _last(_read_scalar(s / f"{name}.csv"))
+    return lambda s, until=None: _last(_read_scalar(s / f"{name}.csv", until))
+
+
+def _largest(name: str):
+    """The largest value of an evaluation scalar over the run (the no-harm floor reads it)."""
+
+    def reduce(scalars: Path, until: int | None = None) -> float | None:
+        curve = _read_scalar(scalars / f"{name}.csv", until)
+        return max(v for _, v in curve) if curve else None
+
+    return reduce
 
 
 def _last(curve: list[tuple[int, float]]) -> float | None:
     return curve[-1][1] if curve else None
 
 
-def _bisim_share(scalars: Path) -> float | None:
+def _bisim_share(scalars: Path, until: int | None = None) -> float | None:
     """Run average of (sum of the bisimulation terms' gradient norms into zeta) / critic's."""
-    critic = dict(_read_scalar(scalars / "train" / "grad_zeta" / "loss_qvalue.csv"))
+    critic = dict(_read_scalar(scalars / "train" / "grad_zeta" / "loss_qvalue.csv", until))
     bisim: dict[int, float] = defaultdict(float)
     for path in (scalars / "train" / "grad_zeta").glob("loss_bisim*.csv"):
-        for step, value in _read_scalar(path):
+        for step, value in _read_scalar(path, until):
             bisim[step] += value
     shares = [bisim[s] / critic[s] for s in bisim if critic.get(s)]
     return statistics.mean(shares) if shares else None
 
 
-def _spread_kept(scalars: Path) -> float | None:
+def _spread_kept(scalars: Path, until: int | None = None) -> float | None:
     """Smallest logged encoded_std over its first value (>= 0.5: no collapse)."""
-    curve = _read_scalar(scalars / "train" / "encoded_std.csv")
+    curve = _read_scalar(scalars / "train" / "encoded_std.csv", until)
     return min(v for _, v in curve) / curve[0][1] if curve and curve[0][1] > 0 else None
 
 
 MECHANISMS = {
     "latent MSE ratio (final)": _final("eval/latent_mse_ratio"),
     "reward MSE ratio (final)": _final("eval/reward_mse_ratio"),
+    "latent MSE ratio (max)": _largest("eval/latent_mse_ratio"),
+    "reward MSE ratio (max)": _largest("eval/reward_mse_ratio"),
+    "latent / reward MSE ratio with DDIM (max)": lambda s, until=None: _pair(
+        _largest("eval/latent_mse_ratio_ddim")(s, until),
+        _largest("eval/reward_mse_ratio_ddim")(s, until),
+    ),
     "bisim / critic grad into zeta (run mean)": _bisim_share,
     "min encoded_std / first": _spread_kept,
-    "latent noise: estimate / true (final)": lambda s: _ratio(
-        _final("train/latent_noise_std")(s), _final("eval/latent_noise_true")(s)
+    "latent noise: estimate / true (final)": lambda s, until=None: _ratio(
+        _final("train/latent_noise_std")(s, until), _final("eval/latent_noise_true")(s, until)
     ),
 }
+
+
+def _pair(a: float | None, b: float | None) -> str | None:
+    if a is None and b is None:
+        return None
+    return " / ".join("-" if v is None else f"{v:.3f}" for v in (a, b))
 
 
 def _ratio(a: float | None, b: float | None) -> float | None:
@@ -144,7 +201,7 @@ def mechanism_table(runs: list[dict]) -> str:
     for run in runs:
         row = f"{run['task']} noise={run['noise']} {run['variant']}"
         for heading, reduce in MECHANISMS.items():
-            value = reduce(run["scalars"])
+            value = reduce(run["scalars"], run["until"])
             if value is not None:
                 rows[row][heading].append(value)
     lines = ["| run | " + " | ".join(MECHANISMS) + " |", "|---" * (len(MECHANISMS) + 1) + "|"]
@@ -154,7 +211,9 @@ def mechanism_table(runs: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _mean_std_small(values: list[float]) -> str:
+def _mean_std_small(values: list) -> str:
+    if isinstance(values[0], str):  # pre-formatted cells: one per seed
+        return "; ".join(values)
     if len(values) == 1:
         return f"{values[0]:.3f}"
     return f"{statistics.mean(values):.3f} ± {statistics.stdev(values):.3f}"
@@ -213,12 +272,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("log_dir", type=Path)
     parser.add_argument("--plots", type=Path, default=None, help="folder for learning-curve PNGs")
+    parser.add_argument("--until", type=int, default=None, help="evaluations up to this frame")
     args = parser.parse_args()
-    runs = read_runs(args.log_dir)
+    runs = read_runs(args.log_dir, args.until)
     if not runs:
         raise SystemExit(f"no runs with config.yaml and eval/return_clean.csv under {args.log_dir}")
     print("## Final clean return per variant\n")
     print(variant_table(runs))
+    print("\n## Clean return, mean of each run's last three evaluations\n")
+    print(variant_table(runs, last=3))
     print("\n## Clean return averaged over each run's evaluations\n")
     print(variant_table(runs, average=True))
     print("\n## Mechanisms (docs/recipe.md)\n")

@@ -159,6 +159,10 @@ def test_default_denoisers_train_but_stay_off_the_rl_path(tmp_path):
     # the actor and the critic read zeta's s_tilde and the observed reward
     torch.testing.assert_close(rl_batch.get(keys.LATENT), td_t.get(keys.LATENT))
     torch.testing.assert_close(rl_batch.get(("next", "reward")), rows.get(("next", "reward")))
+    # the critic's graph reaches zeta at t; the TD target's next state is the online zeta's,
+    # without a graph (no target encoder, docs/method.md §6)
+    assert rl_batch.get(keys.LATENT).requires_grad
+    assert not rl_batch.get(("next", keys.LATENT)).requires_grad
     # theta still runs (acting carries its s_hat as guidance) and both denoisers still train
     assert not torch.allclose(td_t.get(keys.STATE_DENOISED), td_t.get(keys.LATENT))
     env = build_env(agent.cfg, PENDULUM, seed=0)
@@ -205,3 +209,15 @@ def test_the_run_records_its_code_commit(tmp_path):
     text = (trainer.exp_dir / "config.yaml").read_text()
     (commit,) = re.findall(r"^code_commit: (\S+)$", text, flags=re.M)
     assert re.fullmatch(r"[0-9a-f]{40}(\+dirty)?|unknown", commit)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env", ["HopperBulletEnv-v0", "Pendulum-v1"])
+def test_paper_preset_runs_on_hopper_p_and_pendulum_p(tmp_path, env):
+    from recipes.sac_cadiff import main
+
+    summary = main(tiny(tmp_path, "cadiff", f"env.name={env}", preset="paper"))
+    assert summary["frames"] == 400
+    assert summary["train/delta_state"] == 2 and summary["train/delta_reward"] == 2
+    assert "train/grad_zeta/loss_qvalue" not in summary  # Alg. 1: the critic leaves zeta alone
+    assert summary["train/loss_bisim_state"] > 0 and summary["train/loss_bisim_reward"] > 0

@@ -42,3 +42,25 @@ def test_labels_name_non_default_form_zeta_grad_and_k0():
     cfg = make_config("pendulum", ["bisim.form=pairwise", "zeta_grad=bisim", "adm.k0=delta"])
     assert variant_label(cfg) == "cadiff[pairwise,zeta_grad=bisim,k0=delta]"
     assert variant_label(make_config("pendulum", ["variant=sac", "bisim.form=pairwise"])) == "sac"
+
+
+def test_labels_name_the_paper_method_and_denoisers_on_the_path():
+    from recipes.tables import variant_label
+
+    assert variant_label(make_config("paper")) == "cadiff[paper]"
+    on_pendulum = make_config("paper", ["env.name=Pendulum-v1", "collector.total_frames=24000"])
+    assert variant_label(on_pendulum) == "cadiff[paper]"  # the method, not the budget
+    assert variant_label(make_config("paper", ["adm.delta=5"])) == "cadiff[on-path,zeta_grad=bisim]"
+    assert variant_label(make_config("pendulum", ["adm.latent_on_path=true"])) == "cadiff[on-path]"
+    # a config written before the option existed: theta was on the path
+    old = OmegaConf.to_container(make_config("pendulum"))
+    del old["adm"]["latent_on_path"]
+    assert variant_label(OmegaConf.create(old)) == "cadiff[on-path]"
+
+
+def test_until_keeps_a_prefix_and_last_averages_the_final_evaluations(tmp_path):
+    _fake_run(tmp_path, "cadiff", 0, 2, [-900.0, -600.0, -300.0, -100.0])
+    runs = read_runs(tmp_path, until=3000)
+    assert [s for s, _ in runs[0]["curve"]] == [1000, 2000, 3000]
+    assert "-300.0 (n=1)" in variant_table(runs)
+    assert "-600.0 (n=1)" in variant_table(runs, last=3)
