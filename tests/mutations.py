@@ -296,31 +296,31 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "recipes/config.py",
         "    latent_on_path: bool = False\n",
         "    latent_on_path: bool = True\n",
-        ["tests/test_settings.py"],
+        ["tests/test_settings.py::test_default_denoisers_train_but_stay_off_the_rl_path"],
     ),
     "critic reads phi's reward off the path": (
         "cadiff_torchrl/frontend.py",
         "keys.REWARD: r_hat if self.reward_on_path else reward,",
         "keys.REWARD: r_hat,",
-        ["tests/test_settings.py"],
+        ["tests/test_settings.py::test_default_denoisers_train_but_stay_off_the_rl_path"],
     ),
     "a fixed delta is re-estimated anyway": (
         "cadiff_torchrl/frontend.py",
         "        if self.estimate_delta:\n",
         "        if True:\n",
-        ["tests/test_settings.py"],
+        ["tests/test_settings.py::test_delta_and_whitening_are_separate_options"],
     ),
     "the env's own noise is not declared to the denoisers": (
         "recipes/settings.py",
         "return math.hypot(env.obs_noise, env.own_obs_noise), math.hypot(",
         "return math.hypot(env.obs_noise, 0.0 * env.own_obs_noise), math.hypot(",
-        ["tests/test_settings.py"],
+        ["tests/test_settings.py::test_a_run_with_nothing_to_denoise_says_so_at_start"],
     ),
     "the paper preset trains zeta with the critic": (
         "recipes/config.py",
         '"zeta_grad": "bisim",  # Alg. 1',
         '"zeta_grad": "both",  # Alg. 1',
-        ["tests/test_settings.py"],
+        ["tests/test_settings.py::test_paper_preset_is_table_ii_and_algorithm_1_field_by_field"],
     ),
 }
 

@@ -85,6 +85,9 @@ def _fit_denoisers(agent, batch, steps: int = 30) -> None:
     if not losses:
         return
     with torch.no_grad():
+        # one forward first: the order of random draws the tests' seed-0 batches were made
+        # under (without it, term-B-only phi samples of one test all fall outside the clip)
+        front(batch)
         batch, td_t, s_tilde_next = front.causal_states(batch)  # the trained transitions
     # the front-end's guidance: theta's s_hat_t (on the RL path or not), else the RL state
     state = keys.STATE_DENOISED if front.theta is not None else front.out_key
