@@ -85,8 +85,8 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "zeta_grad=bisim leaves the critic on zeta": (
         "cadiff_torchrl/frontend.py",
-        'rl_state = s_hat_t if self.zeta_grad != "bisim" else s_hat_t.detach()',
-        "rl_state = s_hat_t",
+        "            rl_state = rl_state.detach()\n",
+        "            pass\n",
         ["tests/test_gradient_table.py::test_each_loss_reaches_exactly_its_table_parameters"],
     ),
     "paper bisimulation prediction detached": (
