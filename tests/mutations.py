@@ -316,6 +316,28 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "return math.hypot(env.obs_noise, 0.0 * env.own_obs_noise), math.hypot(",
         ["tests/test_settings.py::test_a_run_with_nothing_to_denoise_says_so_at_start"],
     ),
+    "the DDIM latent ratio reuses the configured sampler": (
+        "recipes/diagnostics.py",
+        's_ddim = agent.theta.denoise(s_tilde, guidance, sampler="ddim")',
+        "s_ddim = agent.theta.denoise(s_tilde, guidance)",
+        [
+            "tests/test_recipe.py::test_evaluation_diagnostics_measure_denoising_against_the_clean_copies"
+        ],
+    ),
+    "the DDIM reward ratio reuses the configured sampler": (
+        "recipes/diagnostics.py",
+        'r_ddim = agent.phi.denoise(reward, guidance, sampler="ddim")',
+        "r_ddim = agent.phi.denoise(reward, guidance)",
+        [
+            "tests/test_recipe.py::test_evaluation_diagnostics_measure_denoising_against_the_clean_copies"
+        ],
+    ),
+    "a run with nothing to denoise starts silently": (
+        "recipes/sac_cadiff.py",
+        "        for message in nothing_to_denoise(cfg):\n",
+        "        for message in nothing_to_denoise(cfg)[:0]:\n",
+        ["tests/test_settings.py::test_a_run_with_nothing_to_denoise_says_so_at_start"],
+    ),
     "the paper preset trains zeta with the critic": (
         "recipes/config.py",
         '"zeta_grad": "bisim",  # Alg. 1',

@@ -228,8 +228,9 @@ def test_evaluation_diagnostics_measure_denoising_against_the_clean_copies(tmp_p
     assert quality["latent_noise_true"] > 0 and quality["eps_mse_at_read_step"] > 0
     assert quality["latent_mse_ratio"] != pytest.approx(1.0)  # theta changes the latent
     # the same theta with the 2-step DDIM chain: another estimate, on the same episodes
-    assert quality["latent_mse_ratio_ddim"] != pytest.approx(quality["latent_mse_ratio"])
-    assert quality["reward_mse_ratio_ddim"] != pytest.approx(quality["reward_mse_ratio"])
+    # (not rounding: here they differ by 0.013 and 0.13; the same sampler twice by 1e-5)
+    assert abs(quality["latent_mse_ratio_ddim"] - quality["latent_mse_ratio"]) > 2e-3
+    assert abs(quality["reward_mse_ratio_ddim"] - quality["reward_mse_ratio"]) > 2e-3
     # an update's latent (16 steps of context from a zero state) is near acting's, not equal
     assert 0 < quality["encoder_burn_in_gap"] < 0.5
     agent.theta.set_delta(0)  # the identity: exactly the perturbed latent's error
