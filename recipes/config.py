@@ -90,7 +90,7 @@ class ADMConfig:
     sampling_steps: int = 2  # DDIM / DDPM steps on the acting/update path
     # what the RL loss reads (docs/method.md §6): theta's s_hat or the encoder's s_tilde, phi's
     # r_hat or the observed reward. Off by default: on the path they made their inputs worse
-    # (docs/recipe.md); they still train and serve the bisimulation. DMBP's raw-observation
+    # (docs/method.md §6); they still train and serve the bisimulation. DMBP's raw-observation
     # denoiser is always on the path (the variant is that denoising).
     latent_on_path: bool = False
     reward_on_path: bool = False
