@@ -245,3 +245,16 @@ def test_generate_with_an_end_step_never_evaluates_at_or_below_it():
     assert net.steps == [500, 333, 167]
     with pytest.raises(ValueError, match="end_step"):
         den.generate(g, torch.randn(3, 4), num_steps=3, end_step=501)
+
+
+def test_an_unknown_sampler_is_refused_by_name_at_build_and_per_call():
+    from cadiff_torchrl.modules.score_networks import ResidualMLPScoreNet
+
+    net = ResidualMLPScoreNet(x_dim=2, guidance_dim=0)
+    with pytest.raises(ValueError, match=r"sampler must be .* got 'euler'"):
+        AsyncDiffusionDenoiser(
+            network=net, schedule=NoiseSchedule(), guidance_keys=(), sampler="euler"
+        )
+    den = AsyncDiffusionDenoiser(network=net, schedule=NoiseSchedule(), guidance_keys=())
+    with pytest.raises(ValueError, match=r"sampler must be .* got 'euler'"):
+        den.denoise(torch.zeros(3, 2), None, sampler="euler")

@@ -27,6 +27,11 @@ __all__ = ["AsyncDiffusionDenoiser"]
 SamplerName = Literal["ddim", "ddpm", "tweedie"]
 
 
+def _check_sampler(sampler: object) -> None:
+    if sampler not in ("ddim", "ddpm", "tweedie"):
+        raise ValueError(f"sampler must be 'ddim', 'ddpm' or 'tweedie', got {sampler!r}.")
+
+
 class LinearMap(nn.Module):
     """``x -> x @ matrix.T`` with a fixed (buffer) ``(d, d)`` matrix, identity at start."""
 
@@ -132,8 +137,7 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
                 f"network.guidance_dim={network.guidance_dim} but guidance_keys={guidance_keys}; "
                 "an unconditional network needs guidance_keys=() and vice versa."
             )
-        if sampler not in ("ddim", "ddpm", "tweedie"):
-            raise ValueError(f"sampler must be 'ddim', 'ddpm' or 'tweedie', got {sampler!r}.")
+        _check_sampler(sampler)
         if isinstance(score_offset, bool) or not isinstance(score_offset, int) or score_offset < 0:
             raise ValueError(f"score_offset must be an int >= 0, got {score_offset!r}.")
         self.score_offset = score_offset
@@ -295,8 +299,7 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         """
         self.check_inputs(x, guidance)
         sampler = self.sampler if sampler is None else sampler
-        if sampler not in ("ddim", "ddpm", "tweedie"):
-            raise ValueError(f"sampler must be 'ddim', 'ddpm' or 'tweedie', got {sampler!r}.")
+        _check_sampler(sampler)
         delta, k_star = self.delta, self.start_step  # read the buffer once
         if delta == 0 and k_star == 0:
             return x  # docs/method.md §2: delta = 0 is the identity
