@@ -301,7 +301,7 @@ class Trainer:
                 collector.update_policy_weights_()  # workers act with the new parameters
                 pbar.update(data.numel())
                 pbar.set_postfix(
-                    {k.split("/")[-1]: f"{v:.3g}" for k, v in metrics.items()}, refresh=False
+                    {k.split("/", 1)[-1]: f"{v:.3g}" for k, v in metrics.items()}, refresh=False
                 )
                 if cfg.stop_after_frames and self.frames >= cfg.stop_after_frames:
                     stopped = True
