@@ -23,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import kit
 import torch
+from omegaconf import OmegaConf
 
 from recipes.sac_cadiff import Trainer, make_config
 
@@ -30,20 +31,28 @@ from recipes.sac_cadiff import Trainer, make_config
 def training_fps(variant: str, *, preset: str, warmup: int, frames: int, overrides) -> float:
     """Frames per second after the random warm-up of one run of ``variant``."""
     name, _, algo = variant.partition("@")
+    cfg = make_config(preset, [f"variant={name}", f"algo={algo or 'sac'}", *overrides])
+    return config_fps(cfg, warmup=warmup, frames=frames)
+
+
+def config_fps(cfg, *, warmup: int, frames: int) -> float:
+    """Frames per second of ``cfg``'s run after ``warmup`` random frames, over ``frames``
+    training frames (no evaluation, no checkpoint, in a temporary folder)."""
     with tempfile.TemporaryDirectory() as log_dir:
-        cfg = make_config(
-            preset,
-            [
-                f"variant={name}",
-                f"algo={algo or 'sac'}",
-                f"collector.init_random_frames={warmup}",
-                f"collector.total_frames={warmup + frames}",
-                f"eval.every_frames={10 * (warmup + frames)}",
-                "checkpoint.every_frames=0",
-                "logger.progress_bar=false",
-                f"logger.log_dir={log_dir}",
-                *overrides,
-            ],
+        cfg = OmegaConf.merge(
+            cfg,
+            OmegaConf.from_dotlist(
+                [
+                    f"collector.init_random_frames={warmup}",
+                    f"collector.total_frames={warmup + frames}",
+                    f"eval.every_frames={10 * (warmup + frames)}",
+                    "checkpoint.every_frames=0",
+                    "logger.progress_bar=false",
+                    f"logger.log_dir={log_dir}",
+                    "logger.exp_name=fps",
+                    "resume=null",
+                ]
+            ),
         )
         trainer = Trainer(cfg)
         marks: list[tuple[float, int]] = []

@@ -1,15 +1,18 @@
 """Atomic checkpoints of a run, loaded with ``weights_only=True``.
 
 Layout: ``<path>`` (a ``torch.save`` file of tensors, numbers and strings only) and, when
-the replay buffer is saved, ``<path>.buffer/`` (TorchRL's ``ReplayBuffer.dumps``:
-memory-mapped tensors plus JSON metadata, no pickle). Both are written to temporary
-names and renamed into place, so a crash never leaves a half-written checkpoint.
+the replay buffer is saved, ``<path>.buffer-<frames>-<random>/`` (TorchRL's ``ReplayBuffer.dumps``:
+memory-mapped tensors plus JSON metadata, no pickle), the folder the file names. A save
+writes a new buffer folder first, then the file under a temporary name, renamed into
+place (the commit point), then removes the folders the file does not name: a kill at any
+moment leaves the previous checkpoint or the new one, each with its own buffer.
 """
 
 from __future__ import annotations
 
 import os
 import shutil
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -39,28 +42,25 @@ class CheckpointMismatch(ValueError):
 def save(path: str | os.PathLike, state: dict[str, Any], buffer=None) -> None:
     """Write ``state`` (and the replay ``buffer``) atomically to ``path``.
 
-    The buffer folder is replaced first; ``state["buffer_len"]`` records its length so
-    that a crash between the two renames is detected at load time.
+    ``state["buffer_dir"]`` names the buffer folder (a fresh one per save, so the folder
+    of the checkpoint in place is never touched before the commit) and
+    ``state["buffer_len"]`` its length (checked at load time).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    state = {**state, "buffer_len": -1 if buffer is None else len(buffer)}
+    buffer_dir = ""
     if buffer is not None:
-        _replace_dir(path.with_name(path.name + ".buffer"), buffer.dumps)
+        prefix = f"{path.name}.buffer-{state['counters']['frames']}-"
+        folder = Path(tempfile.mkdtemp(prefix=prefix, dir=path.parent))
+        buffer.dumps(folder)
+        buffer_dir = folder.name
+    state = {**state, "buffer_len": -1 if buffer is None else len(buffer), "buffer_dir": buffer_dir}
     tmp = path.with_name(path.name + ".tmp")
     torch.save(state, tmp)
-    os.replace(tmp, path)
-
-
-def _replace_dir(final: Path, write) -> None:
-    tmp = final.with_name(final.name + ".tmp")
-    old = final.with_name(final.name + ".old")
-    shutil.rmtree(tmp, ignore_errors=True)
-    write(tmp)
-    if final.exists():
-        os.replace(final, old)
-    os.replace(tmp, final)
-    shutil.rmtree(old, ignore_errors=True)
+    os.replace(tmp, path)  # the commit point
+    for old in path.parent.glob(f"{path.name}.buffer*"):
+        if old.name != buffer_dir:  # older or unfinished folders, or one of the old layout
+            shutil.rmtree(old, ignore_errors=True)
 
 
 def read(path: str | os.PathLike) -> dict[str, Any]:
@@ -96,7 +96,7 @@ def load_buffer(path: str | os.PathLike, state: dict[str, Any], buffer) -> None:
     if state.get("buffer_len", -1) < 0:
         return
     path = Path(path)
-    buffer.loads(path.with_name(path.name + ".buffer"))
+    buffer.loads(path.parent / state.get("buffer_dir", path.name + ".buffer"))
     if len(buffer) != state["buffer_len"]:
         raise CheckpointMismatch(
             f"resume: buffer of {str(path)!r} holds {len(buffer)} transitions, the checkpoint "

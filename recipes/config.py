@@ -166,7 +166,9 @@ class Config:
     device: str = "cpu"  # "cpu" or "cuda"
     compile: bool = False  # torch.compile the update
     threads: int = 1  # torch intra-op threads (1 is fastest for these small nets on CPU)
-    resume: str | None = None  # path of a checkpoint to continue from
+    # a checkpoint to continue from, or "auto": continue the run folder's own checkpoint if
+    # there is one, skip a finished run (recipes/rundir.py)
+    resume: str | None = None
     stop_after_frames: int | None = None  # stop (with a checkpoint) at this frame count
     code_commit: str | None = None  # git commit of the code (None: read from git at start)
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -228,6 +230,23 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+#: What makes ``preset=paper`` the paper's *method*: its fields in these groups (the rest is
+#: its budget, replay capacity and evaluation schedule).
+METHOD_GROUPS = ("zeta_grad", "adm", "bisim", "optim")
+
+
+def paper_method() -> dict[str, Any]:
+    """The paper preset's method fields (what ``method=paper`` sets, at a run's own budget)."""
+    return {k: v for k, v in PRESETS["paper"].items() if k in METHOD_GROUPS}
+
+
+def methods() -> dict[str, dict[str, Any]]:
+    """``method=<name>``, one axis of a sweep (recipes/conf/experiment/): every variant with
+    our defaults, and ``paper``, the paper's CaDiff method on the run's budget."""
+    named = {name: {"variant": name} for name in typing.get_args(Variant)}
+    return {**named, "paper": {"variant": "cadiff", **paper_method()}}
+
+
 def _literal_values(hint) -> tuple | None:
     """The allowed values of a ``Literal[...]`` hint (``None`` last for ``... | None``), or
     None when ``hint`` is not one (``int | Literal["auto"]`` is not)."""
@@ -280,11 +299,14 @@ def choices(cls: type = Config, prefix: str = "") -> dict[str, tuple]:
 
 
 def register_configs() -> None:
-    """Registers ``Config`` as hydra's primary ``config`` and the ``preset`` group."""
+    """Registers ``Config`` as hydra's primary ``config``, the ``preset`` and the ``method``
+    groups."""
     cs = ConfigStore.instance()
     cs.store(name="config", node=_schema(Config))
     for name, overrides in PRESETS.items():
         cs.store(group="preset", name=name, node=overrides, package="_global_")
+    for name, overrides in methods().items():
+        cs.store(group="method", name=name, node=overrides, package="_global_")
 
 
 def _is_int(value) -> bool:

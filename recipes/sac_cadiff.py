@@ -34,7 +34,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
 from cadiff_torchrl import keys
-from recipes import checkpoint
+from recipes import checkpoint, rundir
 from recipes.agent import Agent
 from recipes.algos import algo_setting
 from recipes.builders import (
@@ -44,7 +44,6 @@ from recipes.builders import (
     build_logger,
     build_optimizer,
     build_replay_buffer,
-    default_exp_name,
     derive_seed,
     env_factory,
     fit_env_stats,
@@ -53,16 +52,19 @@ from recipes.builders import (
     seed_everything,
     storable,
 )
-from recipes.config import PRESETS, register_configs, structured, validate
+from recipes.config import PRESETS, methods, register_configs, structured, validate
 from recipes.diagnostics import denoising_quality, zeta_gradients
 from recipes.settings import nothing_to_denoise
 
 
-def make_config(preset: str = "default", overrides: list[str] | None = None) -> DictConfig:
-    """The config ``python recipes/sac_cadiff.py preset=<preset> <overrides>`` would get."""
-    cfg = structured()
-    cfg = OmegaConf.merge(cfg, PRESETS[preset], OmegaConf.from_dotlist(overrides or []))
-    return cfg
+def make_config(
+    preset: str = "default", overrides: list[str] | None = None, method: str | None = None
+) -> DictConfig:
+    """The config ``python recipes/sac_cadiff.py preset=<preset> [+method=<method>]
+    <overrides>`` would get."""
+    chosen = methods()[method] if method is not None else {}
+    dotlist = OmegaConf.from_dotlist(overrides or [])
+    return OmegaConf.merge(structured(), PRESETS[preset], chosen, dotlist)
 
 
 def code_commit() -> str:
@@ -97,10 +99,13 @@ class Trainer:
         self.cfg = cfg
         seed_everything(cfg.seed)
         torch.set_num_threads(cfg.threads)
-        exp_name = cfg.logger.exp_name or default_exp_name(cfg)
-        self.exp_dir = Path(cfg.logger.log_dir) / exp_name
-        self.ckpt_path = self.exp_dir / "checkpoint.pt"
-        resume_state = checkpoint.read(cfg.resume) if cfg.resume else None
+        self.exp_dir = rundir.path(cfg)
+        self.ckpt_path = self.exp_dir / rundir.CHECKPOINT
+        resume_from = cfg.resume
+        if cfg.resume == "auto":
+            rundir.check_same_run(self.exp_dir, cfg)
+            resume_from = self.ckpt_path if self.ckpt_path.is_file() else None
+        resume_state = checkpoint.read(resume_from) if resume_from else None
         if resume_state is not None:
             self.stats = EnvStats(**resume_state["env_stats"])
         else:
@@ -132,10 +137,12 @@ class Trainer:
         self.update_credit = 0.0
         self.last_eval_frame = 0
         if resume_state is not None:
-            checkpoint.verify(cfg.resume, resume_state, self.identity)
-            checkpoint.load_buffer(cfg.resume, resume_state, self.buffer)
+            checkpoint.verify(resume_from, resume_state, self.identity)
+            checkpoint.load_buffer(resume_from, resume_state, self.buffer)
             self._restore(resume_state)
-        self.logger = build_logger(cfg, exp_name, str(Path(cfg.logger.log_dir)))
+        if resume_from or cfg.resume == "auto":  # rows past the checkpoint are replayed
+            rundir.truncate_scalars(self.exp_dir, self.frames)
+        self.logger = build_logger(cfg, self.exp_dir.name, str(self.exp_dir.parent))
         self.exp_dir.mkdir(parents=True, exist_ok=True)
         OmegaConf.save(cfg, self.exp_dir / "config.yaml")  # read by recipes/tables.py
 
@@ -275,6 +282,8 @@ class Trainer:
             "fps": (self.frames - start_frames) / max(elapsed, 1e-9),
             **metrics,
         }
+        if self.frames >= cfg.collector.total_frames:
+            rundir.write_summary(self.exp_dir, summary)  # resume=auto skips the run from now on
         print(
             "summary: "
             + ", ".join(
@@ -344,7 +353,21 @@ class Trainer:
 
 
 def main(cfg: DictConfig) -> dict[str, float]:
-    """Train one run of ``cfg``; returns the final summary (frames, updates, fps, last metrics)."""
+    """Train one run of ``cfg``; returns the final summary (frames, updates, fps, last metrics).
+
+    With ``resume=auto``, a run whose folder holds a finished run of the same config is
+    skipped (its summary is returned) and an unfinished one continues (recipes/rundir.py).
+    """
+    if cfg.resume == "auto":
+        validate(cfg)
+        if cfg.code_commit is None:
+            cfg.code_commit = code_commit()
+        folder = rundir.path(cfg)
+        rundir.check_same_run(folder, cfg)
+        done = rundir.finished_summary(folder, cfg.collector.total_frames)
+        if done is not None:
+            print(f"resume=auto: {folder} finished at {done['frames']} frames: skipped")
+            return done
     trainer = Trainer(cfg)
     return trainer.run()
 
@@ -352,7 +375,7 @@ def main(cfg: DictConfig) -> dict[str, float]:
 register_configs()
 
 
-@hydra.main(version_base=None, config_name="config")
+@hydra.main(version_base=None, config_path="conf", config_name="config")
 def _cli(cfg: DictConfig) -> None:
     main(cfg)
 

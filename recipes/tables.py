@@ -56,13 +56,11 @@ def read_runs(root: Path, until: int | None = None) -> list[dict]:
 
 
 def _is_paper_method(cfg) -> bool:
-    """Whether ``cfg`` runs the method of ``preset=paper`` (its adm, bisim, optim and
-    zeta_grad fields; the budget and the task may differ)."""
-    from recipes.config import PRESETS
+    """Whether ``cfg`` runs the method of ``preset=paper`` (``method=paper``: its adm, bisim,
+    optim and zeta_grad fields; the budget and the task may differ)."""
+    from recipes.config import paper_method
 
-    paper = PRESETS["paper"]
-    method = {k: v for k, v in paper.items() if k in ("zeta_grad", "adm", "bisim", "optim")}
-    flat = OmegaConf.to_container(OmegaConf.create(method))
+    flat = OmegaConf.to_container(OmegaConf.create(paper_method()))
     assert isinstance(flat, dict)
     for group, values in flat.items():
         fields = values if isinstance(values, dict) else {None: values}

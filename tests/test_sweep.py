@@ -1,0 +1,115 @@
+"""Sweeps: the ``method`` group and the campaign's experiment config, composed by hydra as the
+command line does; a ``submitit_local`` multirun of two tiny runs (slow)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+from omegaconf import OmegaConf
+
+from recipes.config import METHOD_GROUPS, PRESETS, register_configs
+from recipes.sac_cadiff import make_config
+from recipes.tables import variant_label
+
+ROOT = Path(__file__).resolve().parents[1]
+CONF = ROOT / "recipes" / "conf"
+
+
+def hydra_config(overrides: list[str]):
+    register_configs()
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(str(CONF), version_base=None):
+        cfg = compose("config", overrides=overrides, return_hydra_config=False)
+    GlobalHydra.instance().clear()
+    return cfg
+
+
+def plain(cfg) -> dict:
+    """The config's fields (hydra drops the ``defaults`` list from a composed config)."""
+    fields = OmegaConf.to_container(cfg, resolve=False)
+    assert isinstance(fields, dict)
+    fields.pop("defaults", None)
+    return fields
+
+
+@pytest.mark.parametrize("method", ["sac", "cadiff", "paper"])
+def test_method_composes_as_make_config_builds_it(method):
+    overrides = ["collector.total_frames=50000", "seed=2"]
+    composed = hydra_config([f"+method={method}", *overrides])
+    built = make_config("default", overrides, method=method)
+    assert plain(composed) == plain(built)
+
+
+def test_method_paper_is_the_paper_preset_method_at_the_run_budget():
+    cfg = make_config("default", ["collector.total_frames=50000"], method="paper")
+    paper = make_config("paper")
+    for group in METHOD_GROUPS:
+        assert OmegaConf.select(cfg, group) == OmegaConf.select(paper, group), group
+    assert cfg.collector.total_frames == 50_000
+    assert cfg.eval == make_config("default").eval  # the default schedule, not the paper's
+    assert variant_label(cfg) == "cadiff[paper]"
+    assert set(PRESETS["paper"]) - set(METHOD_GROUPS) == {
+        "collector",
+        "buffer",
+        "eval",
+        "checkpoint",
+    }
+
+
+def test_campaign_tier1_composes_the_same_schedule_for_every_method():
+    grid = OmegaConf.load(CONF / "experiment" / "campaign_tier1.yaml").hydra.sweeper.params
+    methods = grid["+method"].split(",")
+    assert methods[-1] == "paper"  # the slowest last
+    schedules = set()
+    for method in methods:
+        cfg = hydra_config(["+experiment=campaign_tier1", f"+method={method}"])
+        assert cfg.resume == "auto"
+        assert (cfg.env.pomdp, cfg.env.obs_noise, cfg.env.reward_noise) == ("P", 0.5, 0.5)
+        schedules.add(
+            OmegaConf.to_yaml(
+                OmegaConf.masked_copy(cfg, ["collector", "eval", "checkpoint", "buffer"])
+            )
+        )
+    assert len(schedules) == 1, schedules
+    assert OmegaConf.create(schedules.pop()).collector.total_frames == 50_000
+
+
+@pytest.mark.slow
+def test_submitit_local_multirun_of_two_tiny_runs_resumes_on_relaunch(tmp_path):
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
+    command = [
+        sys.executable,
+        str(ROOT / "recipes" / "sac_cadiff.py"),
+        "-m",
+        "hydra/launcher=submitit_local",
+        f"hydra.sweep.dir={tmp_path / 'sweep'}",
+        "hydra.launcher.timeout_min=10",
+        "preset=pendulum",
+        "variant=sac,sac_encoder",
+        "resume=auto",
+        "collector.total_frames=400",
+        "collector.init_random_frames=200",
+        "collector.frames_per_batch=100",
+        "buffer.batch_size=32",
+        "eval.every_frames=200",
+        "eval.episodes=1",
+        "eval.max_steps=30",
+        "checkpoint.every_frames=200",
+        "env.norm_frames=100",
+        "logger.progress_bar=false",
+        f"logger.log_dir={tmp_path / 'runs'}",
+        "network.hidden=32",
+    ]
+    first = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, timeout=900)
+    assert first.returncode == 0, first.stderr[-3000:]
+    summaries = sorted((tmp_path / "runs").glob("*/summary.json"))
+    assert [p.parent.name.split("_Pendulum")[0] for p in summaries] == ["sac", "sac_encoder"]
+    again = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, timeout=900)
+    assert again.returncode == 0, again.stderr[-3000:]
+    logs = "".join(p.read_text() for p in (tmp_path / "sweep").rglob("*_log.out"))
+    assert logs.count("finished at 400 frames: skipped") == 2
