@@ -100,10 +100,11 @@ def truncate_scalars(folder: Path, frames: int) -> None:
 
 
 def _step(line: str, frames: int) -> bool:
-    """Whether ``line`` is a whole ``step,value`` row at a step <= ``frames``."""
+    """Whether ``line`` is a ``step,value`` row at a step <= ``frames`` (a row a kill cut
+    short is always past the checkpoint: each row is flushed before the next checkpoint)."""
     step, _, value = line.rstrip("\n").partition(",")
     try:
         float(value)
-        return line.endswith("\n") and int(float(step)) <= frames
+        return int(float(step)) <= frames
     except ValueError:
         return False

@@ -43,6 +43,8 @@ def read_runs(root: Path, until: int | None = None) -> list[dict]:
             runs.append(
                 {
                     "task": f"{cfg.env.name}-{cfg.env.pomdp or 'full'}",
+                    "env": cfg.env.name,
+                    "pomdp": cfg.env.pomdp,
                     "noise": float(cfg.env.obs_noise),
                     "variant": variant_label(cfg),
                     "delta": cfg.adm.delta,
@@ -130,6 +132,86 @@ def variant_table(runs: list[dict], *, average: bool = False, last: int = 1) -> 
     return _table(rows, sorted(rows), variants, "task")
 
 
+#: pomdp-baselines (Ni et al. 2022, ``scripts/constants.py``), the same PyBullet tasks, clean
+#: returns: a random policy, SAC on the full observation and Markovian SAC on -P / -V, each
+#: after 1.5M environment steps. Random and full-observation SAC do not depend on the mask.
+POMDP_BASELINES = {
+    "HopperBulletEnv-v0": {"random": 19.9634, "full": 2434.0, "P": 477.911, "V": 228.366},
+    "Walker2DBulletEnv-v0": {"random": 16.5319, "full": 2225.0, "P": 471.815, "V": 214.45},
+    "AntBulletEnv-v0": {"random": 372.6779, "full": 3394.0, "P": 1132.946, "V": 645.05},
+}
+
+#: The paper's Table III: CaDiff's return after 600k iterations at each noise scale's best
+#: delta, ``(env, pomdp, noise) -> (delta, return)``, as printed (it does not say whether
+#: the evaluation return is the clean one).
+PAPER_TABLE_III = {
+    ("AntBulletEnv-v0", "P", 0.1): (1, 790.8),
+    ("AntBulletEnv-v0", "V", 0.1): (1, 573.8),
+    ("HopperBulletEnv-v0", "P", 0.1): (1, 214),
+    ("HopperBulletEnv-v0", "V", 0.1): (1, 183),
+    ("Walker2DBulletEnv-v0", "P", 0.1): (1, 285.1),
+    ("Walker2DBulletEnv-v0", "V", 0.1): (1, 65.44),
+    ("AntBulletEnv-v0", "P", 0.5): (2, 789.3),
+    ("AntBulletEnv-v0", "V", 0.5): (2, 615.4),
+    ("HopperBulletEnv-v0", "P", 0.5): (2, 24.18),
+    ("HopperBulletEnv-v0", "V", 0.5): (2, 50.17),
+    ("Walker2DBulletEnv-v0", "P", 0.5): (2, 34.01),
+    ("Walker2DBulletEnv-v0", "V", 0.5): (2, 65.24),
+    ("AntBulletEnv-v0", "P", 1.0): (3, 648.3),
+    ("AntBulletEnv-v0", "V", 1.0): (1, 538.2),
+    ("HopperBulletEnv-v0", "P", 1.0): (2, 26.2),
+    ("HopperBulletEnv-v0", "V", 1.0): (3, 48.96),
+    ("Walker2DBulletEnv-v0", "P", 1.0): (2, 35.8),
+    ("Walker2DBulletEnv-v0", "V", 1.0): (3, 62.26),
+}
+
+
+def normalised(value: float, env: str) -> float:
+    """(R - random) / (full-observation SAC - random), pomdp-baselines' lines."""
+    lines = POMDP_BASELINES[env]
+    return (value - lines["random"]) / (lines["full"] - lines["random"])
+
+
+def reference_tables(runs: list[dict]) -> str:
+    """Per (task, noise) on a task with reference lines: each variant's final clean return and
+    its mean over evaluations (mean ± std over seeds, at the frames every run of the task
+    reached), the normalised final return, then the paper's and pomdp-baselines' lines."""
+    groups: dict = defaultdict(list)
+    for run in runs:
+        if run["env"] in POMDP_BASELINES:
+            groups[(run["env"], run["pomdp"], run["noise"])].append(run)
+    sections = []
+    for (env, pomdp, noise), group in sorted(groups.items()):
+        frames = min(run["curve"][-1][0] for run in group)
+        by_variant: dict = defaultdict(lambda: ([], []))
+        for run in group:
+            curve = [v for step, v in run["curve"] if step <= frames]
+            by_variant[run["variant"]][0].append(curve[-1])
+            by_variant[run["variant"]][1].append(statistics.mean(curve))
+        lines = [
+            f"### {env}-{pomdp}, noise {noise}: {frames:,} frames, clean return\n",
+            "| variant | final | mean over evaluations | normalised final |",
+            "|---|---|---|---|",
+        ]
+        for variant, (finals, means) in sorted(by_variant.items()):
+            score = normalised(statistics.mean(finals), env)
+            lines.append(f"| {variant} | {_mean_std(finals)} | {_mean_std(means)} | {score:.3f} |")
+        base = POMDP_BASELINES[env]
+        refs = []
+        if (env, pomdp, noise) in PAPER_TABLE_III:
+            delta, value = PAPER_TABLE_III[(env, pomdp, noise)]
+            refs.append((f"paper's CaDiff (Table III: 600k iterations, delta={delta})", value))
+        refs += [
+            ("random policy (pomdp-baselines)", base["random"]),
+            (f"Markovian SAC on -{pomdp} (pomdp-baselines, clean, 1.5M steps)", base[pomdp]),
+            ("full-observation SAC (pomdp-baselines, clean, 1.5M steps)", base["full"]),
+        ]
+        for name, value in refs:
+            lines.append(f"| {name} | {value:g} | | {normalised(value, env):.3f} |")
+        sections.append("\n".join(lines))
+    return "\n\n".join(sections)
+
+
 #: Mechanism columns: (heading, how a run's logged scalars reduce to one number).
 def _final(name: str):
     return lambda s, until=None: _last(_read_scalar(s / f"{name}.csv", until))
@@ -193,11 +275,13 @@ def _ratio(a: float | None, b: float | None) -> float | None:
     return a / b if a is not None and b else None
 
 
-def mechanism_table(runs: list[dict]) -> str:
-    """Per (task, noise, variant): each mechanism diagnostic, mean ± std over seeds."""
+def mechanism_table(runs: list[dict], *, per_run: bool = False) -> str:
+    """Per (task, noise, variant): each mechanism diagnostic, mean ± std over seeds (with
+    ``per_run``, one row per run)."""
     rows: dict = defaultdict(lambda: defaultdict(list))
     for run in runs:
         row = f"{run['task']} noise={run['noise']} {run['variant']}"
+        row += f" seed={run['seed']}" if per_run else ""
         for heading, reduce in MECHANISMS.items():
             value = reduce(run["scalars"], run["until"])
             if value is not None:
@@ -237,8 +321,8 @@ def plot_curves(runs: list[dict], out_dir: Path) -> list[Path]:
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
-    except ImportError as err:  # optional: pip install -e ".[recipes]"
-        raise SystemExit("--plots needs matplotlib: pip install matplotlib") from err
+    except ImportError as err:  # optional extra
+        raise SystemExit('--plots needs matplotlib: pip install -e ".[plots]"') from err
     groups: dict = defaultdict(lambda: defaultdict(list))
     for run in runs:
         groups[(run["task"], run["noise"])][run["variant"]].append(dict(run["curve"]))
@@ -271,10 +355,15 @@ def main() -> None:
     parser.add_argument("log_dir", type=Path)
     parser.add_argument("--plots", type=Path, default=None, help="folder for learning-curve PNGs")
     parser.add_argument("--until", type=int, default=None, help="evaluations up to this frame")
+    parser.add_argument("--per-run", action="store_true", help="mechanism table per run too")
     args = parser.parse_args()
     runs = read_runs(args.log_dir, args.until)
     if not runs:
         raise SystemExit(f"no runs with config.yaml and eval/return_clean.csv under {args.log_dir}")
+    references = reference_tables(runs)
+    if references:
+        print("## Per task, beside the paper's and pomdp-baselines' lines\n")
+        print(references + "\n")
     print("## Final clean return per variant\n")
     print(variant_table(runs))
     print("\n## Clean return, mean of each run's last three evaluations\n")
@@ -283,6 +372,9 @@ def main() -> None:
     print(variant_table(runs, average=True))
     print("\n## Mechanisms (docs/recipe.md)\n")
     print(mechanism_table(runs))
+    if args.per_run:
+        print("\n## Mechanisms per run\n")
+        print(mechanism_table(runs, per_run=True))
     print("\n## CaDiff: noise scale x delta (paper Table III)\n")
     print(delta_table(runs))
     if args.plots is not None:

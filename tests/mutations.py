@@ -344,6 +344,49 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         '"zeta_grad": "both",  # Alg. 1',
         ["tests/test_settings.py::test_paper_preset_is_table_ii_and_algorithm_1_field_by_field"],
     ),
+    # issue 21: resume=auto and the method group
+    "a continued run keeps the lost segment's rows": (
+        "recipes/rundir.py",
+        "        if len(kept) != len(lines):",
+        "        if False:",
+        ["tests/test_resume_auto.py::test_auto_continues_a_stopped_run_and_skips_a_finished_one"],
+    ),
+    "resume=auto continues a run of another config": (
+        "recipes/rundir.py",
+        "    if diffs:\n        raise CheckpointMismatch(",
+        "    if False:\n        raise CheckpointMismatch(",
+        [
+            "tests/test_resume_auto.py::test_auto_refuses_a_folder_of_another_config_naming_the_field"
+        ],
+    ),
+    "a finished run is built and run again": (
+        "recipes/rundir.py",
+        'return summary if summary.get("frames", 0) >= total_frames else None',
+        "return None",
+        ["tests/test_resume_auto.py::test_auto_continues_a_stopped_run_and_skips_a_finished_one"],
+    ),
+    "a save overwrites the buffer folder of the checkpoint in place": (
+        "recipes/checkpoint.py",
+        "folder = Path(tempfile.mkdtemp(prefix=prefix, dir=path.parent))",
+        'folder = path.parent / f"{path.name}.buffer"\n'
+        "        shutil.rmtree(folder, ignore_errors=True)",
+        [
+            "tests/test_resume_auto.py::"
+            "test_a_save_killed_before_its_commit_leaves_the_previous_checkpoint"
+        ],
+    ),
+    "method=paper is our method": (
+        "recipes/config.py",
+        'return {**named, "paper": {"variant": "cadiff", **paper_method()}}',
+        'return {**named, "paper": {"variant": "cadiff"}}',
+        ["tests/test_sweep.py"],
+    ),
+    "the reference tables compare at each run's own last frame": (
+        "recipes/tables.py",
+        'curve = [v for step, v in run["curve"] if step <= frames]',
+        'curve = [v for step, v in run["curve"]]',
+        ["tests/test_tables.py"],
+    ),
 }
 
 

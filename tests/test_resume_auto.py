@@ -34,7 +34,7 @@ def test_auto_continues_a_stopped_run_and_skips_a_finished_one(tmp_path):
     (folder,) = (tmp_path / "b").iterdir()
     # rows a killed segment logged past the checkpoint, the last one cut short by the kill
     with (folder / "scalars" / "eval" / "return_clean.csv").open("a") as f:
-        f.write("300,-1.5\n4")
+        f.write("300,-1.5\n4")  # (the last row: cut after its first digit)
     resumed = main(tiny(tmp_path / "b", "sac", "resume=auto"))
     assert resumed["frames"] == 400
     assert {k: v for k, v in resumed.items() if k != "fps"} == {

@@ -64,3 +64,32 @@ def test_until_keeps_a_prefix_and_last_averages_the_final_evaluations(tmp_path):
     assert [s for s, _ in runs[0]["curve"]] == [1000, 2000, 3000]
     assert "-300.0 (n=1)" in variant_table(runs)
     assert "-600.0 (n=1)" in variant_table(runs, last=3)
+
+
+def _fake_task_run(root, variant, seed, env, returns, every=5000):
+    name = f"{variant}_{env}_{seed}"
+    cfg = make_config("default", [f"variant={variant}", f"seed={seed}", f"env.name={env}"])
+    logger = CSVLogger(exp_name=name, log_dir=str(root))
+    for step, value in enumerate(returns, start=1):
+        logger.log_scalar("eval/return_clean", value, step=every * step)
+    OmegaConf.save(cfg, root / name / "config.yaml")
+
+
+def test_reference_tables_compare_at_equal_frames_beside_the_published_lines(tmp_path):
+    from recipes.tables import normalised, reference_tables
+
+    hopper = "HopperBulletEnv-v0"
+    _fake_task_run(tmp_path, "sac", 0, hopper, [20.0, 40.0, 60.0])
+    _fake_task_run(tmp_path, "sac", 1, hopper, [30.0, 50.0])  # a run that stopped earlier
+    _fake_task_run(tmp_path, "cadiff", 0, hopper, [10.0, 100.0, 500.0])
+    _fake_task_run(tmp_path, "sac", 0, "Pendulum-v1", [-900.0])  # no reference lines: left out
+    table = reference_tables(read_runs(tmp_path))
+    assert table.startswith("### HopperBulletEnv-v0-P, noise 0.5: 10,000 frames")
+    assert "Pendulum" not in table
+    # at 10k frames: sac finals 40 and 50, means 30 and 40; cadiff 100 and 55
+    assert "| sac | 45.0 ± 7.1 (n=2) | 35.0 ± 7.1 (n=2) | 0.010 |" in table
+    assert "| cadiff | 100.0 (n=1) | 55.0 (n=1) |" in table
+    assert "| paper's CaDiff (Table III: 600k iterations, delta=2) | 24.18 |" in table
+    assert "| Markovian SAC on -P (pomdp-baselines, clean, 1.5M steps) | 477.911 |" in table
+    assert normalised(19.9634, hopper) == 0.0 and normalised(2434.0, hopper) == 1.0
+    assert "| full-observation SAC (pomdp-baselines, clean, 1.5M steps) | 2434 | | 1.000 |" in table
