@@ -344,6 +344,24 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         '"zeta_grad": "both",  # Alg. 1',
         ["tests/test_settings.py::test_paper_preset_is_table_ii_and_algorithm_1_field_by_field"],
     ),
+    "the target networks never move": (
+        "recipes/sac_cadiff.py",
+        "            agent.target_updater.step()",
+        "            pass",
+        ["tests/test_recipe.py::test_an_update_moves_the_target_critic_by_tau_toward_the_critic"],
+    ),
+    "term B beside term A drops its c_k weight": (
+        "cadiff_torchrl/objectives/adm.py",
+        "term_b = (cb * pred[n:] - eps_b).pow(2).mean()",
+        "term_b = (pred[n:] - eps_b).pow(2).mean()",
+        ["tests/test_adm_loss.py::test_term_b_weighs_the_prediction_by_c_k_in_both_branches"],
+    ),
+    "a buffer transform's explicit next key is transformed twice": (
+        "cadiff_torchrl/envs/transforms.py",
+        "            if unravel_key(where) not in found:",
+        "            if True:",
+        ["tests/test_transforms.py -k explicit_next_keys"],
+    ),
     # issue 21: resume=auto and the method group
     "a continued run keeps the lost segment's rows": (
         "recipes/rundir.py",

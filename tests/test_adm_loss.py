@@ -145,6 +145,21 @@ def test_term_b_prediction_weight_is_in_unit_interval_and_vanishes_near_delta():
     assert expected < 0.25  # the unweighted eps-target eps'/c would be > 4x unit noise
 
 
+def test_term_b_weighs_the_prediction_by_c_k_in_both_branches():
+    # a network that predicts a constant 20: term B = E[(20 c_k - eps)^2] = 400 E[c_k^2] + 1,
+    # whether term A is computed beside it (one batched call) or not; unweighted, 401
+    den = _denoiser(delta=10)
+    den.network.register_forward_hook(lambda m, i, o: torch.full_like(o, 20.0))
+    gen = torch.Generator().manual_seed(0)
+    _, _, c, _ = ADMLoss(den, generator=gen)._term_b_inputs(torch.randn(200_000, 4), 10)
+    expected = 400 * float(c.pow(2).mean()) + 1
+    assert expected < 401 - 5
+    for weight in (1.0, 0.0):
+        loss = ADMLoss(den, term_a_weight=weight, generator=torch.Generator().manual_seed(1))
+        term_b = float(loss(_td(8192))["adm_term_b"])
+        assert abs(term_b - expected) < 1.5, (weight, term_b, expected)
+
+
 def test_term_a_weight_scales_term_a_and_zero_drops_its_network_calls():
     calls = []
     den = _denoiser()

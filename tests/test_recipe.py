@@ -184,6 +184,20 @@ def test_auto_delta_uses_the_noise_std_in_normalised_units(tmp_path):
     assert agent.theta.delta != NoiseSchedule().delta_for_std(0.5)
 
 
+@pytest.mark.parametrize("variant", ["sac", "cadiff"])
+def test_an_update_moves_the_target_critic_by_tau_toward_the_critic(tmp_path, variant):
+    trainer = Trainer(tiny(tmp_path, variant))
+    _, batch = agent_and_batch(variant, tmp_path)
+    trainer.buffer.extend(batch)
+    loss, tau = trainer.agent.rl_loss, trainer.cfg.optim.tau
+    before = loss.target_qvalue_network_params.clone()
+    trainer.update()
+    expected = before.apply(lambda t, o: (1 - tau) * t + tau * o, loss.qvalue_network_params)
+    for key, value in loss.target_qvalue_network_params.items(True, True):
+        torch.testing.assert_close(value, expected[key])
+    assert not (loss.target_qvalue_network_params == before).all()
+
+
 def test_training_stops_on_a_non_finite_loss_or_batch(tmp_path):
     trainer = Trainer(tiny(tmp_path, "sac"))
     _, batch = agent_and_batch("sac", tmp_path)

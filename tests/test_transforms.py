@@ -101,6 +101,28 @@ def test_transforms_work_in_replay_buffer():
     assert sample["observation"].abs().max() <= 0.5
 
 
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda keys: ObservationMask((2, 0), in_keys=keys),
+        lambda keys: GaussianNoise(0.5, in_keys=keys, generator=torch.Generator().manual_seed(0)),
+        lambda keys: ObservationDropout(
+            0.5, in_keys=keys, generator=torch.Generator().manual_seed(0)
+        ),
+    ],
+    ids=["mask", "noise", "dropout"],
+)
+def test_buffer_transform_with_explicit_next_keys_transforms_each_entry_once(make):
+    # TorchRL users list a buffer transform's keys as ("observation", ("next", "observation"))
+    data = TensorDict(
+        {"observation": torch.randn(8, 3), ("next", "observation"): torch.randn(8, 3)}, [8]
+    )
+    explicit = make(["observation", ("next", "observation")])(data.clone())
+    implicit = make(["observation"])(data.clone())  # the root key: both places
+    assert (explicit == implicit).all()
+    assert explicit["next", "observation"].shape == implicit["observation"].shape
+
+
 def test_reset_observation_is_perturbed():
     env = _env(PENDULUM, Compose(CleanCopy(), GaussianNoise(0.1)))
     td = env.reset()

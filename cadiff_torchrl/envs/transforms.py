@@ -72,11 +72,25 @@ def stored_keys(td: TensorDictBase, key: NestedKey, owner: str) -> list[NestedKe
     return found
 
 
+def stored_locations(
+    td: TensorDictBase, in_keys: Sequence[NestedKey], owner: str
+) -> list[NestedKey]:
+    """Each entry ``in_keys`` name in stored data, once: ``"observation"`` at the root and
+    under ``"next"``, and an explicit ``("next", "observation")`` (the way TorchRL users list
+    a replay-buffer transform's keys) only where it is, not twice."""
+    found: list[NestedKey] = []
+    for key in in_keys:
+        for where in stored_keys(td, key, owner):
+            if unravel_key(where) not in found:
+                found.append(unravel_key(where))
+    return found
+
+
 def apply_to_stored(transform: Transform, td: TensorDictBase) -> TensorDictBase:
-    """``transform._apply_transform`` on each of its in_keys at the root and under "next"."""
-    for key in transform.in_keys:
-        for where in stored_keys(td, key, type(transform).__name__):
-            td.set(where, transform._apply_transform(td.get(where)))
+    """``transform._apply_transform`` on each of its in_keys at the root and under "next"
+    (each stored entry once)."""
+    for where in stored_locations(td, transform.in_keys, type(transform).__name__):
+        td.set(where, transform._apply_transform(td.get(where)))
     return td
 
 
@@ -513,12 +527,16 @@ class ObservationDropout(RandomTransformMixin, Transform):
         return next_tensordict
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        for key in self.in_keys:
-            stored_keys(tensordict, key, "ObservationDropout")  # present somewhere, or raise
-        self._call(tensordict)
-        nested = tensordict.get("next", default=None)
-        if isinstance(nested, TensorDictBase):
-            self._call(nested)
+        """On stored data: each in_key at the root and under ``"next"`` (each entry once),
+        the keep-mask beside it."""
+        for where in stored_locations(tensordict, self.in_keys, "ObservationDropout"):
+            dropped, kept = self._drop(tensordict.get(where))
+            tensordict.set(where, dropped)
+            if self.mask_key is not None:
+                nested = isinstance(where, tuple) and where[0] == "next"
+                tensordict.set(
+                    unravel_key(("next", self.mask_key)) if nested else self.mask_key, kept
+                )
         return tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase):
