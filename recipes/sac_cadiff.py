@@ -52,7 +52,8 @@ from recipes.builders import (
     seed_everything,
     storable,
 )
-from recipes.config import PRESETS, methods, register_configs, structured, validate
+from recipes.checks import validate
+from recipes.config import PRESETS, methods, register_configs, structured
 from recipes.diagnostics import denoising_quality, zeta_gradients
 from recipes.settings import nothing_to_denoise
 

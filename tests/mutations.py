@@ -3,15 +3,18 @@
     python tests/mutations.py            # every mutation (a few minutes)
     python tests/mutations.py whitening  # the ones whose name contains "whitening"
 
-Each mutation replaces one source snippet, runs the tests that should catch it, and
-restores the file. A mutation that leaves its tests green is a gap in the suite: the
+Each mutation replaces one source snippet in a temporary copy of the repository and runs
+there the tests that should catch it: the working tree is never changed, so editing while
+it runs is safe. A mutation that leaves its tests green is a gap in the suite: the
 script lists those and exits 1. (Not collected by pytest: the name has no ``test_``.)
 """
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -408,23 +411,33 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
 }
 
 
+#: what a mutation's copy of the repository leaves out (environments, caches, run folders)
+NOT_COPIED = shutil.ignore_patterns(
+    ".git", ".venv", "venv", "__pycache__", "*.egg-info", ".*_cache", "runs", "outputs", "multirun"
+)
+
+
 def run(name: str, path: str, old: str, new: str, tests: list[str]) -> bool:
-    """Apply one mutation; True when a test failed (the mutation was caught). A pytest run
-    that could not collect or run (exit code >= 2) stops the script: it would hide a gap."""
-    file = ROOT / path
-    source = file.read_text()
+    """Apply one mutation to a temporary copy of the repository and run its tests there;
+    True when a test failed (the mutation was caught). The working tree is never touched.
+    A pytest run that could not collect or run (exit code >= 2) stops the script: it would
+    hide a gap."""
+    source = (ROOT / path).read_text()
     if source.count(old) != 1:
         raise SystemExit(f"{name}: snippet not found exactly once in {path}")
-    file.write_text(source.replace(old, new))
-    try:
-        # slow (learning) tests included: some mechanisms only show in what is learned
+    with tempfile.TemporaryDirectory(prefix="mutation_") as tmp:
+        copy = Path(tmp) / ROOT.name
+        shutil.copytree(ROOT, copy, ignore=NOT_COPIED)
+        (copy / path).write_text(source.replace(old, new))
+        # default tests only: each mechanism is guarded by the suite CI runs
         # a selector may carry its own pytest options ("tests/x.py -k name")
         selectors = [arg for selector in tests for arg in selector.split()]
-        cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-m", "slow or not slow", *selectors]
-        result = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
-    finally:
-        file.write_text(source)
-    if result.returncode not in (0, 1):  # 2+: collection error, usage error, no tests
+        cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-m", "not slow", *selectors]
+        # the copy's packages come first (the tests' conftest puts the copy on sys.path)
+        result = subprocess.run(cmd, cwd=copy, capture_output=True, text=True)
+    if result.returncode == 5:  # the selectors name slow tests only: no default test guards it
+        return False
+    if result.returncode not in (0, 1):  # 2+: collection error, usage error
         raise SystemExit(f"{name}: pytest exited {result.returncode}\n{result.stdout[-2000:]}")
     return result.returncode == 1  # a test failed
 

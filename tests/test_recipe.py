@@ -12,7 +12,7 @@ from recipe_helpers import PENDULUM, VARIANTS, agent_and_batch, tiny
 from cadiff_torchrl import keys
 from recipes.agent import Agent
 from recipes.builders import build_env
-from recipes.config import ConfigError
+from recipes.checks import ConfigError
 from recipes.sac_cadiff import Trainer, main, make_config
 from recipes.variants import components
 
@@ -66,7 +66,7 @@ def test_zeta_grad_bisim_needs_a_bisimulation_loss(tmp_path):
 
 
 def test_weights_outside_theorem_1_warn_but_run(tmp_path):
-    from recipes.config import validate
+    from recipes.checks import validate
 
     with pytest.warns(UserWarning, match="Theorem 1"):
         validate(

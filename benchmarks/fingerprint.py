@@ -1,0 +1,80 @@
+"""Same-seed fingerprints of every variant: a digest of each short run's logged scalars, to
+compare two versions of the code (a refactor must leave them identical).
+
+    python benchmarks/fingerprint.py > after.txt                       # this checkout
+    python benchmarks/fingerprint.py --code ../old-worktree > before.txt
+    diff before.txt after.txt
+
+Each case is ``preset=pendulum`` (Pendulum-P, noise 0.1) for ``--frames`` frames with two
+evaluations, one torch thread, seed 0: every variant on SAC, and ``sac`` / ``cadiff`` on TD3
+and CrossQ. A line per case: the digest of every ``scalars/**.csv`` (train and eval) and
+the final clean return.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import sys
+import tempfile
+from pathlib import Path
+
+VARIANTS = (
+    "cadiff",
+    "sac",
+    "dmbp",
+    "dbc",
+    "sac_encoder",
+    "no_bisim",
+    "no_obs_denoise",
+    "no_reward_denoise",
+)
+CASES = [(v, "sac") for v in VARIANTS] + [
+    (v, a) for a in ("td3", "crossq") for v in ("sac", "cadiff")
+]
+
+
+def fingerprint(variant: str, algo: str, frames: int) -> tuple[str, str]:
+    from recipes.sac_cadiff import main, make_config
+
+    with tempfile.TemporaryDirectory() as log_dir:
+        cfg = make_config(
+            "pendulum",
+            [
+                f"variant={variant}",
+                f"algo={algo}",
+                f"collector.total_frames={frames}",
+                "collector.init_random_frames=400",
+                f"eval.every_frames={frames // 2}",
+                "eval.episodes=2",
+                f"checkpoint.every_frames={frames // 2}",
+                "logger.progress_bar=false",
+                f"logger.log_dir={log_dir}",
+                "logger.exp_name=run",
+                "code_commit=fingerprint",
+            ],
+        )
+        summary = main(cfg)
+        digest = hashlib.sha256()
+        for path in sorted((Path(log_dir) / "run" / "scalars").rglob("*.csv")):
+            digest.update(str(path.relative_to(log_dir)).encode() + path.read_bytes())
+        return digest.hexdigest()[:16], f"{summary['eval/return_clean']:.6f}"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--code", type=Path, default=Path(__file__).resolve().parents[1])
+    parser.add_argument("--frames", type=int, default=1600)
+    parser.add_argument("--cases", default=None, help="comma-separated variant@algo")
+    args = parser.parse_args()
+    sys.path.insert(0, str(args.code.resolve()))
+    cases = CASES
+    if args.cases:
+        cases = [tuple(c.split("@")) if "@" in c else (c, "sac") for c in args.cases.split(",")]
+    for variant, algo in cases:
+        digest, final = fingerprint(variant, algo, args.frames)
+        print(f"{variant}@{algo} {digest} {final}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
