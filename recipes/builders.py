@@ -19,6 +19,7 @@ from torchrl.envs import EnvBase
 from torchrl.record.loggers import Logger, get_logger
 
 from cadiff_torchrl import keys, make_env
+from cadiff_torchrl.envs.seeding import derive_seed
 from cadiff_torchrl.replay import BlockSampler
 from recipes.variants import components
 
@@ -108,14 +109,11 @@ def build_env(cfg, stats: EnvStats, *, seed: int) -> EnvBase:
 _SEED_PURPOSES = {"normalisation": 1, "segment": 2, "eval": 3, "worker": 4}
 
 
-def derive_seed(seed: int, purpose: str, index: int = 0) -> int:
-    """An independent 31-bit seed for one ``purpose`` and ``index`` of run ``seed``.
-
-    ``SeedSequence`` mixing: no two (seed, purpose, index) collide the way offsets do
-    (e.g. an evaluation never reuses a training segment's env seed).
-    """
-    mixed = np.random.SeedSequence([seed, _SEED_PURPOSES[purpose], index]).generate_state(1)
-    return int(mixed[0]) & 0x7FFFFFFF
+def purpose_seed(seed: int, purpose: str, index: int = 0) -> int:
+    """The env seed of one ``purpose`` and ``index`` of run ``seed`` (31 bits): the library's
+    ``derive_seed(seed, purpose id, index)``, so that no two (seed, purpose, index) collide
+    the way offsets do (an evaluation never reuses a training segment's env seed)."""
+    return derive_seed(seed, _SEED_PURPOSES[purpose], index, bits=31)
 
 
 def default_exp_name(cfg) -> str:
@@ -150,7 +148,7 @@ def build_collector(cfg, make_factory, policy, *, seed: int, frames: int, init_r
 
     ``collector.num_workers > 1``: a ``MultiSyncCollector`` (or TorchRL's
     ``DistributedCollector`` with ``collector.distributed``) whose workers get
-    independent env seeds (``derive_seed(seed, "worker", i)``), hence independent noise.
+    independent env seeds (``purpose_seed(seed, "worker", i)``), hence independent noise.
     """
     if cfg.collector.num_workers == 1 and not cfg.collector.distributed:
         return Collector(
@@ -163,7 +161,7 @@ def build_collector(cfg, make_factory, policy, *, seed: int, frames: int, init_r
             auto_register_policy_transforms=False,
         )
     factories = [
-        make_factory(derive_seed(seed, "worker", i)) for i in range(cfg.collector.num_workers)
+        make_factory(purpose_seed(seed, "worker", i)) for i in range(cfg.collector.num_workers)
     ]
     common = dict(
         policy=policy,

@@ -44,9 +44,9 @@ from recipes.builders import (
     build_logger,
     build_optimizer,
     build_replay_buffer,
-    derive_seed,
     env_factory,
     fit_env_stats,
+    purpose_seed,
     recurrent,
     sample,
     seed_everything,
@@ -110,7 +110,7 @@ class Trainer:
         if resume_state is not None:
             self.stats = EnvStats(**resume_state["env_stats"])
         else:
-            self.stats = fit_env_stats(cfg, derive_seed(cfg.seed, "normalisation"))
+            self.stats = fit_env_stats(cfg, purpose_seed(cfg.seed, "normalisation"))
         self.agent = Agent(cfg, self.stats)
         self.agent.to(cfg.device)
         self.optimizer = build_optimizer(
@@ -216,7 +216,9 @@ class Trainer:
     # ------------------------------------------------------------------ eval
     def eval_env(self) -> EnvBase:
         """The evaluation env at the current frame count (its own seed, clean copies kept)."""
-        return build_env(self.cfg, self.stats, seed=derive_seed(self.cfg.seed, "eval", self.frames))
+        return build_env(
+            self.cfg, self.stats, seed=purpose_seed(self.cfg.seed, "eval", self.frames)
+        )
 
     def evaluate(self) -> dict[str, float]:
         """Deterministic episodes on an env with its own seed: clean and perturbed returns."""
@@ -295,7 +297,7 @@ class Trainer:
 
     def _run_segment(self, pbar, metrics: dict[str, float]) -> bool:
         cfg = self.cfg
-        seed = derive_seed(cfg.seed, "segment", self.segment)
+        seed = purpose_seed(cfg.seed, "segment", self.segment)
         collector = build_collector(
             cfg,
             functools.partial(env_factory, cfg, self.stats),

@@ -187,3 +187,15 @@ def test_make_env_owns_the_agent_stack_normalisation_window_and_guidance():
 def test_bad_agent_stack_arguments_name_the_parameter(kwargs, match):
     with pytest.raises(ValueError, match=match):
         make_env("Pendulum-v1", pomdp="P", **kwargs)
+
+
+def test_worker_seeds_follow_torchrl_s_own_seed_chain():
+    from torchrl._utils import seed_generator  # the oracle: what ParallelEnv.set_seed uses
+
+    from cadiff_torchrl.envs.factory import worker_seeds
+
+    for seed in (0, 1, 12345, 2**31 - 1):
+        chain = [seed]
+        for _ in range(3):
+            chain.append(seed_generator(chain[-1]))
+        assert worker_seeds(seed, 4) == chain

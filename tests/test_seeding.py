@@ -231,3 +231,16 @@ def test_torchrl_script_pattern_train_reseeded_and_eval_only_built_do_not_share_
     for i in range(2):
         for j in range(2):
             assert abs(_correlation(train_noise[i], eval_noise[j])) < 0.2, (i, j)
+
+
+def test_derive_seed_31_bits_is_seed_sequence_s_first_word():
+    import numpy as np
+
+    from cadiff_torchrl.envs.seeding import derive_seed
+
+    for seed, path in ((0, (1, 0)), (7, (3, 5000)), (2**40, (2,))):
+        word = int(np.random.SeedSequence([seed, *path]).generate_state(1)[0])
+        assert derive_seed(seed, *path, bits=31) == word & 0x7FFFFFFF < 2**31
+        assert derive_seed(seed, *path) < 2**63
+    with pytest.raises(ValueError, match="bits must be 31 or 63"):
+        derive_seed(0, bits=32)

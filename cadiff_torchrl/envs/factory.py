@@ -5,9 +5,9 @@ from __future__ import annotations
 import functools
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from gymnasium.error import DependencyNotInstalled
-from torchrl._utils import seed_generator
 from torchrl.envs import (
     Compose,
     DoubleToFloat,
@@ -41,10 +41,13 @@ _BUILD_STREAM = 1
 
 def worker_seeds(seed: int, num_envs: int) -> list[int]:
     """The seeds TorchRL's ``ParallelEnv.set_seed(seed)`` gives its workers, in order:
-    ``make_env(num_envs=N, seed=s)`` builds worker ``i`` with the ``i``-th of them."""
+    ``make_env(num_envs=N, seed=s)`` builds worker ``i`` with the ``i``-th of them. TorchRL's
+    chain: the next seed is 8 bytes of ``numpy.random.default_rng(seed)`` modulo 2**32 - 1
+    (a test checks it against TorchRL's own)."""
     seeds = [seed]
     for _ in range(num_envs - 1):
-        seeds.append(seed_generator(seeds[-1]))
+        rng = np.random.default_rng(seeds[-1])
+        seeds.append(int.from_bytes(rng.bytes(8), "big") % (2**32 - 1))
     return seeds
 
 
@@ -103,14 +106,21 @@ def _make_single_env(
     perturbation = Perturbation.pomdp(
         env_id, pomdp, obs_std=obs_noise, reward_std=reward_noise, clean_copies=clean_copies
     )
+    width = (
+        len(perturbation.keep)
+        if perturbation.keep
+        else base.observation_spec[keys.OBSERVATION].shape[-1]
+    )
+    if obs_noise.numel() > 1 and obs_noise.numel() != width:
+        raise ValueError(
+            f"obs_noise has {obs_noise.numel()} entries but the (masked) observation has last "
+            f"dimension {width}; pass a scalar or one value per kept dimension"
+        )
     reward_keys = [keys.REWARD, keys.REWARD_CLEAN] if clean_copies else [keys.REWARD]
     transforms = [DoubleToFloat(), perturbation, RewardSum(in_keys=reward_keys), StepCounter()]
     env = PerturbedEnv(base, Compose(*transforms))
-    # reading the spec checks noise vectors / masks against the env now, not mid-run
-    try:
-        obs_dim = env.observation_spec[keys.OBSERVATION].shape[-1]
-    except ValueError as error:  # the transform names its own argument: say ours
-        raise ValueError(str(error).replace("obs_std", "obs_noise")) from None
+    # reading the spec checks the mask against the env now, not mid-run
+    obs_dim = env.observation_spec[keys.OBSERVATION].shape[-1]
     # what the agent reads, appended to the same Compose
     if normalisation is not None:
         loc, scale, reward_scale = normalisation

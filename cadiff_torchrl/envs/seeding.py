@@ -24,15 +24,20 @@ from torchrl.envs.transforms import Compose, Transform
 __all__ = ["PerturbedEnv", "RandomStream", "RandomTransformMixin", "derive_seed", "seed_transforms"]
 
 
-def derive_seed(seed: int, *path: int) -> int:
-    """A 63-bit seed for one stream, mixed with ``numpy.random.SeedSequence``.
+def derive_seed(seed: int, *path: int, bits: int = 63) -> int:
+    """A ``bits``-bit seed (63 or 31) for one stream, mixed with ``numpy.random.SeedSequence``.
 
-    Nearby seeds and stream indices give unrelated seeds, unlike ``seed + i``.
+    Nearby seeds and stream indices give unrelated seeds, unlike ``seed + i``; 31 bits is
+    what an env's ``set_seed`` takes everywhere (Gymnasium, PyBullet).
     """
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
         raise TypeError(f"seed must be an int, got {type(seed).__name__}")
-    mixed = np.random.SeedSequence([int(seed) % 2**64, *path]).generate_state(1, np.uint64)[0]
-    return int(mixed) & ((1 << 63) - 1)
+    if bits not in (31, 63):
+        raise ValueError(f"bits must be 31 or 63, got {bits!r}")
+    sequence = np.random.SeedSequence([int(seed) % 2**64, *path])
+    if bits == 31:
+        return int(sequence.generate_state(1)[0]) & 0x7FFFFFFF
+    return int(sequence.generate_state(1, np.uint64)[0]) & ((1 << 63) - 1)
 
 
 class RandomStream:
