@@ -1,27 +1,21 @@
 """cadiff_torchrl: CaDiff as TorchRL building blocks.
 
-The public API lives here; sub-packages hold no re-export lists.
+The public API lives here (what the README and the recipes use; test oracles such as the
+tabular bisimulation metric and the closed-form Wasserstein distances stay in
+``cadiff_torchrl.metrics``); sub-packages hold no re-export lists.
 """
 
 from __future__ import annotations
 
 from cadiff_torchrl import keys
-from cadiff_torchrl._utils import frozen_parameters
 
-# --- diffusion maths: the noise schedule and the samplers ---
-from cadiff_torchrl.diffusion.samplers import ddim_sample, ddpm_sample, diffuse_forward
+# --- diffusion maths: the noise schedule (samplers: cadiff_torchrl.diffusion.samplers) ---
 from cadiff_torchrl.diffusion.schedule import NoiseSchedule
 
 # --- env -> transforms: perturbation, masking, clean copies, history window, carry ---
 from cadiff_torchrl.envs.carry import CarryForward
 from cadiff_torchrl.envs.factory import make_env
-from cadiff_torchrl.envs.history import (
-    DEFAULT_HISTORY,
-    HistoryWindow,
-    encoder_transforms,
-    history_from_trajectory,
-    next_history,
-)
+from cadiff_torchrl.envs.history import HistoryWindow, encoder_transforms, history_from_trajectory
 from cadiff_torchrl.envs.perturbation import Perturbation
 from cadiff_torchrl.envs.pomdp import POMDP_PRESETS
 from cadiff_torchrl.envs.seeding import PerturbedEnv, seed_transforms
@@ -33,20 +27,13 @@ from cadiff_torchrl.envs.transforms import (
     UniformNoise,
 )
 
-# --- metrics: Wasserstein distances and the exact tabular bisimulation metric ---
-from cadiff_torchrl.metrics.tabular import bisimulation_metric, policy_evaluation, value_iteration
-from cadiff_torchrl.metrics.wasserstein import (
-    diagonal_gaussian_w2,
-    empirical_w1_1d,
-    gaussian_w2,
-    point_mass_w2,
-    sample_mean_std,
-)
+# --- the front-end: encoder > theta (> phi) and their losses before any TorchRL loss ---
+from cadiff_torchrl.frontend import CaDiffFrontEnd, backward
 
 # --- modules: the encoder zeta, the denoisers theta / phi and their networks ---
 from cadiff_torchrl.modules.denoiser import AsyncDiffusionDenoiser
 from cadiff_torchrl.modules.encoder import WindowGRUEncoder, encode_transitions, make_encoder
-from cadiff_torchrl.modules.latent_noise import LatentNoiseEstimator, latent_noise_response
+from cadiff_torchrl.modules.latent_noise import LatentNoiseEstimator
 from cadiff_torchrl.modules.recurrent_encoder import RecurrentGRUEncoder, make_recurrent_encoder
 from cadiff_torchrl.modules.score_networks import ResidualMLPScoreNet, UNet1DScoreNet
 
@@ -61,12 +48,12 @@ from cadiff_torchrl.objectives.dbc import DBCBisimulationLoss, GaussianTransitio
 from cadiff_torchrl.replay import BlockSampler
 
 __all__ = [
-    "DEFAULT_HISTORY",
     "POMDP_PRESETS",
     "ADMLoss",
     "AsyncDiffusionDenoiser",
     "BisimulationLoss",
     "BlockSampler",
+    "CaDiffFrontEnd",
     "CarryForward",
     "CleanCopy",
     "DBCBisimulationLoss",
@@ -85,27 +72,14 @@ __all__ = [
     "UNet1DScoreNet",
     "UniformNoise",
     "WindowGRUEncoder",
-    "bisimulation_metric",
+    "backward",
     "conditional_samples",
-    "ddim_sample",
-    "ddpm_sample",
-    "diagonal_gaussian_w2",
-    "diffuse_forward",
-    "empirical_w1_1d",
     "encode_transitions",
     "encoder_transforms",
-    "frozen_parameters",
-    "gaussian_w2",
     "history_from_trajectory",
     "keys",
-    "latent_noise_response",
     "make_encoder",
     "make_env",
     "make_recurrent_encoder",
-    "next_history",
-    "point_mass_w2",
-    "policy_evaluation",
-    "sample_mean_std",
     "seed_transforms",
-    "value_iteration",
 ]

@@ -17,10 +17,10 @@ from cadiff_torchrl import (
     NoiseSchedule,
     PairwiseBisimulationLoss,
     ResidualMLPScoreNet,
-    bisimulation_metric,
     conditional_samples,
     keys,
 )
+from cadiff_torchrl.metrics.tabular import bisimulation_metric
 from cadiff_torchrl.objectives.bisimulation import check_bisimulation_weights
 
 B, M, D = 16, 3, 4

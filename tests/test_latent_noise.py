@@ -7,7 +7,8 @@ import math
 import pytest
 import torch
 
-from cadiff_torchrl import LatentNoiseEstimator, latent_noise_response
+from cadiff_torchrl import LatentNoiseEstimator
+from cadiff_torchrl.modules.latent_noise import latent_noise_response
 
 OBS, H, D = 3, 4, 5
 

@@ -35,8 +35,8 @@ from cadiff_torchrl import (
     ResidualMLPScoreNet,
     conditional_samples,
     keys,
-    latent_noise_response,
 )
+from cadiff_torchrl.modules.latent_noise import latent_noise_response
 from recipes.sac_cadiff import Trainer
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
