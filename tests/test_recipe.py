@@ -301,6 +301,22 @@ def test_recurrent_encoder_learns_pendulum_p_where_plain_sac_does_not(tmp_path):
     assert returns["sac"] < -800, returns
 
 
+@pytest.mark.slow
+def test_cadiff_itself_learns_pendulum_p_well_above_random(tmp_path):
+    """Our CaDiff on ``preset=pendulum`` (15k frames, seed 0): the committed default run
+    (benchmarks/results/paper_and_ours/default, seed 0) reads -580, -466, -313 at 9k, 12k, 15k
+    frames; a random policy about -1,200."""
+    from recipes.tables import _read_scalar
+
+    overrides = [f"logger.log_dir={tmp_path}", "logger.progress_bar=false"]
+    main(make_config("pendulum", ["variant=cadiff", *overrides]))
+    curve = _read_scalar(next(tmp_path.rglob("eval/return_clean.csv")))
+    last_three = [v for _, v in curve[-3:]]
+    assert curve[-1][0] == 15_000
+    assert sum(last_three) / 3 > -800, curve
+    assert curve[-1][1] > -700, curve
+
+
 def test_config_literals_name_every_variant_and_validate_choices(tmp_path):
     """The ``Literal`` types are the one list of choices: the variants are VARIANT_SPECS'
     keys, and a value outside a Literal is refused naming the field."""
