@@ -76,7 +76,7 @@ def _is_paper_method(cfg) -> bool:
 def variant_label(cfg) -> str:
     """``variant``, plus ``paper`` for the paper's method (``preset=paper``), else the
     bisimulation form / zeta_grad / k0 where they are not the defaults and ``on-path`` for
-    denoisers the RL loss reads (every run before issue 20: the field did not exist)."""
+    denoisers the RL loss reads (runs of versions before the field existed had them there)."""
     if _is_paper_method(cfg):
         return f"{cfg.variant}[paper]"
     extra = []

@@ -270,7 +270,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "seed_transforms(env, seed)",
         ["tests/test_seeding.py"],
     ),
-    # issue 20: diagnostics that can fail, the paper's weights, what the RL path reads
+    # diagnostics that can fail, the paper's weights, what the RL path reads
     "sample diagnostic compares the data with itself": (
         "cadiff_torchrl/frontend.py",
         "sample_distance = torch.cdist(samples[1::2], reference)",
@@ -365,7 +365,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "            if True:",
         ["tests/test_transforms.py -k explicit_next_keys"],
     ),
-    # issue 21: resume=auto and the method group
+    # resume=auto, the method group, the campaign tables
     "a continued run keeps the lost segment's rows": (
         "recipes/rundir.py",
         "        if len(kept) != len(lines):",

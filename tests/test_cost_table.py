@@ -43,7 +43,7 @@ def test_table_has_every_section_and_a_ratio_per_target(result):
     for u in result["updates"].values():
         assert u["update_ms"] > 0 and u["act_ms"] > 0 and u["peak_mb"] > 0
     assert result["updates"]["cadiff"]["gflops"] > result["updates"]["sac"]["gflops"]
-    # update, acting and replay bytes against sac (issue 12), the ADM FLOPs (issue 10)
+    # update, acting and replay bytes against sac, the ADM FLOPs
     assert [t["bound"] for t in result["targets"]] == [2.0, 1.5, 1.5, 1.4]
     assert all(u["replay_bytes"] > 0 for u in result["updates"].values())
     assert result["header"]["torch"] and result["header"]["batch"] == 32
