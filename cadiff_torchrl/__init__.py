@@ -39,12 +39,12 @@ from cadiff_torchrl.modules.score_networks import ResidualMLPScoreNet, UNet1DSco
 
 # --- objectives: the ADM loss and the bisimulation losses ---
 from cadiff_torchrl.objectives.adm import ADMLoss
-from cadiff_torchrl.objectives.bisimulation import (
-    BisimulationLoss,
-    PairwiseBisimulationLoss,
+from cadiff_torchrl.objectives.bisimulation import BisimulationLoss, PairwiseBisimulationLoss
+from cadiff_torchrl.objectives.dbc import DBCBisimulationLoss, GaussianTransitionModel
+from cadiff_torchrl.objectives.diffusion_bisimulation import (
+    DiffusionBisimulation,
     conditional_samples,
 )
-from cadiff_torchrl.objectives.dbc import DBCBisimulationLoss, GaussianTransitionModel
 from cadiff_torchrl.replay import BlockSampler
 
 __all__ = [
@@ -57,6 +57,7 @@ __all__ = [
     "CarryForward",
     "CleanCopy",
     "DBCBisimulationLoss",
+    "DiffusionBisimulation",
     "GaussianNoise",
     "GaussianTransitionModel",
     "HistoryWindow",

@@ -26,7 +26,6 @@ bisimulation losses -> the RL loss's batch -> diagnostics.
 from __future__ import annotations
 
 import copy
-import functools
 from contextlib import nullcontext
 from typing import cast
 
@@ -43,19 +42,12 @@ from cadiff_torchrl.modules.encoder import WindowGRUEncoder
 from cadiff_torchrl.modules.latent_noise import LatentNoiseEstimator
 from cadiff_torchrl.modules.recurrent_encoder import RecurrentGRUEncoder, encode_blocks
 from cadiff_torchrl.objectives.adm import ADMLoss
-from cadiff_torchrl.objectives.bisimulation import (
-    BisimulationLoss,
-    PairwiseBisimulationLoss,
-    conditional_samples,
-)
-from cadiff_torchrl.objectives.dbc import DBCBisimulationLoss
 
 __all__ = [
     "ACTOR_LOSSES",
     "ZETA_GRAD",
     "CaDiffFrontEnd",
     "backward",
-    "nearest_neighbour_ratio",
     "state_key",
 ]
 
@@ -112,12 +104,15 @@ class CaDiffFrontEnd(nn.Module):
         phi: the reward denoiser (writes ``keys.REWARD_DENOISED``), or None.
         adm_state_loss: the ADM objective of ``theta`` (None: theta is not trained).
         adm_reward_loss: the ADM objective of ``phi``.
-        bisim_loss: :class:`BisimulationLoss` (the paper's form), the pairwise form, or
-            :class:`DBCBisimulationLoss`; None for no bisimulation term.
+        bisim_loss: a bisimulation loss on the update's states (reads ``keys.LATENT``,
+            ``keys.STATE_DENOISED``, ``keys.ACTION``, the next latent and reward,
+            ``keys.REWARD_DENOISED`` and, when its ``needs_target_encoder``,
+            ``keys.LATENT_TARGET``; ``parameter_groups()`` names its own parameters):
+            :class:`~cadiff_torchrl.objectives.diffusion_bisimulation.DiffusionBisimulation` (the
+            paper's form or the pairwise one, on theta's samples) or
+            :class:`~cadiff_torchrl.objectives.dbc.DBCBisimulationLoss`; None for none.
         noise_estimator: re-estimates theta's ``delta`` from the latent noise (None: fixed).
         zeta_grad: one of :data:`ZETA_GRAD`.
-        num_samples: conditional samples per transition in the bisimulation terms.
-        generation_steps: sampler steps per conditional sample.
         noise_every: updates between two latent-noise estimates.
         whiten_reg: ridge of the whitening from the noise estimate.
         target_tau: soft-update rate of the pairwise form's target encoder.
@@ -148,8 +143,6 @@ class CaDiffFrontEnd(nn.Module):
         bisim_loss: LossModule | None = None,
         noise_estimator: LatentNoiseEstimator | None = None,
         zeta_grad: str = "both",
-        num_samples: int = 2,
-        generation_steps: int = 2,
         noise_every: int = 10,
         whiten_reg: float = 0.1,
         target_tau: float = 0.005,
@@ -161,8 +154,6 @@ class CaDiffFrontEnd(nn.Module):
         super().__init__()
         if zeta_grad not in ZETA_GRAD:
             raise ValueError(f"zeta_grad must be one of {ZETA_GRAD}, got {zeta_grad!r}")
-        check_positive_int("num_samples", num_samples)
-        check_positive_int("generation_steps", generation_steps)
         check_positive_int("noise_every", noise_every)
         if not 0.0 < target_tau <= 1.0:
             raise ValueError(f"target_tau must be in (0, 1], got {target_tau!r}")
@@ -170,13 +161,10 @@ class CaDiffFrontEnd(nn.Module):
             raise ValueError(f"whiten_reg must be > 0, got {whiten_reg!r}")
         if bisim_loss is not None and encoder is None:
             raise ValueError("bisim_loss needs an encoder (it shapes zeta), got encoder=None")
-        if isinstance(bisim_loss, BisimulationLoss | PairwiseBisimulationLoss) and theta is None:
-            raise ValueError("CaDiff's bisimulation samples from theta, got theta=None")
         self.encoder, self.theta, self.phi = encoder, theta, phi
         self.adm_state_loss, self.adm_reward_loss = adm_state_loss, adm_reward_loss
         self.bisim_loss, self.noise_estimator = bisim_loss, noise_estimator
         self.zeta_grad = zeta_grad
-        self.num_samples, self.generation_steps = num_samples, generation_steps
         self.noise_every, self.whiten_reg, self.target_tau = noise_every, whiten_reg, target_tau
         if isinstance(burn_in, bool) or not isinstance(burn_in, int) or burn_in < 0:
             raise ValueError(f"burn_in must be an int >= 0, got {burn_in!r}")
@@ -184,7 +172,7 @@ class CaDiffFrontEnd(nn.Module):
         self.state_on_path, self.reward_on_path = bool(state_on_path), bool(reward_on_path)
         self.estimate_delta = bool(estimate_delta)
         self.encoder_target: TensorDictModuleBase | None = None
-        if isinstance(bisim_loss, PairwiseBisimulationLoss):
+        if bisim_loss is not None and bisim_loss.needs_target_encoder:
             self.encoder_target = copy_frozen(cast(TensorDictModuleBase, encoder))
 
     @property
@@ -208,9 +196,8 @@ class CaDiffFrontEnd(nn.Module):
             groups["theta"] = list(self.theta.network.parameters())
         if self.phi is not None:
             groups["phi"] = list(self.phi.network.parameters())
-        if isinstance(self.bisim_loss, DBCBisimulationLoss):
-            groups["dbc_transition"] = list(self.bisim_loss.transition_model.parameters())
-            groups["dbc_reward"] = list(self.bisim_loss.reward_model.parameters())
+        if self.bisim_loss is not None:
+            groups.update(self.bisim_loss.parameter_groups())
         return groups
 
     # ------------------------------------------------------------------ around an update
@@ -299,7 +286,22 @@ class CaDiffFrontEnd(nn.Module):
             if self.encoder_target is not None:
                 with torch.no_grad():
                     s_bar = self.encode(blocks, self.encoder_target, with_next=False)[1]
-            out.update(self._bisim(batch, td_next, s_hat_t.detach(), zeta_t, r_hat, s_bar))
+            states = {
+                keys.LATENT: zeta_t,
+                keys.STATE_DENOISED: s_hat_t.detach(),
+                keys.ACTION: action,
+                keys.REWARD_DENOISED: r_hat,
+                keys.NEXT: {keys.LATENT: td_next.get(keys.LATENT), keys.REWARD: reward},
+            }
+            if s_bar is not None:
+                states[keys.LATENT_TARGET] = s_bar
+            # zeta_grad=critic: the bisimulation reaches no encoder parameter (DBC runs its
+            # own models on zeta's outputs; CaDiff's forms read the detached zeta_t)
+            critic_only = self.zeta_grad == "critic"
+            encoder = cast(nn.Module, self.encoder)
+            frozen = frozen_parameters(encoder) if critic_only else nullcontext()
+            with frozen:
+                out.update(self.bisim_loss(_td(states, batch)).to_dict())
         # 5. what the RL loss reads (the critic's graph to zeta unless zeta_grad=bisim)
         if self.zeta_grad == "bisim":
             rl_state = rl_state.detach()
@@ -412,68 +414,6 @@ class CaDiffFrontEnd(nn.Module):
         with frozen_parameters(self.theta.network):
             return self.theta(inputs)
 
-    def _noise(self, like: torch.Tensor, width: int) -> torch.Tensor:
-        m = self.num_samples
-        return torch.randn(*like.shape[:-1], m, width, device=like.device, dtype=like.dtype)
-
-    def _bisim(self, batch, td_next, s_hat_t, zeta_t, r_hat, s_bar) -> dict[str, torch.Tensor]:
-        """The bisimulation loss entries and their diagnostics."""
-        action, steps = batch.get(keys.ACTION), self.generation_steps
-        assert self.bisim_loss is not None and self.encoder is not None
-        if isinstance(self.bisim_loss, DBCBisimulationLoss):
-            tk = self.bisim_loss.tensor_keys
-            td = batch.select(tk.action, tk.next_reward)
-            td.set(keys.LATENT, zeta_t)  # DBC reuses both encodings (not run again)
-            td.set((keys.NEXT, keys.LATENT), td_next.get(keys.LATENT))
-            frozen = (
-                frozen_parameters(self.encoder) if self.zeta_grad == "critic" else nullcontext()
-            )
-            with frozen:
-                res = self.bisim_loss(td)
-            return res.to_dict()
-        assert self.theta is not None
-        s_next = td_next.get(keys.LATENT)
-        noise = self._noise(zeta_t, zeta_t.shape[-1])
-        if self.encoder_target is not None:  # the pairwise form
-            with torch.no_grad():
-                samples = conditional_samples(
-                    self.theta,
-                    s_bar,
-                    action,
-                    noise,
-                    num_steps=steps,
-                    end_step=self._end(self.theta),
-                )
-            entries = {keys.LATENT: zeta_t, keys.REWARD_DENOISED: r_hat, "next_state": samples}
-            res = self.bisim_loss(_td(entries, batch))
-            return {**res.to_dict(), **_sample_diagnostics(samples, s_next)}
-        # the paper's form: the same noise for target and prediction (common random numbers)
-        inputs = {}
-        inputs["target_state"], inputs["predicted_state"] = _target_and_prediction(
-            self.theta, s_hat_t, zeta_t, action, noise, steps, end_step=self._end(self.theta)
-        )
-        if self.phi is not None:
-            reward = batch.get((keys.NEXT, keys.REWARD))
-            clip = functools.partial(torch.clamp, min=reward.min(), max=reward.max())
-            inputs["target_reward"], inputs["predicted_reward"] = _target_and_prediction(
-                self.phi,
-                s_hat_t,
-                zeta_t,
-                action,
-                self._noise(zeta_t, 1),
-                steps,
-                project=clip,
-                end_step=self._end(self.phi),
-            )
-        res = self.bisim_loss(_td(inputs, batch))
-        return {**res.to_dict(), **_sample_diagnostics(inputs["target_state"], s_next)}
-
-    def _end(self, denoiser: AsyncDiffusionDenoiser) -> int:
-        """Where conditional samples stop: ``delta`` when term A is off (the network is then
-        trained only above it), else 0."""
-        loss = self.adm_state_loss if denoiser is self.theta else self.adm_reward_loss
-        return denoiser.delta if loss is not None and loss.term_a_weight == 0 else 0
-
     def _denoising_diagnostics(self, td_t, reward, r_hat) -> dict[str, torch.Tensor]:
         """How much theta and phi change their inputs, and the deltas in use."""
         out: dict[str, torch.Tensor] = {}
@@ -502,45 +442,3 @@ def _td(entries: dict, like: TensorDictBase) -> TensorDict:
 
 def _guidance(state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
     return torch.cat([state.detach(), action.to(state.dtype)], dim=-1)
-
-
-def _target_and_prediction(
-    denoiser, target_state, zeta_t, action, noise, steps, project=None, end_step=0
-):
-    """Conditional samples guided by ``(s_hat_t, a)`` (the target, without a graph) and
-    ``(zeta(o_t), a)`` (the prediction, with its graph to zeta), from the same noise."""
-    kwargs = dict(num_steps=steps, project=project, end_step=end_step)
-    with torch.no_grad():
-        target = conditional_samples(denoiser, target_state.detach(), action, noise, **kwargs)
-    return target, conditional_samples(denoiser, zeta_t, action, noise, **kwargs)
-
-
-def _sample_diagnostics(samples: torch.Tensor, latents: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Do conditional samples ``(N, M, d)`` lie on the data? ``sample_nn_ratio``
-    (:func:`nearest_neighbour_ratio` against the observed next latents ``(N, d)``) and the
-    per-dim batch spread as a ratio to theirs."""
-    s = samples.detach()[..., 0, :].reshape(-1, samples.shape[-1])
-    z = latents.detach().reshape(-1, latents.shape[-1])
-    spread = s.std(0).mean() / z.std(0).mean().clamp_min(1e-8)
-    return {"sample_nn_ratio": nearest_neighbour_ratio(s, z), "sample_spread_ratio": spread}
-
-
-def nearest_neighbour_ratio(samples: torch.Tensor, data: torch.Tensor) -> torch.Tensor:
-    """How far samples lie from the data, relative to how far the data lie from each other.
-
-    ``data`` ``(N, d)`` is split into a reference half (even rows) and a held-out half (odd
-    rows); ``samples`` ``(N, d)`` are paired with the data row by row and only the held-out
-    rows' samples are read. Returns ``mean_i min_j |s_i - z_ref_j| / mean_i min_j |z_i -
-    z_ref_j|`` over the held-out ``i``: about 1 when each sample lies as close to the data as a
-    real held-out point, well above 1 for samples off the data (an untrained network's). A
-    norm ratio cannot fail that way: samples projected onto the latent's sphere have the
-    latents' norm whatever they are."""
-    if samples.shape != data.shape or data.dim() != 2 or data.shape[0] < 2:
-        raise ValueError(
-            f"samples and data must both be (N >= 2, d), got {tuple(samples.shape)} and "
-            f"{tuple(data.shape)}"
-        )
-    reference, held_out = data[0::2], data[1::2]
-    sample_distance = torch.cdist(samples[1::2], reference).min(-1).values.mean()
-    data_distance = torch.cdist(held_out, reference).min(-1).values.mean()
-    return sample_distance / data_distance.clamp_min(1e-8)

@@ -24,6 +24,8 @@ LATENT = "latent"
 STATE_DENOISED = "state_denoised"
 #: phi's output: the denoised reward the critic reads.
 REWARD_DENOISED = "reward_denoised"
+#: A slowly moving target encoder's ``zeta_bar(o_t)`` (the pairwise bisimulation's guidance).
+LATENT_TARGET = "latent_target"
 
 #: Guidance of the ADM at step t: the previous denoised state and action.
 PREV_STATE_DENOISED = "prev_state_denoised"

@@ -75,7 +75,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         ["-m", "slow", "tests/test_recipe.py::test_pairwise_form_alone_keeps_the_encoder_spread"],
     ),
     "conditional samples ignore the guidance": (
-        "cadiff_torchrl/objectives/bisimulation.py",
+        "cadiff_torchrl/objectives/diffusion_bisimulation.py",
         "guidance = torch.cat([state, action.to(state.dtype)], dim=-1).unsqueeze(-2)",
         "guidance = torch.cat([0 * state, action.to(state.dtype)], dim=-1).unsqueeze(-2)",
         ["tests/test_bisimulation_loss.py"],
@@ -272,7 +272,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     # diagnostics that can fail, the paper's weights, what the RL path reads
     "sample diagnostic compares the data with itself": (
-        "cadiff_torchrl/frontend.py",
+        "cadiff_torchrl/metrics/nearest_neighbour.py",
         "sample_distance = torch.cdist(samples[1::2], reference)",
         "sample_distance = torch.cdist(held_out, reference)",
         ["tests/test_diagnostics.py"],
@@ -364,6 +364,18 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "            if unravel_key(where) not in found:",
         "            if True:",
         ["tests/test_transforms.py -k explicit_next_keys"],
+    ),
+    "the bisimulation's samples ignore where term B alone trains": (
+        "cadiff_torchrl/objectives/diffusion_bisimulation.py",
+        "return denoiser.delta if self.end_at_delta else 0",
+        "return 0",
+        ["tests/test_gradient_table.py -k term_b_alone"],
+    ),
+    "the pairwise form asks for no target encoder": (
+        "cadiff_torchrl/objectives/diffusion_bisimulation.py",
+        "return isinstance(self.loss, PairwiseBisimulationLoss)",
+        "return False",
+        ["tests/test_gradient_table.py"],
     ),
     # resume=auto, the method group, the campaign tables
     "a continued run keeps the lost segment's rows": (

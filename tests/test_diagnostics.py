@@ -10,7 +10,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from cadiff_torchrl import ADMLoss, AsyncDiffusionDenoiser, NoiseSchedule, keys
-from cadiff_torchrl.frontend import nearest_neighbour_ratio
+from cadiff_torchrl.metrics.nearest_neighbour import nearest_neighbour_ratio
 from recipes.agent import Agent
 from recipes.builders import build_env
 from recipes.diagnostics import _eps_error_at_read_step

@@ -14,6 +14,7 @@ from cadiff_torchrl import (
     ADMLoss,
     AsyncDiffusionDenoiser,
     BisimulationLoss,
+    DiffusionBisimulation,
     NoiseSchedule,
     ResidualMLPScoreNet,
     keys,
@@ -69,7 +70,7 @@ def parts():
         phi=phi,
         adm_state_loss=ADMLoss(theta),
         adm_reward_loss=ADMLoss(phi),
-        bisim_loss=BisimulationLoss(),
+        bisim_loss=DiffusionBisimulation(BisimulationLoss(), theta, phi),
     )
     sac = _sac(frontend.out_key, env.action_spec)
     with torch.no_grad():
@@ -139,8 +140,6 @@ def test_the_readme_update_trains_every_part(parts):
     ("kwargs", "name"),
     [
         ({"zeta_grad": "encoder"}, "zeta_grad"),
-        ({"num_samples": 0}, "num_samples"),
-        ({"generation_steps": 1.5}, "generation_steps"),
         ({"noise_every": 0}, "noise_every"),
         ({"target_tau": 0.0}, "target_tau"),
         ({"whiten_reg": 0.0}, "whiten_reg"),
@@ -152,11 +151,17 @@ def test_bad_arguments_name_the_parameter(kwargs, name):
 
 
 def test_a_bisimulation_loss_needs_an_encoder_and_theta():
+    theta = _denoiser(LATENT, keys.LATENT, keys.STATE_DENOISED)
     with pytest.raises(ValueError, match="needs an encoder"):
-        CaDiffFrontEnd(bisim_loss=BisimulationLoss())
-    zeta = make_encoder(OBS, ACT, hidden=16, latent_dim=LATENT)
-    with pytest.raises(ValueError, match="theta=None"):
-        CaDiffFrontEnd(encoder=zeta, bisim_loss=BisimulationLoss())
+        CaDiffFrontEnd(bisim_loss=DiffusionBisimulation(BisimulationLoss(), theta))
+    with pytest.raises(TypeError, match="theta must be an AsyncDiffusionDenoiser"):
+        DiffusionBisimulation(BisimulationLoss(), None)  # type: ignore[arg-type]
+    for kwargs, name in (
+        ({"num_samples": 0}, "num_samples"),
+        ({"generation_steps": 1.5}, "generation_steps"),
+    ):
+        with pytest.raises(ValueError, match=name):
+            DiffusionBisimulation(BisimulationLoss(), theta, **kwargs)
 
 
 def test_one_finiteness_check_per_update_and_the_checks_are_back_afterwards():

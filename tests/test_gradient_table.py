@@ -51,7 +51,7 @@ def test_tweedie_sampler_with_term_b_alone_keeps_the_gradient_table(form, tmp_pa
     )
     assert agent.theta.sampler == agent.phi.sampler == "tweedie"
     assert agent.frontend.adm_state_loss.term_a_weight == 0.0
-    assert agent.frontend._end(agent.theta) == agent.theta.delta > 0  # samples stop above delta
+    assert agent.frontend.bisim_loss._end(agent.theta) == agent.theta.delta > 0  # stop above delta
     _check_gradient_table(agent, batch, "cadiff", "both")
 
 

@@ -73,7 +73,7 @@ def test_paper_preset_builds_what_it_resolves_to(tmp_path):
     assert not agent.theta.whitened and front.noise_estimator is None
     assert front.state_on_path and front.reward_on_path and front.out_key == keys.STATE_DENOISED
     assert agent.table["loss_qvalue"] == {"qvalue"}  # the critic does not train zeta
-    bisim = front.bisim_loss
+    bisim = front.bisim_loss.loss  # the paper form, on theta's and phi's samples
     assert (bisim.state_weight, bisim.reward_weight) == (0.5, 0.5)
     assert float(agent.rl_loss.target_entropy) == pytest.approx(0.2)
     optimizer = build_optimizer(agent, 3e-4)

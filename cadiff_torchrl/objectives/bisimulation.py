@@ -1,6 +1,7 @@
 """CaDiff bisimulation losses (docs/method.md §3, §4; paper Definition 3, eq. (12), Theorem 1).
 
-Two forms, both taking what they compare as inputs (the caller draws the samples):
+Two forms of loss on samples (``diffusion_bisimulation.DiffusionBisimulation`` draws theta's
+and phi's conditional samples from an update's states and feeds them to either):
 
 * ``BisimulationLoss`` (the paper's form, ``bisim.form=paper``): for each transition, W2
   between theta's (phi's) *conditional predictions* of the next latent (reward) guided by
@@ -20,7 +21,6 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -30,16 +30,10 @@ from torch import Tensor
 from torchrl.objectives import LossModule
 
 from cadiff_torchrl import keys
-from cadiff_torchrl._utils import check_finite, frozen_parameters
+from cadiff_torchrl._utils import check_finite
 from cadiff_torchrl.metrics.wasserstein import diagonal_gaussian_w2, safe_sqrt, sample_mean_std
-from cadiff_torchrl.modules.denoiser import AsyncDiffusionDenoiser
 
-__all__ = [
-    "BisimulationLoss",
-    "PairwiseBisimulationLoss",
-    "check_bisimulation_weights",
-    "conditional_samples",
-]
+__all__ = ["BisimulationLoss", "PairwiseBisimulationLoss", "check_bisimulation_weights"]
 
 
 def check_bisimulation_weights(c_r: float, c_s: float, gamma: float | None = None) -> bool:
@@ -81,54 +75,6 @@ def check_encoder_keys(loss: LossModule) -> None:
     bad = [k for k in loss.in_keys if keys.is_clean_key(k)]
     if bad:
         raise ValueError(f"{type(loss).__name__} may not read clean keys, got {bad}")
-
-
-def conditional_samples(
-    denoiser: AsyncDiffusionDenoiser,
-    state: Tensor,
-    action: Tensor,
-    noise: Tensor,
-    *,
-    num_steps: int,
-    project: Callable[[Tensor], Tensor] | None = None,
-    end_step: int = 0,
-) -> Tensor:
-    """``M`` samples of the denoiser's conditional model given ``(state, action)``.
-
-    The reverse process from ``x^K = noise`` (:meth:`AsyncDiffusionDenoiser.generate`) with
-    the denoiser's parameters frozen: the samples are differentiable w.r.t. ``state`` when it
-    requires grad (the bisimulation prediction), never w.r.t. the denoiser's weights.
-
-    Args:
-        denoiser: theta or phi, guidance = ``[state, action]``.
-        state: guidance state ``(*batch, d_s)``.
-        action: ``(*batch, d_a)``.
-        noise: standard normal ``(*batch, M, x_dim)``; share it between the two
-            distributions a loss compares (common random numbers).
-        num_steps: DDIM steps from ``K``.
-        project: ``x^0`` projection for this call (default: the denoiser's own).
-        end_step: evaluate the network only above this step (``delta`` for a network that
-            ``ADMLoss(term_a_weight=0)`` trains only above ``delta``); 0: the full chain.
-
-    Returns:
-        ``(*batch, M, x_dim)``.
-    """
-    m = noise.shape[-2]
-    guidance = torch.cat([state, action.to(state.dtype)], dim=-1).unsqueeze(-2)
-    shared = (
-        getattr(denoiser.network, "broadcasts_guidance", False) and not denoiser.guidance_weight
-    )
-    if not shared:  # a network that needs one guidance row per sample
-        guidance = guidance.expand(*guidance.shape[:-2], m, guidance.shape[-1])
-    with frozen_parameters(denoiser.network):
-        return denoiser.generate(
-            guidance,
-            noise,
-            num_steps=num_steps,
-            requires_grad=state.requires_grad,
-            project=project,
-            end_step=end_step,
-        )
 
 
 def _summary(samples: Tensor) -> tuple[Tensor, Tensor]:

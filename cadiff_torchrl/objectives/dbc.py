@@ -146,6 +146,16 @@ class DBCBisimulationLoss(LossModule):
         self.generator = generator
         check_encoder_keys(self)
 
+    #: it guides nothing by a target encoder (the front-end's protocol; see CaDiffFrontEnd)
+    needs_target_encoder = False
+
+    def parameter_groups(self) -> dict[str, list[torch.nn.Parameter]]:
+        """Its own models' parameters, by the gradient table's group names."""
+        return {
+            "dbc_transition": list(self.transition_model.parameters()),
+            "dbc_reward": list(self.reward_model.parameters()),
+        }
+
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         check_encoder_keys(self)  # set_keys re-checks
 
