@@ -21,6 +21,7 @@ from cadiff_torchrl import (
     AsyncDiffusionDenoiser,
     BisimulationLoss,
     DBCBisimulationLoss,
+    DiffusionBisimulation,
     GaussianTransitionModel,
     LatentNoiseEstimator,
     NoiseSchedule,
@@ -93,11 +94,9 @@ class Agent(nn.Module):
             phi=phi,
             adm_state_loss=self._adm_loss(theta),
             adm_reward_loss=self._adm_loss(phi),
-            bisim_loss=self._bisim_loss(encoder, phi),
+            bisim_loss=self._bisim_loss(encoder, theta, phi),
             noise_estimator=estimator,
             zeta_grad=cfg.zeta_grad,
-            num_samples=cfg.bisim.num_samples,
-            generation_steps=cfg.bisim.generation_steps,
             noise_every=cfg.adm.noise_every,
             whiten_reg=cfg.adm.whiten_reg,
             target_tau=cfg.bisim.target_tau,
@@ -178,17 +177,9 @@ class Agent(nn.Module):
             term_a_weight=adm.term_a_weight,
         )
 
-    def _bisim_loss(self, encoder, phi) -> LossModule | None:
+    def _bisim_loss(self, encoder, theta, phi) -> LossModule | None:
         cfg, form = self.cfg, self.parts.bisim
         gamma = cfg.optim.gamma
-        if form == "paper":
-            return BisimulationLoss(
-                state_weight=cfg.bisim.state_weight,
-                reward_weight=cfg.bisim.reward_weight,
-                reward=phi is not None,
-            )
-        if form == "pairwise":
-            return PairwiseBisimulationLoss(c_r=cfg.bisim.c_r, c_s=cfg.bisim.c_s, gamma=gamma)
         if form == "dbc":
             return DBCBisimulationLoss(
                 encoder,
@@ -196,7 +187,25 @@ class Agent(nn.Module):
                 nn.Linear(self.state_dim, 1),
                 gamma=gamma,
             )
-        return None
+        if form == "paper":
+            loss: BisimulationLoss | PairwiseBisimulationLoss = BisimulationLoss(
+                state_weight=cfg.bisim.state_weight,
+                reward_weight=cfg.bisim.reward_weight,
+                reward=phi is not None,
+            )
+        elif form == "pairwise":
+            loss = PairwiseBisimulationLoss(c_r=cfg.bisim.c_r, c_s=cfg.bisim.c_s, gamma=gamma)
+        else:
+            return None
+        return DiffusionBisimulation(
+            loss,
+            theta,
+            phi if form == "paper" else None,
+            num_samples=cfg.bisim.num_samples,
+            generation_steps=cfg.bisim.generation_steps,
+            # term B alone trains the networks only above delta: samples stop there
+            end_at_delta=cfg.adm.term_a_weight == 0,
+        )
 
     # ------------------------------------------------------------------ parts by name
     @property
