@@ -19,19 +19,17 @@ import sys
 import tempfile
 from pathlib import Path
 
-VARIANTS = (
-    "cadiff",
-    "sac",
-    "dmbp",
-    "dbc",
-    "sac_encoder",
-    "no_bisim",
-    "no_obs_denoise",
-    "no_reward_denoise",
-)
-CASES = [(v, "sac") for v in VARIANTS] + [
-    (v, a) for a in ("td3", "crossq") for v in ("sac", "cadiff")
-]
+
+def cases() -> list[tuple[str, str]]:
+    """Every variant on SAC, then ``sac`` and ``cadiff`` on TD3 and CrossQ."""
+    from typing import get_args
+
+    from recipes.config import Variant
+
+    variants = get_args(Variant)
+    return [(v, "sac") for v in variants] + [
+        (v, a) for a in ("td3", "crossq") for v in ("sac", "cadiff")
+    ]
 
 
 def fingerprint(variant: str, algo: str, frames: int) -> tuple[str, str]:
@@ -68,10 +66,10 @@ def main() -> None:
     parser.add_argument("--cases", default=None, help="comma-separated variant@algo")
     args = parser.parse_args()
     sys.path.insert(0, str(args.code.resolve()))
-    cases = CASES
+    chosen = cases()
     if args.cases:
-        cases = [tuple(c.split("@")) if "@" in c else (c, "sac") for c in args.cases.split(",")]
-    for variant, algo in cases:
+        chosen = [tuple(c.split("@")) if "@" in c else (c, "sac") for c in args.cases.split(",")]
+    for variant, algo in chosen:
         digest, final = fingerprint(variant, algo, args.frames)
         print(f"{variant}@{algo} {digest} {final}", flush=True)
 

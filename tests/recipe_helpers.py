@@ -32,27 +32,27 @@ PENDULUM = EnvStats(
 )
 
 
+#: A tiny run (400 frames on Pendulum-P by default: two segments, two evaluations) as
+#: command-line overrides; :func:`tiny` builds its config, the subprocess tests pass them.
+TINY = [
+    "collector.total_frames=400",
+    "collector.init_random_frames=200",
+    "collector.frames_per_batch=100",
+    "buffer.batch_size=32",
+    "eval.every_frames=200",
+    "eval.episodes=1",
+    "eval.max_steps=30",
+    "checkpoint.every_frames=200",
+    "env.norm_frames=100",
+    "logger.progress_bar=false",
+    "network.hidden=32",
+    "adm.hidden=32",
+]
+
+
 def tiny(tmp_path: Path, variant: str, *extra: str, preset: str = "pendulum"):
-    return make_config(
-        preset,
-        [
-            f"variant={variant}",
-            "collector.total_frames=400",
-            "collector.init_random_frames=200",
-            "collector.frames_per_batch=100",
-            "buffer.batch_size=32",
-            "eval.every_frames=200",
-            "eval.episodes=1",
-            "eval.max_steps=30",
-            "checkpoint.every_frames=200",
-            "env.norm_frames=100",
-            "logger.progress_bar=false",
-            f"logger.log_dir={tmp_path}",
-            "network.hidden=32",
-            "adm.hidden=32",
-            *extra,
-        ],
-    )
+    overrides = [f"variant={variant}", *TINY, f"logger.log_dir={tmp_path}", *extra]
+    return make_config(preset, overrides)
 
 
 def agent_and_batch(variant: str, tmp_path: Path, *extra: str):

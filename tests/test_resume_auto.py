@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from recipe_helpers import tiny
+from recipe_helpers import TINY, tiny
 
 from recipes import checkpoint, rundir
 from recipes.checkpoint import CheckpointMismatch
@@ -92,22 +92,7 @@ def test_a_save_killed_before_its_commit_leaves_the_previous_checkpoint(tmp_path
 
 
 #: a tiny Pendulum-P run of 1,000 frames in five segments, as command-line overrides
-KILLED_RUN = [
-    "preset=pendulum",
-    "collector.total_frames=1000",
-    "collector.init_random_frames=200",
-    "collector.frames_per_batch=100",
-    "buffer.batch_size=32",
-    "eval.every_frames=200",
-    "eval.episodes=1",
-    "eval.max_steps=30",
-    "checkpoint.every_frames=200",
-    "env.norm_frames=100",
-    "logger.progress_bar=false",
-    "network.hidden=32",
-    "adm.hidden=32",
-    "resume=auto",
-]
+KILLED_RUN = ["preset=pendulum", *TINY, "collector.total_frames=1000", "resume=auto"]
 
 
 def _launch(log_dir: Path, variant: str) -> subprocess.Popen:

@@ -11,6 +11,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from omegaconf import OmegaConf
+from recipe_helpers import TINY
 
 from recipes.config import METHOD_GROUPS, PRESETS, register_configs
 from recipes.sac_cadiff import make_config
@@ -92,18 +93,8 @@ def test_submitit_local_multirun_of_two_tiny_runs_resumes_on_relaunch(tmp_path):
         "preset=pendulum",
         "variant=sac,sac_encoder",
         "resume=auto",
-        "collector.total_frames=400",
-        "collector.init_random_frames=200",
-        "collector.frames_per_batch=100",
-        "buffer.batch_size=32",
-        "eval.every_frames=200",
-        "eval.episodes=1",
-        "eval.max_steps=30",
-        "checkpoint.every_frames=200",
-        "env.norm_frames=100",
-        "logger.progress_bar=false",
+        *TINY,
         f"logger.log_dir={tmp_path / 'runs'}",
-        "network.hidden=32",
     ]
     first = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, timeout=900)
     assert first.returncode == 0, first.stderr[-3000:]
