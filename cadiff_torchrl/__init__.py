@@ -37,9 +37,10 @@ from cadiff_torchrl.modules.latent_noise import LatentNoiseEstimator
 from cadiff_torchrl.modules.recurrent_encoder import RecurrentGRUEncoder, make_recurrent_encoder
 from cadiff_torchrl.modules.score_networks import ResidualMLPScoreNet, UNet1DScoreNet
 
-# --- objectives: the ADM loss and the bisimulation losses ---
+# --- objectives: the ADM loss, the bisimulation losses, the front-end and a TorchRL loss as one ---
 from cadiff_torchrl.objectives.adm import ADMLoss
 from cadiff_torchrl.objectives.bisimulation import BisimulationLoss, PairwiseBisimulationLoss
+from cadiff_torchrl.objectives.cadiff import CaDiffLoss
 from cadiff_torchrl.objectives.dbc import DBCBisimulationLoss, GaussianTransitionModel
 from cadiff_torchrl.objectives.diffusion_bisimulation import (
     DiffusionBisimulation,
@@ -54,6 +55,7 @@ __all__ = [
     "BisimulationLoss",
     "BlockSampler",
     "CaDiffFrontEnd",
+    "CaDiffLoss",
     "CarryForward",
     "CleanCopy",
     "DBCBisimulationLoss",

@@ -1,17 +1,16 @@
 """One variant's agent: the CaDiff front-end (``cadiff_torchrl.frontend``) built from the config,
 and the TorchRL loss of ``cfg.algo`` behind it (``recipes/algos.py``).
 
-An update reads, top to bottom::
+An update reads, top to bottom (``cadiff_torchrl.objectives.cadiff.CaDiffLoss``)::
 
-    rl_batch, aux = frontend(batch)   # causal states, denoised reward, ADM and bisimulation
-    rl = rl_loss(rl_batch)            # SACLoss / TD3Loss / CrossQLoss forward, unchanged
-    backward(aux + rl)                # each loss reaches only its gradient-table groups
+    loss_td = agent.loss(batch)   # front-end (states, reward, ADM, bisimulation) + RL loss
+    agent.loss.backward(loss_td)  # each loss reaches only its gradient-table groups
 """
 
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torch import nn
 from torchrl.objectives import LossModule
@@ -32,7 +31,8 @@ from cadiff_torchrl import (
     make_encoder,
     make_recurrent_encoder,
 )
-from cadiff_torchrl.frontend import CaDiffFrontEnd, backward, state_key
+from cadiff_torchrl.frontend import CaDiffFrontEnd, state_key
+from cadiff_torchrl.objectives.cadiff import CaDiffLoss
 from recipes.algos import make_rl_parts, rl_groups
 from recipes.builders import EnvStats, state_dim
 from recipes.settings import ESTIMATED, known_noise, resolve
@@ -85,10 +85,9 @@ class Agent(nn.Module):
         rl = make_rl_parts(
             cfg, in_key=key, state_dim=self.state_dim, action_spec=stats.action_spec(cfg.device)
         )
-        self.rl_loss: LossModule = rl.loss
         self.actor, self.acting_actor = rl.actor, rl.acting_actor
         self.target_updater = rl.target_updater
-        self.frontend = CaDiffFrontEnd(
+        frontend = CaDiffFrontEnd(
             encoder=encoder,
             theta=theta,
             phi=phi,
@@ -105,7 +104,7 @@ class Agent(nn.Module):
             estimate_delta=settings.get("theta.delta") == ESTIMATED,
             burn_in=cfg.buffer.burn_in if net.encoder == "recurrent" else 0,
         )
-        self._actor_params: list[nn.Parameter] | None = None
+        self.loss = CaDiffLoss(frontend, rl.loss, bisim_weight=self._bisim_weight())
 
     # ------------------------------------------------------------------ builders
     def _denoiser(
@@ -209,6 +208,14 @@ class Agent(nn.Module):
 
     # ------------------------------------------------------------------ parts by name
     @property
+    def frontend(self) -> CaDiffFrontEnd:
+        return self.loss.frontend
+
+    @property
+    def rl_loss(self) -> LossModule:
+        return self.loss.rl_loss
+
+    @property
     def encoder(self):
         return self.frontend.encoder
 
@@ -232,38 +239,13 @@ class Agent(nn.Module):
         """Trainable parameters by the names used in the gradient table."""
         return {**rl_groups(self.rl_loss), **self.frontend.module_groups()}
 
-    def loss_weights(self, names) -> dict[str, float]:
-        """Weight of each ``loss_*`` entry in the total (``bisim.weight`` on the bisimulation
-        terms; ``"auto"``: 1 for the paper form, ``latent_dim`` for the pairwise form)."""
+    def _bisim_weight(self) -> float:
+        """``bisim.weight`` (``"auto"``: 1 for the paper form, ``latent_dim`` for the pairwise
+        form: its RMS-unit squared error times d is in Euclidean units)."""
         weight = self.cfg.bisim.weight
         if weight == "auto":
             weight = self.state_dim if self.parts.bisim == "pairwise" else 1.0
-        return {n: float(weight) if n.startswith("loss_bisim") else 1.0 for n in names}
-
-    # ------------------------------------------------------------------ update
-    def losses(self, batch: TensorDictBase) -> TensorDict:
-        """All ``loss_*`` entries of one update and detached diagnostics: the front-end's
-        ADM and bisimulation terms, then the TorchRL loss's own output (alpha, entropy...)."""
-        rl_batch, aux = self.frontend(batch)
-        rl = self.rl_loss(rl_batch)
-        # TD3Loss also returns per-sample values (pred_value, target_value...): their means
-        metrics = {k: v if v.ndim == 0 else v.detach().mean() for k, v in rl.items()}
-        return TensorDict({**aux.to_dict(), **metrics}, batch_size=[])
-
-    def backward(
-        self, losses: TensorDictBase, weights: dict[str, float], retain_graph: bool = False
-    ) -> None:
-        """Back-propagate the ``loss_*`` entries named in ``weights``, each times its weight;
-        the actor loss only into the actor (``cadiff_torchrl.frontend.backward``)."""
-        backward(losses, weights, self._actor_inputs(), retain_graph=retain_graph)
-
-    def _actor_inputs(self) -> list[nn.Parameter]:
-        if self._actor_params is None:
-            groups = self.module_groups()
-            rows = self.table["loss_actor"]
-            params = [p for g in rows if g in groups for p in groups[g]]
-            self._actor_params = [p for p in params if p.requires_grad]
-        return self._actor_params
+        return float(weight)
 
     def before_update(self, batch: TensorDictBase, updates: int) -> None:
         self.frontend.before_update(batch, updates)

@@ -117,7 +117,7 @@ class Trainer:
             self.agent, algo_setting(cfg, "lr"), algo_setting(cfg, "adam_beta1")
         )
         self.buffer = build_replay_buffer(cfg)
-        self.loss_fn = torch.compile(self.agent.losses) if cfg.compile else self.agent.losses
+        self.loss_fn = torch.compile(self.agent.loss) if cfg.compile else self.agent.loss
         self.identity = {
             "variant": cfg.variant,
             "algo": cfg.algo,
@@ -166,7 +166,13 @@ class Trainer:
         }
 
     def _restore(self, state: dict[str, Any]) -> None:
-        self.agent.load_state_dict(state["agent"])
+        try:
+            self.agent.load_state_dict(state["agent"])
+        except RuntimeError as err:  # another layout of the agent's modules
+            raise checkpoint.CheckpointMismatch(
+                f"resume: the checkpoint's agent was written by another version of the recipe "
+                f"({str(err).splitlines()[0]})"
+            ) from None
         self.optimizer.load_state_dict(state["optimizer"])
         counters = state["counters"]
         self.frames, self.updates = counters["frames"], counters["updates"]
@@ -197,10 +203,10 @@ class Trainer:
         update_actor = self.updates % self.policy_delay == 0
         if not update_actor:  # the actor (and its temperature) wait for their turn
             names = [n for n in names if n not in ("loss_actor", "loss_alpha")]
-        weights = agent.loss_weights(names)
+        weights = agent.loss.weights(names)
         grads = zeta_gradients(agent, losses, weights) if diagnose else {}
         self.optimizer.zero_grad(set_to_none=True)
-        agent.backward(losses, weights)
+        agent.loss.backward(losses, weights=weights)
         clip = self.cfg.optim.max_grad_norm
         for group in self.optimizer.param_groups if clip is not None else ():
             # per module group: a large critic gradient must not shrink the actor's, the

@@ -377,6 +377,18 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "return False",
         ["tests/test_gradient_table.py"],
     ),
+    "CaDiffLoss lets the actor loss train the front-end": (
+        "cadiff_torchrl/objectives/cadiff.py",
+        "params = self.rl_loss.actor_network_params.values(True, True)",
+        "params = self.parameters()",
+        ["tests/test_frontend.py -k update_shape"],
+    ),
+    "CaDiffLoss ignores the bisimulation weight": (
+        "cadiff_torchrl/objectives/cadiff.py",
+        'return {n: self.bisim_weight if n.startswith("loss_bisim") else 1.0 for n in names}',
+        "return {n: 1.0 for n in names}",
+        ["tests/test_frontend.py -k update_shape"],
+    ),
     # resume=auto, the method group, the campaign tables
     "a continued run keeps the lost segment's rows": (
         "recipes/rundir.py",

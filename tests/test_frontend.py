@@ -22,6 +22,7 @@ from cadiff_torchrl import (
     make_env,
 )
 from cadiff_torchrl.frontend import CaDiffFrontEnd, backward
+from cadiff_torchrl.objectives.cadiff import CaDiffLoss
 
 OBS, ACT, LATENT, H = 2, 1, 8, 4
 
@@ -95,6 +96,41 @@ def test_a_torchrl_loss_reads_the_front_end_through_its_default_keys(parts):
     out = sac(rl_batch)
     assert {"loss_actor", "loss_qvalue", "loss_alpha"} <= set(out.keys())
     assert {"loss_adm_state", "loss_adm_reward", "loss_bisim_state"} <= set(aux.keys())
+
+
+def test_cadiff_loss_has_torchrl_s_update_shape_and_the_front_end_s_gradients(parts):
+    """``loss(batch)`` then ``loss.backward(loss_td)``: the same gradients, bit for bit, as the
+    front-end and SAC called apart with ``backward``; the actor loss reaches no encoder
+    parameter; the bisimulation weight scales its terms."""
+    frontend, sac, batch = parts
+    params = [*frontend.parameters(), *sac.parameters()]
+
+    def grads() -> list:
+        out = [None if p.grad is None else p.grad.clone() for p in params]
+        for p in params:
+            p.grad = None
+        return out
+
+    loss = CaDiffLoss(frontend, sac, bisim_weight=2.0)
+    torch.manual_seed(3)
+    loss_td = loss(batch)
+    loss.backward(loss_td)
+    combined = grads()
+    torch.manual_seed(3)
+    rl_batch, aux = frontend(batch)
+    losses = sac(rl_batch).update(aux)
+    names = [n for n in losses.keys() if n.startswith("loss_")]  # noqa: SIM118
+    weights = {n: 2.0 if n.startswith("loss_bisim") else 1.0 for n in names}
+    actor = [p for p in sac.actor_network_params.values(True, True) if p.requires_grad]
+    backward(losses, weights, actor)
+    apart = grads()
+    for a, b in zip(combined, apart, strict=True):
+        assert (a is None and b is None) or torch.equal(a, b)
+    loss.backward(loss(batch), weights={"loss_actor": 1.0})
+    assert all(p.grad is None or not p.grad.any() for p in frontend.encoder.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in actor)
+    with pytest.raises(ValueError, match="bisim_weight"):
+        CaDiffLoss(frontend, sac, bisim_weight=0)
 
 
 @pytest.mark.parametrize("restricted", [True, False])

@@ -37,7 +37,7 @@ def test_other_torchrl_losses_keep_the_gradient_table(algo, variant, tmp_path):
     """TD3Loss and CrossQLoss behind the front-end: their own loss entries (TD3 has no
     alpha), each reaching exactly its table groups; the other entries are detached."""
     agent, batch = agent_and_batch(variant, tmp_path, f"algo={algo}")
-    losses = agent.losses(batch)
+    losses = agent.loss(batch)
     rl = {n for n in losses.keys() if n in ("loss_qvalue", "loss_actor", "loss_alpha")}  # noqa: SIM118
     assert rl == ({"loss_qvalue", "loss_actor"} | ({"loss_alpha"} if algo == "crossq" else set()))
     assert ("alpha" in agent.module_groups()) == (algo == "crossq")
@@ -56,11 +56,11 @@ def test_tweedie_sampler_with_term_b_alone_keeps_the_gradient_table(form, tmp_pa
 
 
 def _check_gradient_table(agent, batch, variant: str, zeta_grad: str) -> None:
-    """Each loss alone, back-propagated the way the update does (``Agent.backward``), puts a
+    """Each loss alone, back-propagated the way the update does (``CaDiffLoss.backward``), puts a
     non-zero gradient on exactly the groups of its table row."""
     table = gradient_table(zeta_grad)
     groups = agent.module_groups()
-    losses = agent.losses(batch)
+    losses = agent.loss(batch)
     assert losses.keys(), "no loss computed"
     for name, value in losses.items():
         assert torch.isfinite(value), name
@@ -68,7 +68,7 @@ def _check_gradient_table(agent, batch, variant: str, zeta_grad: str) -> None:
             assert not value.requires_grad, name  # diagnostics are detached
             continue
         agent.zero_grad(set_to_none=True)
-        agent.backward(losses, {name: 1.0}, retain_graph=True)
+        agent.loss.backward(losses, weights={name: 1.0}, retain_graph=True)
         reached = {
             group
             for group, ps in groups.items()

@@ -88,7 +88,7 @@ def test_policy_and_losses_never_read_clean_keys(variant, tmp_path):
 def test_losses_leave_the_batch_unchanged(tmp_path):
     agent, batch = agent_and_batch("cadiff", tmp_path)
     before = batch.clone()
-    agent.losses(batch)
+    agent.loss(batch)
     assert (batch == before).all()
     assert set(batch.keys(True, True)) == set(before.keys(True, True))
 

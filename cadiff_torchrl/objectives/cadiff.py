@@ -1,0 +1,93 @@
+"""``CaDiffLoss``: the CaDiff front-end and any TorchRL off-policy loss as one ``LossModule``.
+
+An update has TorchRL's shape::
+
+    loss_td = loss(batch)      # every loss_* entry and the diagnostics
+    loss.backward(loss_td)     # each loss into the parameters its gradient-table row names
+    optim.step()
+    updater.step()             # the RL loss's target networks (SoftUpdate on loss.rl_loss)
+
+``loss.backward`` is the one backward of the update: a plain ``sum().backward()`` would be
+wrong, because the actor loss of SAC, TD3 and CrossQ evaluates the critic on the state entry
+the critic loss reads, whose graph reaches the encoder (docs/method.md §4).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+from torchrl.objectives import LossModule
+
+from cadiff_torchrl.frontend import CaDiffFrontEnd, backward
+
+__all__ = ["CaDiffLoss"]
+
+
+class CaDiffLoss(LossModule):
+    """The front-end (encoder, theta, phi and their ADM and bisimulation losses) in front of a
+    TorchRL loss, unchanged, reading ``frontend.out_key``.
+
+    Args:
+        frontend: a :class:`~cadiff_torchrl.frontend.CaDiffFrontEnd`.
+        rl_loss: ``SACLoss``, ``TD3Loss``, ``CrossQLoss``... whose actor and critic read
+            ``frontend.out_key``.
+        bisim_weight: multiplier of the ``loss_bisim*`` entries in the backward, > 0.
+
+    Example:
+        >>> loss = CaDiffLoss(frontend, SACLoss(actor, qvalue))
+        >>> loss_td = loss(batch)
+        >>> loss.backward(loss_td)
+    """
+
+    def __init__(
+        self, frontend: CaDiffFrontEnd, rl_loss: LossModule, *, bisim_weight: float = 1.0
+    ) -> None:
+        super().__init__()
+        if not isinstance(bisim_weight, int | float) or not 0 < bisim_weight < float("inf"):
+            raise ValueError(f"bisim_weight must be a number > 0, got {bisim_weight!r}")
+        self.rl_loss, self.frontend = rl_loss, frontend
+        self.bisim_weight = float(bisim_weight)
+        self._actor_params: list[nn.Parameter] | None = None
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    def forward(self, batch: TensorDictBase) -> TensorDict:
+        """All ``loss_*`` entries of one update and detached diagnostics: the front-end's ADM
+        and bisimulation terms, then the TorchRL loss's own output (alpha, entropy...)."""
+        rl_batch, aux = self.frontend(batch)
+        rl = self.rl_loss(rl_batch)
+        # TD3Loss also returns per-sample values (pred_value, target_value...): their means
+        metrics = {k: v if v.ndim == 0 else v.detach().mean() for k, v in rl.items()}
+        return TensorDict({**aux.to_dict(), **metrics}, batch_size=[])
+
+    def weights(self, names: Iterable[str]) -> dict[str, float]:
+        """Each ``loss_*`` entry's weight in the backward (``bisim_weight`` on the
+        bisimulation terms, 1 elsewhere)."""
+        return {n: self.bisim_weight if n.startswith("loss_bisim") else 1.0 for n in names}
+
+    def actor_parameters(self) -> list[nn.Parameter]:
+        """The parameters the actor loss trains: the actor's, nothing of the front-end."""
+        if self._actor_params is None:
+            params = self.rl_loss.actor_network_params.values(True, True)
+            self._actor_params = [p for p in params if p.requires_grad]
+        return self._actor_params
+
+    def backward(
+        self,
+        loss_td: TensorDictBase,
+        *,
+        skip: Iterable[str] = (),
+        weights: dict[str, float] | None = None,
+        retain_graph: bool = False,
+    ) -> None:
+        """Back-propagate every ``loss_*`` entry of ``loss_td`` but ``skip`` (TD3's delayed
+        actor), each times its weight (:meth:`weights`, or ``weights``); the actor loss only
+        into the actor (:func:`~cadiff_torchrl.frontend.backward`)."""
+        if weights is None:
+            skipped = set(skip)
+            names = [n for n in loss_td.keys() if n.startswith("loss_") and n not in skipped]  # noqa: SIM118
+            weights = self.weights(names)
+        backward(loss_td, weights, self.actor_parameters(), retain_graph=retain_graph)
