@@ -375,8 +375,9 @@ def main() -> None:
     if args.per_run:
         print("\n## Mechanisms per run\n")
         print(mechanism_table(runs, per_run=True))
-    print("\n## CaDiff: noise scale x delta (paper Table III)\n")
-    print(delta_table(runs))
+    if any(run["variant"].split("[")[0] == "cadiff" for run in runs):
+        print("\n## CaDiff: noise scale x delta (paper Table III)\n")
+        print(delta_table(runs))
     if args.plots is not None:
         for path in plot_curves(runs, args.plots):
             print(f"wrote {path}")
