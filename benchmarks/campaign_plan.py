@@ -22,27 +22,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import kit
 import torch
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
 from omegaconf import OmegaConf
 from throughput import config_fps
 
-from recipes.config import register_configs
-
-CONF = Path(__file__).resolve().parents[1] / "recipes" / "conf"
+from recipes.config import CONF_DIR, compose
 
 
 def grid(experiment: str) -> dict[str, list[str]]:
     """The experiment's sweep axes, ``name -> values``, in its order."""
-    params = OmegaConf.load(CONF / "experiment" / f"{experiment}.yaml").hydra.sweeper.params
+    params = OmegaConf.load(CONF_DIR / "experiment" / f"{experiment}.yaml").hydra.sweeper.params
     return {name: str(values).split(",") for name, values in params.items()}
-
-
-def run_config(experiment: str, overrides: list[str]):
-    register_configs()
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(str(CONF), version_base=None):
-        return compose("config", overrides=[f"+experiment={experiment}", *overrides])
 
 
 def main() -> None:
@@ -67,7 +56,8 @@ def main() -> None:
     total = 0.0
     for task in tasks:
         for method in methods:
-            cfg = run_config(args.experiment, [f"+method={method}", f"env.name={task}"])
+            overrides = [f"+method={method}", f"env.name={task}"]
+            cfg = compose([f"+experiment={args.experiment}", *overrides])
             fps = config_fps(cfg, warmup=args.warmup, frames=args.frames)
             hours = cfg.collector.total_frames / fps / 3600
             total += seeds * hours

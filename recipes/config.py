@@ -15,6 +15,7 @@ import functools
 import types
 import typing
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Literal
 
 from hydra.core.config_store import ConfigStore
@@ -295,6 +296,25 @@ def choices(cls: type = Config, prefix: str = "") -> dict[str, tuple]:
         elif (values := _literal_values(hint)) is not None:
             out[prefix + name] = values
     return out
+
+
+#: hydra's config folder of the recipe: the sweep grids (``experiment/``)
+CONF_DIR = Path(__file__).resolve().parent / "conf"
+
+
+def compose(overrides: list[str]):
+    """The config ``python recipes/sac_cadiff.py <overrides>`` gets, composed by hydra (groups
+    such as ``+experiment=campaign_tier1`` and ``+method=paper`` included)."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    register_configs()
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(str(CONF_DIR), version_base=None):
+        cfg = hydra_compose("config", overrides=overrides)
+    GlobalHydra.instance().clear()
+    return cfg
 
 
 def register_configs() -> None:

@@ -372,9 +372,9 @@ def main(cfg: DictConfig) -> dict[str, float]:
         if cfg.code_commit is None:
             cfg.code_commit = code_commit()
         folder = rundir.path(cfg)
-        rundir.check_same_run(folder, cfg)
         done = rundir.finished_summary(folder, cfg.collector.total_frames)
         if done is not None:
+            rundir.check_same_run(folder, cfg)  # (a run that continues: the Trainer checks)
             print(f"resume=auto: {folder} finished at {done['frames']} frames: skipped")
             return done
     trainer = Trainer(cfg)

@@ -8,26 +8,14 @@ import sys
 from pathlib import Path
 
 import pytest
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
 from omegaconf import OmegaConf
 from recipe_helpers import TINY
 
-from recipes.config import METHOD_GROUPS, PRESETS, register_configs
+from recipes.config import CONF_DIR, METHOD_GROUPS, PRESETS, compose
 from recipes.sac_cadiff import make_config
 from recipes.tables import variant_label
 
 ROOT = Path(__file__).resolve().parents[1]
-CONF = ROOT / "recipes" / "conf"
-
-
-def hydra_config(overrides: list[str]):
-    register_configs()
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(str(CONF), version_base=None):
-        cfg = compose("config", overrides=overrides, return_hydra_config=False)
-    GlobalHydra.instance().clear()
-    return cfg
 
 
 def plain(cfg) -> dict:
@@ -41,7 +29,7 @@ def plain(cfg) -> dict:
 @pytest.mark.parametrize("method", ["sac", "cadiff", "paper"])
 def test_method_composes_as_make_config_builds_it(method):
     overrides = ["collector.total_frames=50000", "seed=2"]
-    composed = hydra_config([f"+method={method}", *overrides])
+    composed = compose([f"+method={method}", *overrides])
     built = make_config("default", overrides, method=method)
     assert plain(composed) == plain(built)
 
@@ -63,12 +51,12 @@ def test_method_paper_is_the_paper_preset_method_at_the_run_budget():
 
 
 def test_campaign_tier1_composes_the_same_schedule_for_every_method():
-    grid = OmegaConf.load(CONF / "experiment" / "campaign_tier1.yaml").hydra.sweeper.params
+    grid = OmegaConf.load(CONF_DIR / "experiment" / "campaign_tier1.yaml").hydra.sweeper.params
     methods = grid["+method"].split(",")
     assert methods[-1] == "paper"  # the slowest last
     schedules = set()
     for method in methods:
-        cfg = hydra_config(["+experiment=campaign_tier1", f"+method={method}"])
+        cfg = compose(["+experiment=campaign_tier1", f"+method={method}"])
         assert cfg.resume == "auto"
         assert (cfg.env.pomdp, cfg.env.obs_noise, cfg.env.reward_noise) == ("P", 0.5, 0.5)
         schedules.add(

@@ -79,15 +79,13 @@ class CaDiffLoss(LossModule):
         self,
         loss_td: TensorDictBase,
         *,
-        skip: Iterable[str] = (),
         weights: dict[str, float] | None = None,
         retain_graph: bool = False,
     ) -> None:
-        """Back-propagate every ``loss_*`` entry of ``loss_td`` but ``skip`` (TD3's delayed
-        actor), each times its weight (:meth:`weights`, or ``weights``); the actor loss only
-        into the actor (:func:`~cadiff_torchrl.frontend.backward`)."""
+        """Back-propagate the ``loss_*`` entries named in ``weights``, each times its weight
+        (default: every entry of ``loss_td``, weighted by :meth:`weights`; a delayed actor
+        leaves its entries out); the actor loss only into the actor
+        (:func:`~cadiff_torchrl.frontend.backward`)."""
         if weights is None:
-            skipped = set(skip)
-            names = [n for n in loss_td.keys() if n.startswith("loss_") and n not in skipped]  # noqa: SIM118
-            weights = self.weights(names)
+            weights = self.weights(n for n in loss_td.keys() if n.startswith("loss_"))  # noqa: SIM118
         backward(loss_td, weights, self.actor_parameters(), retain_graph=retain_graph)

@@ -132,9 +132,10 @@ class DiffusionBisimulation(LossModule):
 
     @property
     def in_keys(self) -> list[NestedKey]:
-        read: list[NestedKey] = [keys.LATENT, keys.STATE_DENOISED, keys.ACTION]
-        read += [keys.REWARD_DENOISED, (keys.NEXT, keys.LATENT), (keys.NEXT, keys.REWARD)]
-        return [*read, keys.LATENT_TARGET] if self.needs_target_encoder else read
+        read: list[NestedKey] = [keys.LATENT, keys.ACTION, (keys.NEXT, keys.LATENT)]
+        if self.needs_target_encoder:
+            return [*read, keys.LATENT_TARGET, keys.REWARD_DENOISED]
+        return [*read, keys.STATE_DENOISED, (keys.NEXT, keys.REWARD)]
 
     @property
     def out_keys(self) -> list[str]:
@@ -154,13 +155,21 @@ class DiffusionBisimulation(LossModule):
         shape = (*like.shape[:-1], self.num_samples, width)
         return torch.randn(*shape, device=like.device, dtype=like.dtype)
 
-    def _target_and_prediction(self, denoiser, s_hat, zeta, action, noise, project=None):
-        kwargs = dict(
-            num_steps=self.generation_steps, project=project, end_step=self._end(denoiser)
+    def _samples(self, denoiser, state, action, noise, project=None) -> Tensor:
+        return conditional_samples(
+            denoiser,
+            state,
+            action,
+            noise,
+            num_steps=self.generation_steps,
+            project=project,
+            end_step=self._end(denoiser),
         )
+
+    def _target_and_prediction(self, denoiser, s_hat, zeta, action, noise, project=None):
         with torch.no_grad():
-            target = conditional_samples(denoiser, s_hat.detach(), action, noise, **kwargs)
-        return target, conditional_samples(denoiser, zeta, action, noise, **kwargs)
+            target = self._samples(denoiser, s_hat.detach(), action, noise, project)
+        return target, self._samples(denoiser, zeta, action, noise, project)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         zeta, action = tensordict.get(keys.LATENT), tensordict.get(keys.ACTION)
@@ -169,13 +178,8 @@ class DiffusionBisimulation(LossModule):
         batch = tensordict.batch_size
         if self.needs_target_encoder:
             with torch.no_grad():
-                samples = conditional_samples(
-                    self.theta,
-                    tensordict.get(keys.LATENT_TARGET),
-                    action,
-                    noise,
-                    num_steps=self.generation_steps,
-                    end_step=self._end(self.theta),
+                samples = self._samples(
+                    self.theta, tensordict.get(keys.LATENT_TARGET), action, noise
                 )
             inputs = {
                 keys.LATENT: zeta,
