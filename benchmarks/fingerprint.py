@@ -19,20 +19,33 @@ import sys
 import tempfile
 from pathlib import Path
 
+#: Cases beyond the variants' defaults: the window encoder (``network.encoder=window``).
+WINDOW = "network.encoder=window"
 
-def cases() -> list[tuple[str, str]]:
-    """Every variant on SAC, then ``sac`` and ``cadiff`` on TD3 and CrossQ."""
+
+def cases() -> list[str]:
+    """Every variant on SAC, then ``sac`` and ``cadiff`` on TD3 and CrossQ, then the
+    encoder variants with the window encoder."""
     from typing import get_args
 
     from recipes.config import Variant
 
     variants = get_args(Variant)
-    return [(v, "sac") for v in variants] + [
-        (v, a) for a in ("td3", "crossq") for v in ("sac", "cadiff")
-    ]
+    return (
+        [f"{v}@sac" for v in variants]
+        + [f"{v}@{a}" for a in ("td3", "crossq") for v in ("sac", "cadiff")]
+        + [f"{v}@sac/{WINDOW}" for v in ("cadiff", "sac_encoder")]
+    )
 
 
-def fingerprint(variant: str, algo: str, frames: int) -> tuple[str, str]:
+def parse_case(case: str) -> tuple[str, str, list[str]]:
+    """``variant[@algo][/override,...]`` -> ``(variant, algo, overrides)``."""
+    head, *overrides = case.split("/")
+    variant, _, algo = head.partition("@")
+    return variant, algo or "sac", overrides
+
+
+def fingerprint(variant: str, algo: str, frames: int, overrides: list[str]) -> tuple[str, str]:
     from recipes.sac_cadiff import main, make_config
 
     with tempfile.TemporaryDirectory() as log_dir:
@@ -50,6 +63,7 @@ def fingerprint(variant: str, algo: str, frames: int) -> tuple[str, str]:
                 f"logger.log_dir={log_dir}",
                 "logger.exp_name=run",
                 "code_commit=fingerprint",
+                *overrides,
             ],
         )
         summary = main(cfg)
@@ -63,15 +77,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--code", type=Path, default=Path(__file__).resolve().parents[1])
     parser.add_argument("--frames", type=int, default=1600)
-    parser.add_argument("--cases", default=None, help="comma-separated variant@algo")
+    parser.add_argument("--cases", default=None, help="comma-separated variant[@algo][/override]")
     args = parser.parse_args()
     sys.path.insert(0, str(args.code.resolve()))
-    chosen = cases()
-    if args.cases:
-        chosen = [tuple(c.split("@")) if "@" in c else (c, "sac") for c in args.cases.split(",")]
-    for variant, algo in chosen:
-        digest, final = fingerprint(variant, algo, args.frames)
-        print(f"{variant}@{algo} {digest} {final}", flush=True)
+    for case in args.cases.split(",") if args.cases else cases():
+        variant, algo, overrides = parse_case(case)
+        digest, final = fingerprint(variant, algo, args.frames, overrides)
+        print(f"{case if '@' in case else variant + '@sac'} {digest} {final}", flush=True)
 
 
 if __name__ == "__main__":

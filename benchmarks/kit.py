@@ -257,7 +257,7 @@ def recipe_trainer(
         ],
     )
     trainer = Trainer(cfg)
-    env = build_env(cfg, trainer.stats, seed=0)
+    env = build_env(cfg, trainer.stats, trainer.agent.env_transforms(), seed=0)
     with torch.no_grad():
         data = env.rollout(max(600, 2 * batch), trainer.agent.policy(), break_when_any_done=False)
     trainer.store(data)

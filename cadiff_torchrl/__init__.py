@@ -28,11 +28,11 @@ from cadiff_torchrl.envs.transforms import (
 )
 
 # --- the front-end: encoder > theta (> phi) and their losses before any TorchRL loss ---
-from cadiff_torchrl.frontend import CaDiffFrontEnd, backward
+from cadiff_torchrl.frontend import CaDiffFrontEnd
 
 # --- modules: the encoder zeta, the denoisers theta / phi and their networks ---
 from cadiff_torchrl.modules.denoiser import AsyncDiffusionDenoiser
-from cadiff_torchrl.modules.encoder import WindowGRUEncoder, encode_transitions, make_encoder
+from cadiff_torchrl.modules.encoder import Encoder, WindowGRUEncoder, make_encoder
 from cadiff_torchrl.modules.latent_noise import LatentNoiseEstimator
 from cadiff_torchrl.modules.recurrent_encoder import RecurrentGRUEncoder, make_recurrent_encoder
 from cadiff_torchrl.modules.score_networks import ResidualMLPScoreNet, UNet1DScoreNet
@@ -40,7 +40,7 @@ from cadiff_torchrl.modules.score_networks import ResidualMLPScoreNet, UNet1DSco
 # --- objectives: the ADM loss, the bisimulation losses, the front-end and a TorchRL loss as one ---
 from cadiff_torchrl.objectives.adm import ADMLoss
 from cadiff_torchrl.objectives.bisimulation import BisimulationLoss, PairwiseBisimulationLoss
-from cadiff_torchrl.objectives.cadiff import CaDiffLoss
+from cadiff_torchrl.objectives.cadiff import CaDiffLoss, backward
 from cadiff_torchrl.objectives.dbc import DBCBisimulationLoss, GaussianTransitionModel
 from cadiff_torchrl.objectives.diffusion_bisimulation import (
     DiffusionBisimulation,
@@ -60,6 +60,7 @@ __all__ = [
     "CleanCopy",
     "DBCBisimulationLoss",
     "DiffusionBisimulation",
+    "Encoder",
     "GaussianNoise",
     "GaussianTransitionModel",
     "HistoryWindow",
@@ -77,7 +78,6 @@ __all__ = [
     "WindowGRUEncoder",
     "backward",
     "conditional_samples",
-    "encode_transitions",
     "encoder_transforms",
     "history_from_trajectory",
     "keys",

@@ -1,8 +1,10 @@
-"""Private helpers shared by the library: the finiteness check at module boundaries (NaN or
-inf must never spread silently) and the context that freezes a module's weights."""
+"""Private helpers shared by the library: the range checks of every constructor argument, the
+finiteness check at module boundaries (NaN or inf must never spread silently) and the
+context that freezes a module's weights."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from contextlib import contextmanager
 from contextvars import ContextVar
@@ -10,16 +12,46 @@ from contextvars import ContextVar
 import torch
 from torch import Tensor, nn
 
-__all__ = ["check_finite", "check_positive_int", "checked_once", "frozen_parameters"]
+__all__ = ["check_finite", "check_int", "check_number", "checked_once", "frozen_parameters"]
 
 #: False inside :func:`checked_once`: its inputs were checked on entry.
 _CHECKING: ContextVar[bool] = ContextVar("cadiff_checking", default=True)
 
 
-def check_positive_int(name: str, value: object) -> None:
-    """Raise ``ValueError`` naming ``name`` unless ``value`` is an int >= 1 (not a bool)."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+def check_int(name: str, value: object, low: int = 1, high: int | None = None) -> int:
+    """``value`` if it is an int (not a bool) in ``[low, high]``, else ``ValueError`` naming
+    ``name`` and the range (``high=None``: no upper bound)."""
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, int)
+        or value < low
+        or (high is not None and value > high)
+    ):
+        expected = f">= {low}" if high is None else f"in [{low}, {high}]"
+        raise ValueError(f"{name} must be an int {expected}, got {value!r}")
+    return value
+
+
+def check_number(
+    name: str,
+    value: object,
+    *,
+    gt: float | None = None,
+    ge: float | None = None,
+    lt: float | None = None,
+    le: float | None = None,
+) -> float:
+    """``float(value)`` if it is a finite real number (not a bool) with ``value > gt``,
+    ``>= ge``, ``< lt``, ``<= le`` (those given), else ``ValueError`` naming ``name`` and
+    the bounds."""
+    bounds = [(">", gt), (">=", ge), ("<", lt), ("<=", le)]
+    ok = isinstance(value, int | float) and not isinstance(value, bool)
+    number = float(value) if ok else math.nan  # type: ignore[arg-type]
+    checks = {">": number.__gt__, ">=": number.__ge__, "<": number.__lt__, "<=": number.__le__}
+    if not math.isfinite(number) or not all(checks[op](b) for op, b in bounds if b is not None):
+        expected = " and ".join(f"{op} {b}" for op, b in bounds if b is not None)
+        raise ValueError(f"{name} must be a finite number {expected}".rstrip() + f", got {value!r}")
+    return number
 
 
 def check_finite(name: str, t: Tensor) -> None:

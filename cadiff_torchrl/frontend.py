@@ -11,9 +11,11 @@ theta to the batch root (guided by the stored acting-time ``prev_state_denoised`
     s_hat_t     = theta(zeta(o_t)     | stored s_hat_{t-1}, a_{t-1})
     s_hat_{t+1} = theta(zeta(o_{t+1}) | s_hat_t,            a_t)
 
-With a recurrent encoder the batch is ``(N, T)`` blocks of consecutive steps
-(:class:`~cadiff_torchrl.replay.BlockSampler`); the transitions are their rows after
-``burn_in`` (docs/encoder.md).
+The encoder decides what a replay batch is (:class:`~cadiff_torchrl.modules.encoder.Encoder`):
+i.i.d. transitions with their stored windows, or a recurrent encoder's ``(N, T)`` blocks of
+consecutive steps (:class:`~cadiff_torchrl.replay.BlockSampler`) whose rows after
+``burn_in`` are the transitions (docs/encoder.md). :meth:`CaDiffFrontEnd.env_transforms`
+gives the transforms acting needs in the env.
 
 :meth:`CaDiffFrontEnd.forward` turns a replay batch into (1) the batch a TorchRL loss
 (``SACLoss``, ``TD3Loss``, ``CrossQLoss``, ...) reads through its normal keys: the state
@@ -33,57 +35,23 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import nn
+from torchrl.envs import InitTracker
+from torchrl.envs.transforms import Transform
 from torchrl.objectives import LossModule
 
 from cadiff_torchrl import keys
-from cadiff_torchrl._utils import check_positive_int, checked_once, frozen_parameters
+from cadiff_torchrl._utils import check_int, check_number, checked_once, frozen_parameters
+from cadiff_torchrl.envs.carry import CarryForward
 from cadiff_torchrl.modules.denoiser import AsyncDiffusionDenoiser
-from cadiff_torchrl.modules.encoder import WindowGRUEncoder
+from cadiff_torchrl.modules.encoder import Encoder
 from cadiff_torchrl.modules.latent_noise import LatentNoiseEstimator
-from cadiff_torchrl.modules.recurrent_encoder import RecurrentGRUEncoder, encode_blocks
 from cadiff_torchrl.objectives.adm import ADMLoss
 
-__all__ = [
-    "ACTOR_LOSSES",
-    "ZETA_GRAD",
-    "CaDiffFrontEnd",
-    "backward",
-    "state_key",
-]
+__all__ = ["ZETA_GRAD", "CaDiffFrontEnd", "state_key"]
 
 #: Which losses train the encoder: all its table rows, the critic only, or the bisimulation
 #: only (the paper's Alg. 1).
 ZETA_GRAD = ("both", "critic", "bisim")
-
-
-#: TorchRL's actor losses (SAC, TD3, CrossQ) evaluate the critic on the state entry the
-#: critic loss reads, which carries the graph to zeta: :func:`backward` stops them at the actor.
-ACTOR_LOSSES = ("loss_actor",)
-
-
-def backward(
-    losses: TensorDictBase,
-    weights: dict[str, float],
-    actor_params: list[nn.Parameter],
-    *,
-    retain_graph: bool = False,
-) -> None:
-    """Back-propagate the ``loss_*`` entries of ``losses`` named in ``weights``, each times
-    its weight: an actor loss (:data:`ACTOR_LOSSES`) only into ``actor_params``
-    (``torch.autograd.backward(inputs=...)``), every other loss in one ordinary backward.
-
-    Without it, the actor loss of the RL loss behind :class:`CaDiffFrontEnd` would also
-    train zeta (and theta's chain) through the critic's input.
-    """
-    rest: torch.Tensor | None = None
-    for name, weight in weights.items():
-        value = losses.get(name) * weight
-        if name in ACTOR_LOSSES:
-            torch.autograd.backward(value, inputs=actor_params, retain_graph=True)
-        else:
-            rest = value if rest is None else rest + value
-    if rest is not None and rest.requires_grad:
-        rest.backward(retain_graph=retain_graph)
 
 
 def state_key(*, encoder: bool, theta: bool) -> str:
@@ -98,8 +66,10 @@ class CaDiffFrontEnd(nn.Module):
     """Encoder ▸ theta (▸ phi) and their ADM / bisimulation losses.
 
     Args:
-        encoder: ``zeta`` (reads ``keys.HISTORY``, writes ``keys.LATENT``), or None:
-            the policy reads the observation.
+        encoder: ``zeta``, an :class:`~cadiff_torchrl.modules.encoder.Encoder`
+            (:func:`~cadiff_torchrl.modules.recurrent_encoder.make_recurrent_encoder` or
+            :func:`~cadiff_torchrl.modules.encoder.make_encoder`; writes ``keys.LATENT``), or
+            None: the policy reads the observation.
         theta: the state denoiser (writes ``keys.STATE_DENOISED``), or None.
         phi: the reward denoiser (writes ``keys.REWARD_DENOISED``), or None.
         adm_state_loss: the ADM objective of ``theta`` (None: theta is not trained).
@@ -123,19 +93,22 @@ class CaDiffFrontEnd(nn.Module):
             reward (False: phi still trains and serves the bisimulation).
         estimate_delta: with ``noise_estimator``, set theta's delta from the latent-noise
             estimate (False: theta keeps its delta; the estimate serves the whitening only).
-        burn_in: with a recurrent encoder (:func:`make_recurrent_encoder`), the context rows
-            at the start of each replayed block (``BlockSampler``): the batch is ``(N, T)``
-            blocks and the losses train on ``[:, burn_in:]``.
+        actor_encoder: the actor's own encoder (the same kind as ``encoder``, its latent
+            under another key, e.g. ``keys.ACTOR_LATENT``), trained by the actor loss alone,
+            while ``encoder`` serves the critic (separate actor and critic RNNs, as
+            pomdp-baselines recommends); only for a recurrent baseline (no theta, no
+            bisimulation). The actor then reads :attr:`actor_key`.
 
     Raises:
         ValueError: on an unknown ``zeta_grad``, a bisimulation loss without an encoder,
-            or CaDiff's bisimulation without theta.
+            CaDiff's bisimulation without theta, or an ``actor_encoder`` beside theta, a
+            bisimulation loss or no critic encoder.
     """
 
     def __init__(
         self,
         *,
-        encoder: TensorDictModuleBase | None = None,
+        encoder: Encoder | None = None,
         theta: AsyncDiffusionDenoiser | None = None,
         phi: AsyncDiffusionDenoiser | None = None,
         adm_state_loss: ADMLoss | None = None,
@@ -149,31 +122,34 @@ class CaDiffFrontEnd(nn.Module):
         state_on_path: bool = True,
         reward_on_path: bool = True,
         estimate_delta: bool = True,
-        burn_in: int = 0,
+        actor_encoder: Encoder | None = None,
     ) -> None:
         super().__init__()
         if zeta_grad not in ZETA_GRAD:
             raise ValueError(f"zeta_grad must be one of {ZETA_GRAD}, got {zeta_grad!r}")
-        check_positive_int("noise_every", noise_every)
-        if not 0.0 < target_tau <= 1.0:
-            raise ValueError(f"target_tau must be in (0, 1], got {target_tau!r}")
-        if not whiten_reg > 0.0:
-            raise ValueError(f"whiten_reg must be > 0, got {whiten_reg!r}")
+        check_int("noise_every", noise_every)
+        check_number("target_tau", target_tau, gt=0, le=1)
+        check_number("whiten_reg", whiten_reg, gt=0)
         if bisim_loss is not None and encoder is None:
             raise ValueError("bisim_loss needs an encoder (it shapes zeta), got encoder=None")
+        others = (theta, bisim_loss)
+        if actor_encoder is not None and (encoder is None or any(m is not None for m in others)):
+            raise ValueError(
+                "actor_encoder is the actor's own encoder beside the critic's: it needs an "
+                "encoder and neither theta nor a bisimulation loss"
+            )
         self.encoder, self.theta, self.phi = encoder, theta, phi
+        self.actor_encoder = actor_encoder
         self.adm_state_loss, self.adm_reward_loss = adm_state_loss, adm_reward_loss
         self.bisim_loss, self.noise_estimator = bisim_loss, noise_estimator
         self.zeta_grad = zeta_grad
         self.noise_every, self.whiten_reg, self.target_tau = noise_every, whiten_reg, target_tau
-        if isinstance(burn_in, bool) or not isinstance(burn_in, int) or burn_in < 0:
-            raise ValueError(f"burn_in must be an int >= 0, got {burn_in!r}")
-        self.burn_in = burn_in
         self.state_on_path, self.reward_on_path = bool(state_on_path), bool(reward_on_path)
         self.estimate_delta = bool(estimate_delta)
-        self.encoder_target: TensorDictModuleBase | None = None
+        self.encoder_target: Encoder | None = None
         if bisim_loss is not None and bisim_loss.needs_target_encoder:
-            self.encoder_target = copy_frozen(cast(TensorDictModuleBase, encoder))
+            target = copy.deepcopy(cast(nn.Module, encoder)).requires_grad_(False)
+            self.encoder_target = cast(Encoder, target)  # a frozen copy: no gradient reaches it
 
     @property
     def out_key(self) -> str:
@@ -181,17 +157,49 @@ class CaDiffFrontEnd(nn.Module):
         on_path = self.theta is not None and self.state_on_path
         return state_key(encoder=self.encoder is not None, theta=on_path)
 
+    @property
+    def actor_key(self) -> str:
+        """The entry the actor reads: the actor encoder's latent, else :attr:`out_key`."""
+        encoder = self.actor_encoder
+        return encoder.out_keys[0] if encoder is not None else self.out_key
+
+    def _encoders(self) -> list[Encoder]:
+        return [e for e in (self.encoder, self.actor_encoder) if e is not None]
+
     def policy(self, actor: TensorDictModuleBase) -> TensorDictSequential:
-        """encoder ▸ theta ▸ ``actor`` (whichever exist), as one flat TensorDictSequential."""
-        return TensorDictSequential(
-            *[m for m in (self.encoder, self.theta, actor) if m is not None]
-        )
+        """encoder (▸ the actor's own encoder) ▸ theta ▸ ``actor``, whichever exist, as one
+        flat TensorDictSequential. Acting runs the critic's encoder beside the actor's: its
+        state is carried like the actor's, and TD3's actor loss reads the critic's latent
+        from the actor's own input entries."""
+        parts = (*self._encoders(), self.theta, actor)
+        return TensorDictSequential(*[m for m in parts if m is not None])
+
+    def env_transforms(self, action_dim: int) -> list[Transform]:
+        """Fresh env transforms that acting reads, to append after the perturbation and the
+        normalisation: the encoder's (its window, or its carried state), the carried
+        ``prev_action`` (a recurrent encoder and theta read it) and theta's carried guidance
+        ``prev_state_denoised`` (zeros at reset)."""
+        out: list[Transform] = []
+        for transform in (t for encoder in self._encoders() for t in encoder.env_transforms()):
+            if not (
+                isinstance(transform, InitTracker) and any(isinstance(t, InitTracker) for t in out)
+            ):
+                out.append(transform)  # one is_init flag for both encoders
+        reads_prev_action = any(keys.PREV_ACTION in e.in_keys for e in self._encoders())
+        if reads_prev_action or self.theta is not None:
+            out.append(CarryForward(keys.ACTION, keys.PREV_ACTION, shape=(action_dim,)))
+        if self.theta is not None:
+            width = int(cast(int, self.theta.network.x_dim))
+            out.append(CarryForward(keys.STATE_DENOISED, keys.PREV_STATE_DENOISED, shape=(width,)))
+        return out
 
     def module_groups(self) -> dict[str, list[nn.Parameter]]:
         """Trainable parameters by the names of the gradient table (docs/method.md §4)."""
         groups: dict[str, list[nn.Parameter]] = {}
         if self.encoder is not None:
             groups["encoder"] = list(self.encoder.parameters())
+        if self.actor_encoder is not None:
+            groups["actor_encoder"] = list(self.actor_encoder.parameters())
         if self.theta is not None:
             groups["theta"] = list(self.theta.network.parameters())
         if self.phi is not None:
@@ -207,13 +215,7 @@ class CaDiffFrontEnd(nn.Module):
         if self.noise_estimator is None or updates % self.noise_every:
             return
         assert self.encoder is not None and self.theta is not None
-        net = self.encoder.module
-        if isinstance(net, RecurrentGRUEncoder):
-            std = self.noise_estimator.fold(self._recurrent_noise_response(net, batch))
-        else:
-            net = cast(WindowGRUEncoder, net)
-            window = batch.get(keys.HISTORY)
-            std = self.noise_estimator.update(net, window, obs_dim=net.obs_dim)
+        std = self.encoder.estimate_noise(batch, self.noise_estimator)
         if self.theta.whitened:
             w, w_inv, std = self.noise_estimator.whitening(self.whiten_reg)
             self.theta.set_whitening(w, w_inv)
@@ -305,19 +307,17 @@ class CaDiffFrontEnd(nn.Module):
         # 5. what the RL loss reads (the critic's graph to zeta unless zeta_grad=bisim)
         if self.zeta_grad == "bisim":
             rl_state = rl_state.detach()
-        rl_batch = _td(
-            {
-                self.out_key: rl_state,
-                keys.ACTION: action,
-                keys.NEXT: {
-                    self.out_key: td_next.get(self.out_key),
-                    keys.REWARD: r_hat if self.reward_on_path else reward,
-                    keys.DONE: nxt.get(keys.DONE),
-                    keys.TERMINATED: nxt.get(keys.TERMINATED),
-                },
-            },
-            batch,
-        )
+        next_entries = {
+            self.out_key: td_next.get(self.out_key),
+            keys.REWARD: r_hat if self.reward_on_path else reward,
+            keys.DONE: nxt.get(keys.DONE),
+            keys.TERMINATED: nxt.get(keys.TERMINATED),
+        }
+        rl_entries = {self.out_key: rl_state, keys.ACTION: action, keys.NEXT: next_entries}
+        if self.actor_encoder is not None:  # the actor's latents: its graph at t only
+            _, actor_t, actor_next = self.actor_encoder.replay(blocks)
+            rl_entries[self.actor_key], next_entries[self.actor_key] = actor_t, actor_next
+        rl_batch = _td(rl_entries, batch)
         # 6. diagnostics (detached)
         if s_tilde_t is not None:
             flat = s_tilde_t.detach().reshape(-1, s_tilde_t.shape[-1])
@@ -343,56 +343,16 @@ class CaDiffFrontEnd(nn.Module):
         return batch, td_t, s_tilde_next
 
     def encode(
-        self,
-        batch: TensorDictBase,
-        encoder: TensorDictModuleBase | None = None,
-        with_next: bool = True,
+        self, batch: TensorDictBase, encoder: Encoder | None = None, with_next: bool = True
     ) -> tuple[TensorDictBase, torch.Tensor | None, torch.Tensor | None]:
         """``(transitions, s_tilde_t, s_tilde_{t+1})``: zeta on ``o_t`` (graph to zeta) and
-        ``o_{t+1}`` (no graph; None unless ``with_next``); ``encoder`` defaults to zeta.
-
-        A window encoder reads each transition's stored windows. A recurrent encoder reads
-        ``(N, T)`` blocks: one GRU pass over each block gives ``h_t`` of its rows
-        ``[:, burn_in:]`` (the transitions returned, flattened), and one more step on
-        ``("next", observation)`` gives ``s_tilde_{t+1}``.
+        ``o_{t+1}`` (no graph; None unless ``with_next``), by the encoder's own replay
+        (:meth:`~cadiff_torchrl.modules.encoder.Encoder.replay`); ``encoder`` defaults to zeta.
         """
         encoder = self.encoder if encoder is None else encoder
         if encoder is None:
             return batch, None, None
-        net = encoder.module
-        if not isinstance(net, RecurrentGRUEncoder):
-            s_t = encoder(batch.select(*encoder.in_keys)).get(keys.LATENT)
-            if not with_next:
-                return batch, s_t, None
-            with torch.no_grad():
-                s_next = encoder(batch.get(keys.NEXT).select(*encoder.in_keys)).get(keys.LATENT)
-            return batch, s_t, s_next
-        if batch.ndim != 2 or batch.shape[1] <= self.burn_in:
-            raise ValueError(
-                f"a recurrent encoder reads (N, T) blocks of consecutive steps with "
-                f"T > burn_in={self.burn_in} (BlockSampler: sample.reshape(-1, block_len)), "
-                f"got batch_size {list(batch.batch_size)}"
-            )
-        s_t, h_t = encode_blocks(net, batch, self.burn_in)
-        rows = batch[:, self.burn_in :].reshape(-1)
-        s_t, h_t = s_t.reshape(rows.numel(), -1), h_t.reshape(rows.numel(), -1)
-        if not with_next:
-            return rows, s_t, None
-        with torch.no_grad():
-            s_next, _ = net(rows.get((keys.NEXT, keys.OBSERVATION)), rows.get(keys.ACTION), h_t)
-        return rows, s_t, s_next
-
-    def _recurrent_noise_response(
-        self, net: RecurrentGRUEncoder, blocks: TensorDictBase
-    ) -> torch.Tensor:
-        """zeta's response on the target rows to one draw of the observation noise added to
-        every row of the blocks (the recurrent form of ``latent_noise_response``)."""
-        assert self.noise_estimator is not None
-        obs = blocks.get(keys.OBSERVATION)
-        std = self.noise_estimator.obs_noise_std.to(obs)
-        bumped = blocks.clone(False).set(keys.OBSERVATION, obs + std * torch.randn_like(obs))
-        response = encode_blocks(net, bumped, self.burn_in)[0]
-        return response - encode_blocks(net, blocks, self.burn_in)[0]
+        return encoder.replay(batch, with_next)
 
     def _state_inputs(
         self, td: TensorDictBase, latent: torch.Tensor | None, *, guidance: bool
@@ -429,11 +389,6 @@ class CaDiffFrontEnd(nn.Module):
             out["denoise_reward_abs"] = (r_hat - reward).abs().mean()
             out["delta_reward"] = self.phi.delta_step.detach().float()
         return out
-
-
-def copy_frozen(module: TensorDictModuleBase) -> TensorDictModuleBase:
-    """A deep copy of ``module`` whose parameters do not require grad (a target network)."""
-    return copy.deepcopy(module).requires_grad_(False)
 
 
 def _td(entries: dict, like: TensorDictBase) -> TensorDict:

@@ -35,6 +35,11 @@ PREV_ACTION = "prev_action"
 #: ``h_t`` written by the encoder at step t (carried into t + 1, never stored in replay).
 RECURRENT_STATE = "encoder_state"
 RECURRENT_STATE_OUT = "encoder_state_out"
+#: The actor's own encoder (``CaDiffFrontEnd(actor_encoder=...)``, separate from the critic's):
+#: its latent and its carried state.
+ACTOR_LATENT = "actor_latent"
+ACTOR_STATE = "actor_encoder_state"
+ACTOR_STATE_OUT = "actor_encoder_state_out"
 #: TorchRL's ``InitTracker`` flag: the first step of an episode.
 IS_INIT = "is_init"
 

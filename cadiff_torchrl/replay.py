@@ -17,7 +17,7 @@ import torch
 from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.data.replay_buffers.storages import Storage
 
-from cadiff_torchrl._utils import check_positive_int
+from cadiff_torchrl._utils import check_int
 
 __all__ = ["BlockSampler"]
 
@@ -49,9 +49,8 @@ class BlockSampler(Sampler):
 
     def __init__(self, *, burn_in: int, targets: int) -> None:
         super().__init__()
-        if isinstance(burn_in, bool) or not isinstance(burn_in, int) or burn_in < 0:
-            raise ValueError(f"burn_in must be an int >= 0, got {burn_in!r}")
-        check_positive_int("targets", targets)
+        check_int("burn_in", burn_in, low=0)
+        check_int("targets", targets)
         self.burn_in, self.targets = burn_in, targets
         self.block_len = burn_in + targets
         self._cursor = -1  # the last time index written

@@ -13,6 +13,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torch import nn
+from torchrl.envs.transforms import Transform
 from torchrl.objectives import LossModule
 
 from cadiff_torchrl import (
@@ -21,6 +22,7 @@ from cadiff_torchrl import (
     BisimulationLoss,
     DBCBisimulationLoss,
     DiffusionBisimulation,
+    Encoder,
     GaussianTransitionModel,
     LatentNoiseEstimator,
     NoiseSchedule,
@@ -34,9 +36,9 @@ from cadiff_torchrl import (
 from cadiff_torchrl.frontend import CaDiffFrontEnd, state_key
 from cadiff_torchrl.objectives.cadiff import CaDiffLoss
 from recipes.algos import make_rl_parts, rl_groups
-from recipes.builders import EnvStats, state_dim
-from recipes.settings import ESTIMATED, known_noise, resolve
-from recipes.variants import Components, components, gradient_table
+from recipes.builders import EnvStats
+from recipes.settings import ESTIMATED, resolve
+from recipes.variants import Components, components_of, gradient_table
 
 
 class Agent(nn.Module):
@@ -51,28 +53,30 @@ class Agent(nn.Module):
     def __init__(self, cfg, stats: EnvStats) -> None:
         super().__init__()
         self.cfg = cfg
-        self.parts: Components = components(cfg.variant, cfg.bisim.form)
-        self.settings = resolve(cfg)  # theta's and phi's delta, whitening, what RL reads
+        self.parts: Components = components_of(cfg)  # the one resolution of the variant
+        # theta's and phi's delta, whitening, what RL reads
+        self.settings = settings = resolve(cfg, self.parts)
         self.table = gradient_table(cfg.zeta_grad)
-        self.obs_dim, self.action_dim = stats.obs_dim, stats.action_dim
-        self.state_dim = state_dim(cfg, stats.obs_dim)
-        # Built in this order (zeta, theta, phi, actor, critic, DBC's models): it fixes the
-        # parameters' initialisation for a seed.
-        encoder = None
         net = cfg.network
-        if self.parts.encoder and net.encoder == "recurrent":
+        self.obs_dim, self.action_dim = stats.obs_dim, stats.action_dim
+        # the state the policy reads: the latent with an encoder, else the observation
+        self.state_dim = net.latent_dim if self.parts.encoder else stats.obs_dim
+        # Built in this order (zeta, the actor's own zeta, theta, phi, actor, critic, DBC's
+        # models): it fixes the parameters' initialisation for a seed.
+        encoder: Encoder | None = None
+        sizes = dict(hidden=net.encoder_hidden, latent_dim=net.latent_dim)
+        if self.parts.encoder == "recurrent":
             encoder = make_recurrent_encoder(
-                self.obs_dim, self.action_dim, hidden=net.encoder_hidden, latent_dim=net.latent_dim
+                self.obs_dim, self.action_dim, burn_in=cfg.buffer.burn_in, **sizes
             )
-        elif self.parts.encoder:
-            encoder = make_encoder(
-                self.obs_dim, self.action_dim, hidden=net.encoder_hidden, latent_dim=net.latent_dim
-            )
-        obs_std, reward_std = known_noise(cfg)
+        elif self.parts.encoder == "window":
+            encoder = make_encoder(self.obs_dim, self.action_dim, history=net.history, **sizes)
+        actor_encoder = self._actor_encoder(sizes) if net.separate_encoders else None
+        obs_std = settings.get("theta.known_obs_noise", 0.0)  # raw units: normalised below
+        reward_std = settings.get("phi.known_reward_noise", 0.0)
         obs_noise = torch.as_tensor(obs_std) / torch.tensor(stats.obs_scale)
         theta = self._state_denoiser(obs_noise)
         phi = self._reward_denoiser(reward_std / stats.reward_scale)
-        settings = self.settings
         estimator = None  # theta's delta follows the latent noise zeta passes (docs/diffusion.md)
         if settings.get("theta.noise_estimate"):
             estimator = LatentNoiseEstimator(
@@ -83,7 +87,11 @@ class Agent(nn.Module):
         state_on_path = bool(settings.get("theta.on_path", True))
         key = state_key(encoder=encoder is not None, theta=theta is not None and state_on_path)
         rl = make_rl_parts(
-            cfg, in_key=key, state_dim=self.state_dim, action_spec=stats.action_spec(cfg.device)
+            cfg,
+            in_key=key,
+            state_dim=self.state_dim,
+            action_spec=stats.action_spec(cfg.device),
+            actor_key=keys.ACTOR_LATENT if actor_encoder is not None else None,
         )
         self.actor, self.acting_actor = rl.actor, rl.acting_actor
         self.target_updater = rl.target_updater
@@ -102,14 +110,28 @@ class Agent(nn.Module):
             state_on_path=state_on_path,
             reward_on_path=bool(settings.get("phi.on_path", True)),
             estimate_delta=settings.get("theta.delta") == ESTIMATED,
-            burn_in=cfg.buffer.burn_in if net.encoder == "recurrent" else 0,
+            actor_encoder=actor_encoder,
         )
         self.loss = CaDiffLoss(frontend, rl.loss, bisim_weight=self._bisim_weight())
 
     # ------------------------------------------------------------------ builders
+    def _actor_encoder(self, sizes: dict) -> Encoder:
+        """The actor's own recurrent encoder: the critic's sizes, its latent and carried state
+        under the actor's keys."""
+        return make_recurrent_encoder(
+            self.obs_dim,
+            self.action_dim,
+            burn_in=self.cfg.buffer.burn_in,
+            out_key=keys.ACTOR_LATENT,
+            state_keys=(keys.ACTOR_STATE, keys.ACTOR_STATE_OUT),
+            **sizes,
+        )
+
     def _denoiser(
-        self, *, x_dim: int, in_key, out_key, delta: int, project=None, whiten: bool = False
+        self, *, x_dim: int, in_key, out_key, delta, noise_std=None, project=None, whiten=False
     ) -> AsyncDiffusionDenoiser:
+        """``delta``: an int, or ``"auto"`` with the known ``noise_std`` (the denoiser's own
+        rule, ``NoiseSchedule.delta_for_std``: the one resolution of ``adm.delta=auto``)."""
         adm = self.cfg.adm
         guidance_dim = self.state_dim + self.action_dim
         if adm.network == "unet":
@@ -126,6 +148,7 @@ class Agent(nn.Module):
             guidance_keys=(keys.PREV_STATE_DENOISED, keys.PREV_ACTION),
             out_key=out_key,
             delta=delta,
+            noise_std=noise_std,
             sampler=adm.sampler,
             num_sampling_steps=adm.sampling_steps,
             guidance_weight=adm.guidance_weight,
@@ -133,14 +156,15 @@ class Agent(nn.Module):
         )
 
     def _state_denoiser(self, obs_noise: torch.Tensor) -> AsyncDiffusionDenoiser | None:
-        kind, adm = self.parts.theta, self.cfg.adm
+        kind = self.parts.theta
         if kind is None:
             return None
         delta = self.settings["theta.delta"]  # 0 for no_obs_denoise: a generator only
+        noise_std = None
         if delta == ESTIMATED:
             delta = 0  # the latent estimate replaces it at the first update
         elif not isinstance(delta, int):  # raw observations: the normalised known noise
-            delta = NoiseSchedule(num_steps=adm.num_steps).delta_for_std(float(obs_noise.mean()))
+            delta, noise_std = "auto", float(obs_noise.mean())
         latent = kind == "latent"
         # the encoder's head is a LayerNorm: clean latents lie on its output sphere
         project = nn.LayerNorm(self.state_dim, elementwise_affine=False) if latent else None
@@ -149,6 +173,7 @@ class Agent(nn.Module):
             in_key=keys.LATENT if latent else keys.OBSERVATION,
             out_key=keys.STATE_DENOISED,
             delta=delta,
+            noise_std=noise_std,
             project=project,
             whiten=self.settings["theta.whiten"],
         )
@@ -158,10 +183,13 @@ class Agent(nn.Module):
         if not self.parts.phi:
             return None
         delta = self.settings["phi.delta"]
-        if not isinstance(delta, int):
-            delta = NoiseSchedule(num_steps=self.cfg.adm.num_steps).delta_for_std(reward_noise)
+        auto = not isinstance(delta, int)
         return self._denoiser(
-            x_dim=1, in_key=keys.REWARD, out_key=keys.REWARD_DENOISED, delta=delta
+            x_dim=1,
+            in_key=keys.REWARD,
+            out_key=keys.REWARD_DENOISED,
+            delta="auto" if auto else delta,
+            noise_std=reward_noise if auto else None,
         )
 
     def _adm_loss(self, denoiser) -> ADMLoss | None:
@@ -230,6 +258,10 @@ class Agent(nn.Module):
     @property
     def policy_key(self) -> str:
         return self.frontend.out_key
+
+    def env_transforms(self) -> list[Transform]:
+        """Fresh env transforms the policy reads (:meth:`CaDiffFrontEnd.env_transforms`)."""
+        return self.frontend.env_transforms(self.action_dim)
 
     def policy(self) -> TensorDictSequential:
         """encoder ▸ theta ▸ actor (▸ TD3's exploration noise), one TensorDictSequential."""

@@ -67,17 +67,25 @@ class RLParts:
     target_updater: SoftUpdate | None
 
 
-def make_rl_parts(cfg, *, in_key: str, state_dim: int, action_spec: Bounded) -> RLParts:
-    """The actor, critic and TorchRL loss of ``cfg.algo`` on the state entry ``in_key``."""
+def make_rl_parts(
+    cfg, *, in_key: str, state_dim: int, action_spec: Bounded, actor_key: str | None = None
+) -> RLParts:
+    """The actor, critic and TorchRL loss of ``cfg.algo`` on the state entry ``in_key``
+    (the actor on ``actor_key`` when it has its own encoder; default ``in_key``)."""
+    actor_key = in_key if actor_key is None else actor_key
     hidden, gamma = cfg.network.hidden, cfg.optim.gamma
     action_dim = action_spec.shape[-1]
     # the actor first, then the critic: the initialisation order of the parameters
     if cfg.algo == "td3":
         actor: TensorDictModuleBase = _deterministic_actor(
-            in_key, state_dim, action_dim, action_spec, hidden
+            actor_key, state_dim, action_dim, action_spec, hidden
         )
+        if actor_key != in_key:  # TD3Loss's actor loss evaluates the critic on the actor's
+            # input entries only: the critic's state passes through the actor unchanged
+            passing = TensorDictModule(nn.Identity(), in_keys=[in_key], out_keys=[in_key])
+            actor = TensorDictSequential(passing, actor)
     else:
-        actor = _stochastic_actor(in_key, state_dim, action_dim, action_spec, hidden)
+        actor = _stochastic_actor(actor_key, state_dim, action_dim, action_spec, hidden)
     qvalue = _critic(
         in_key,
         state_dim + action_dim,

@@ -6,8 +6,10 @@ Every variant goes through these; baselines and ablations differ only in the
 
 from __future__ import annotations
 
+import copy
 import functools
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,12 +18,14 @@ from tensordict import TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import Bounded, LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase
+from torchrl.envs.transforms import Transform
 from torchrl.record.loggers import Logger, get_logger
 
 from cadiff_torchrl import keys, make_env
 from cadiff_torchrl.envs.seeding import derive_seed
 from cadiff_torchrl.replay import BlockSampler
-from recipes.variants import components
+from recipes.config import BufferConfig
+from recipes.variants import Components
 
 
 @dataclass(frozen=True)
@@ -51,11 +55,6 @@ class EnvStats:
             shape=(self.action_dim,),
             device=device,
         )
-
-
-def state_dim(cfg, obs_dim: int) -> int:
-    """Width of the state the policy reads: the latent with an encoder, else the observation."""
-    return cfg.network.latent_dim if components(cfg.variant, cfg.bisim.form).encoder else obs_dim
 
 
 def _perturbed_env(cfg, seed: int, **kwargs) -> EnvBase:
@@ -88,22 +87,21 @@ def fit_env_stats(cfg, seed: int) -> EnvStats:
     )
 
 
-def build_env(cfg, stats: EnvStats, *, seed: int) -> EnvBase:
-    """The perturbed POMDP of ``cfg.env`` with everything the variant's policy reads:
-    ``make_env``'s one transform stack, normalised by ``stats``, with the encoder's input
-    (its carried state, or the history window) and the carried ADM guidance (theta). The
-    clean copies are kept and normalised too (evaluation only; no training code reads them,
-    docs/method.md §1)."""
-    parts = components(cfg.variant, cfg.bisim.form)
-    return _perturbed_env(
+def build_env(cfg, stats: EnvStats, agent_transforms: Sequence[Transform], *, seed: int) -> EnvBase:
+    """The perturbed POMDP of ``cfg.env`` (``make_env``'s one transform stack, normalised by
+    ``stats``) with the transforms the agent's policy reads appended (copies of
+    ``agent_transforms``: ``Agent.env_transforms()``, the encoder's input and theta's carried
+    guidance). The clean copies are kept and normalised too (evaluation only; no training
+    code reads them, docs/method.md §1)."""
+    env = _perturbed_env(
         cfg,
         seed,
         device=cfg.device,
         normalisation=(stats.obs_loc, stats.obs_scale, stats.reward_scale),
-        history=cfg.network.history if parts.encoder and not recurrent(cfg) else None,
-        recurrent_state=cfg.network.encoder_hidden if recurrent(cfg) else None,
-        guidance_dim=state_dim(cfg, stats.obs_dim) if parts.theta is not None else None,
     )
+    for transform in agent_transforms:
+        env.append_transform(copy.deepcopy(transform))
+    return env
 
 
 _SEED_PURPOSES = {"normalisation": 1, "segment": 2, "eval": 3, "worker": 4}
@@ -116,20 +114,28 @@ def purpose_seed(seed: int, purpose: str, index: int = 0) -> int:
     return derive_seed(seed, _SEED_PURPOSES[purpose], index, bits=31)
 
 
-def default_exp_name(cfg) -> str:
-    """The run folder: ``<variant>[_<algo>][_<form>][_z<zeta_grad>]_<env>_<pomdp>_n<noise>``
-    then ``_r<reward noise>_d<delta>_s<seed>`` (algo, form and zeta_grad only where not the
-    defaults).
+#: The recipe's default replayed blocks: (burn-in, trained rows).
+_DEFAULT_BLOCKS = (BufferConfig.burn_in, BufferConfig.block_targets)
 
-    Noise, delta, a non-default algo, bisimulation form and ``zeta_grad`` are in the name so
-    that sweeps over them don't collide.
+
+def default_exp_name(cfg) -> str:
+    """The run folder: ``<variant>[_<algo>][_<form>][_z<zeta_grad>][_sep][_blocks<B>+<T>]``
+    then ``_<env>_<pomdp>_n<noise>_r<reward noise>_d<delta>_s<seed>`` (the bracketed tags
+    only where not the defaults: separate actor and critic encoders, the replayed blocks'
+    burn-in and trained rows).
+
+    Noise, delta, a non-default algo, bisimulation form, ``zeta_grad`` and the recurrent
+    control's options are in the name so that sweeps over them don't collide.
     """
-    env = cfg.env
+    env, buf = cfg.env, cfg.buffer
+    blocks = (buf.burn_in, buf.block_targets)
     tags = "".join(
         [
             f"_{cfg.algo}" if cfg.algo != "sac" else "",
             f"_{cfg.bisim.form}" if cfg.bisim.form != "paper" else "",
             f"_z{cfg.zeta_grad}" if cfg.zeta_grad != "both" else "",
+            "_sep" if cfg.network.separate_encoders else "",
+            f"_blocks{blocks[0]}+{blocks[1]}" if blocks != _DEFAULT_BLOCKS else "",
         ]
     )
     return (
@@ -138,9 +144,9 @@ def default_exp_name(cfg) -> str:
     )
 
 
-def env_factory(cfg, stats: EnvStats, seed: int):
+def env_factory(cfg, stats: EnvStats, agent_transforms: Sequence[Transform], seed: int):
     """A picklable zero-argument factory (collector workers build their own env)."""
-    return functools.partial(build_env, cfg, stats, seed=seed)
+    return functools.partial(build_env, cfg, stats, list(agent_transforms), seed=seed)
 
 
 def build_collector(cfg, make_factory, policy, *, seed: int, frames: int, init_random_frames: int):
@@ -181,22 +187,19 @@ def build_collector(cfg, make_factory, policy, *, seed: int, frames: int, init_r
     return collector
 
 
-def recurrent(cfg) -> bool:
-    """Whether the variant's encoder is the recurrent one (replay of blocks)."""
-    return components(cfg.variant, cfg.bisim.form).encoder and cfg.network.encoder == "recurrent"
-
-
-def build_replay_buffer(cfg) -> TensorDictReplayBuffer:
+def build_replay_buffer(cfg, parts: Components) -> TensorDictReplayBuffer:
     """Uniform replay of transitions (``LazyTensorStorage``, or memory-mapped with
-    ``buffer.memmap``); with the recurrent encoder, blocks of consecutive steps
-    (``BlockSampler``) from a ``[time, stream]`` storage, ``buffer.batch_size`` trained rows."""
-    ndim = 2 if recurrent(cfg) else 1
+    ``buffer.memmap``); with the recurrent encoder (``parts.encoder``), blocks of consecutive
+    steps (``BlockSampler``) from a ``[time, stream]`` storage, ``buffer.batch_size`` trained
+    rows."""
+    recurrent = parts.encoder == "recurrent"
+    ndim = 2 if recurrent else 1
     if cfg.buffer.memmap:
         scratch = cfg.buffer.scratch_dir or tempfile.mkdtemp(prefix="cadiff_rb_")
         storage = LazyMemmapStorage(cfg.buffer.size, scratch_dir=scratch, ndim=ndim)
     else:
         storage = LazyTensorStorage(cfg.buffer.size, ndim=ndim)
-    if not recurrent(cfg):
+    if not recurrent:
         return TensorDictReplayBuffer(storage=storage, batch_size=cfg.buffer.batch_size)
     sampler = BlockSampler(burn_in=cfg.buffer.burn_in, targets=cfg.buffer.block_targets)
     rows = cfg.buffer.batch_size // sampler.targets * sampler.block_len
@@ -215,13 +218,13 @@ def sample(buffer: TensorDictReplayBuffer, batch_size: int | None = None) -> Ten
 
 
 #: Entries written by the acting policy that the update recomputes: not stored.
-EPHEMERAL_KEYS = (keys.STATE_DENOISED, keys.LATENT, "loc", "scale", "collector")
-#: The recurrent encoder's carried state, and the guidance an update recomputes for "next".
+EPHEMERAL_KEYS = (keys.STATE_DENOISED, keys.LATENT, keys.ACTOR_LATENT, "loc", "scale", "collector")
+#: The recurrent encoders' carried states (the critic's, the actor's own)...
+_STATES = (keys.RECURRENT_STATE, keys.RECURRENT_STATE_OUT, keys.ACTOR_STATE, keys.ACTOR_STATE_OUT)
+#: ...at the root and under "next", and the guidance an update recomputes for "next".
 _RECURRENT_EPHEMERAL = (
-    keys.RECURRENT_STATE,
-    keys.RECURRENT_STATE_OUT,
-    (keys.NEXT, keys.RECURRENT_STATE),
-    (keys.NEXT, keys.RECURRENT_STATE_OUT),
+    *_STATES,
+    *[(keys.NEXT, state) for state in _STATES],
     (keys.NEXT, keys.IS_INIT),
     (keys.NEXT, keys.PREV_STATE_DENOISED),
     (keys.NEXT, keys.PREV_ACTION),

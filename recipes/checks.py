@@ -1,23 +1,17 @@
-"""Checks of a recipe config: each field's range and the rules between fields, before
-anything is built (``validate``; the message names the field)."""
+"""Checks of a recipe config, before anything is built (``validate``; the message names the
+field): each field's range, as a table read with the library's one range check
+(``check_int`` / ``check_number``, which the constructors use too), then the rules between
+fields."""
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import torch
 from omegaconf import OmegaConf
 
+from cadiff_torchrl._utils import check_int, check_number
 from recipes.config import choices
-
-
-def _is_int(value) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
-def _is_number(value) -> bool:
-    return isinstance(value, int | float) and not isinstance(value, bool)
 
 
 class ConfigError(ValueError):
@@ -56,47 +50,51 @@ _MIN_INT = {
     "checkpoint.every_frames": 0,
     "threads": 1,
 }
-#: Float fields: (low, high, low_closed, high_closed).
-_FLOAT_RANGE = {
-    "env.obs_noise": (0.0, math.inf, True, False),
-    "env.reward_noise": (0.0, math.inf, True, False),
-    "env.own_obs_noise": (0.0, math.inf, True, False),
-    "env.own_reward_noise": (0.0, math.inf, True, False),
-    "bisim.state_weight": (0.0, math.inf, False, False),
-    "bisim.reward_weight": (0.0, math.inf, False, False),
-    "optim.gamma": (0.0, 1.0, False, False),
-    "optim.tau": (0.0, 1.0, False, True),
-    "optim.utd_ratio": (0.0, math.inf, False, False),
-    "bisim.target_tau": (0.0, 1.0, False, True),
-    "adm.low_step_fraction": (0.0, 1.0, True, True),
-    "adm.term_a_weight": (0.0, math.inf, True, False),
-    "adm.guidance_weight": (0.0, math.inf, True, False),
-    "adm.noise_momentum": (0.0, 1.0, False, True),
-    "adm.whiten_reg": (0.0, math.inf, False, False),
+#: Real fields: their bounds (``check_number``'s ``gt`` / ``ge`` / ``lt`` / ``le``; finite).
+_REAL_RANGE: dict[str, dict[str, float]] = {
+    "env.obs_noise": dict(ge=0),
+    "env.reward_noise": dict(ge=0),
+    "env.own_obs_noise": dict(ge=0),
+    "env.own_reward_noise": dict(ge=0),
+    "bisim.state_weight": dict(gt=0),
+    "bisim.reward_weight": dict(gt=0),
+    "optim.gamma": dict(gt=0, lt=1),
+    "optim.tau": dict(gt=0, le=1),
+    "optim.utd_ratio": dict(gt=0),
+    "bisim.target_tau": dict(gt=0, le=1),
+    "adm.low_step_fraction": dict(ge=0, le=1),
+    "adm.term_a_weight": dict(ge=0),
+    "adm.guidance_weight": dict(ge=0),
+    "adm.noise_momentum": dict(gt=0, le=1),
+    "adm.whiten_reg": dict(gt=0),
 }
+
+
+def _in_range(check, name: str, value, *, unless: str | None = None, **bounds) -> None:
+    """``check(name, value, **bounds)`` as a :class:`ConfigError`; ``unless``: the one other
+    value the field accepts (``"auto"``, ...)."""
+    if unless is not None and value == unless:
+        return
+    try:
+        check(name, value, **bounds)
+    except ValueError as error:
+        raise ConfigError(str(error) + (f" (or {unless!r})" if unless else "")) from None
 
 
 def validate(cfg: Any) -> None:
     """Fails before training starts, naming the offending field."""
     from cadiff_torchrl import POMDP_PRESETS
+    from cadiff_torchrl.envs.suites import resolve_task
     from cadiff_torchrl.objectives.bisimulation import check_bisimulation_weights
-    from recipes.variants import components
+    from recipes.variants import components_of
 
     get = lambda name: OmegaConf.select(cfg, name)  # noqa: E731
     for name, allowed in choices().items():
         _require(get(name) in allowed, name, f"expected one of {allowed}, got {get(name)!r}")
     for name, low in _MIN_INT.items():
-        value = get(name)
-        _require(
-            isinstance(value, int) and value >= low, name, f"must be an int >= {low}, got {value!r}"
-        )
-    for name, (low, high, low_closed, high_closed) in _FLOAT_RANGE.items():
-        value = float(get(name))
-        ok = (low <= value if low_closed else low < value) and (
-            value <= high if high_closed else value < high
-        )
-        interval = f"{'[' if low_closed else '('}{low}, {high}{']' if high_closed else ')'}"
-        _require(ok, name, f"must be in {interval}, got {value}")
+        _in_range(check_int, name, get(name), low=low)
+    for name, bounds in _REAL_RANGE.items():
+        _in_range(check_number, name, get(name), **bounds)
     device = str(cfg.device)
     _require(
         device == "cpu" or device.startswith("cuda"),
@@ -108,11 +106,17 @@ def validate(cfg: Any) -> None:
         "device",
         f"{device!r} requested but CUDA is not available",
     )
-    if cfg.env.pomdp is not None:
+    try:  # a pomdp-baselines id names its mask: env.pomdp must agree (or be null)
+        gym_id, pomdp = resolve_task(cfg.env.name, cfg.env.pomdp)
+    except ValueError as error:
+        raise ConfigError(f"env.pomdp: {error}") from None
+    if pomdp is not None:
         _require(
-            cfg.env.name in POMDP_PRESETS,
+            gym_id in POMDP_PRESETS,
             "env.name",
-            f"{cfg.env.name!r} has no POMDP preset; supported: {sorted(POMDP_PRESETS)}",
+            f"{cfg.env.name!r} has no POMDP preset (supported: {sorted(POMDP_PRESETS)}, and "
+            f"pomdp-baselines' ids such as 'HopperBLT-P-v0'); env.pomdp=null runs a task "
+            "as the suite gives it (e.g. POPGym's, already partially observed)",
         )
     col, buf = cfg.collector, cfg.buffer
     _require(
@@ -140,27 +144,13 @@ def validate(cfg: Any) -> None:
         f"must be a positive multiple of checkpoint.every_frames "
         f"(or of frames_per_batch when it is 0), got {stop}",
     )
+    steps = cfg.adm.num_steps
     for name in ("adm.delta", "adm.reward_delta"):
-        delta = get(name)
-        _require(
-            delta == "auto" or (isinstance(delta, int) and 0 <= delta <= cfg.adm.num_steps),
-            name,
-            f"expected 'auto' or an int in [0, adm.num_steps={cfg.adm.num_steps}], got {delta!r}",
-        )
-    weight = cfg.bisim.weight
-    _require(
-        weight == "auto" or (isinstance(weight, int | float) and 0 < weight < math.inf),
-        "bisim.weight",
-        f"expected 'auto' or a number > 0, got {weight!r}",
-    )
-    k0 = cfg.adm.k0
-    _require(
-        k0 == "delta" or (isinstance(k0, int) and 1 <= k0 <= cfg.adm.num_steps),
-        "adm.k0",
-        f"expected 'delta' or an int in [1, adm.num_steps={cfg.adm.num_steps}], got {k0!r}",
-    )
-    parts = components(cfg.variant, cfg.bisim.form)
-    if parts.encoder and cfg.network.encoder == "recurrent":
+        _in_range(check_int, name, get(name), unless="auto", low=0, high=steps)
+    _in_range(check_number, "bisim.weight", cfg.bisim.weight, unless="auto", gt=0)
+    _in_range(check_int, "adm.k0", cfg.adm.k0, unless="delta", low=1, high=steps)
+    parts = components_of(cfg)
+    if parts.encoder == "recurrent":
         _require(
             buf.batch_size % buf.block_targets == 0,
             "buffer.batch_size",
@@ -175,6 +165,14 @@ def validate(cfg: Any) -> None:
             f"{per_stream} steps per stream available at the first update",
         )
     _require(
+        not cfg.network.separate_encoders
+        or (parts.encoder == "recurrent" and parts.theta is None and parts.bisim is None),
+        "network.separate_encoders",
+        f"gives the actor its own encoder beside the critic's, for a recurrent baseline "
+        f"(the recurrent encoder, no theta, no bisimulation: sac_encoder); "
+        f"variant={cfg.variant!r}, network.encoder={cfg.network.encoder!r}",
+    )
+    _require(
         cfg.zeta_grad != "bisim" or (parts.encoder and parts.bisim is not None),
         "zeta_grad",
         f"'bisim' trains zeta by the bisimulation loss alone, which variant={cfg.variant!r} "
@@ -185,25 +183,11 @@ def validate(cfg: Any) -> None:
             check_bisimulation_weights(cfg.bisim.c_r, cfg.bisim.c_s, cfg.optim.gamma)
         except ValueError as err:
             raise ConfigError(f"bisim.c_r/c_s: {err}") from None
-    for name, ok, expected in (
-        ("optim.policy_delay", lambda v: _is_int(v) and v >= 1, "an int >= 1"),
-        ("network.critic_hidden", lambda v: _is_int(v) and v >= 1, "an int >= 1"),
-        ("optim.lr", lambda v: _is_number(v) and 0 < v < math.inf, "a number > 0"),
-        ("optim.adam_beta1", lambda v: _is_number(v) and 0 <= v < 1, "a number in [0, 1)"),
-    ):
-        value = get(name)
-        _require(
-            value == "auto" or ok(value), name, f"expected 'auto' or {expected}, got {value!r}"
-        )
-    clip = cfg.optim.max_grad_norm
-    _require(
-        clip is None or (_is_number(clip) and 0 < clip < math.inf),
-        "optim.max_grad_norm",
-        f"expected null (no clipping) or a number > 0, got {clip!r}",
-    )
-    target = cfg.optim.target_entropy
-    _require(
-        target == "auto" or isinstance(target, int | float),
-        "optim.target_entropy",
-        f"expected 'auto' or a number, got {target!r}",
-    )
+    # the algorithm's own settings: "auto" takes recipes/algos.py's preset
+    _in_range(check_int, "optim.policy_delay", cfg.optim.policy_delay, unless="auto", low=1)
+    _in_range(check_int, "network.critic_hidden", cfg.network.critic_hidden, unless="auto", low=1)
+    _in_range(check_number, "optim.lr", cfg.optim.lr, unless="auto", gt=0)
+    _in_range(check_number, "optim.adam_beta1", cfg.optim.adam_beta1, unless="auto", ge=0, lt=1)
+    if cfg.optim.max_grad_norm is not None:  # null: no clipping
+        _in_range(check_number, "optim.max_grad_norm", cfg.optim.max_grad_norm, gt=0)
+    _in_range(check_number, "optim.target_entropy", cfg.optim.target_entropy, unless="auto")

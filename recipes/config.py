@@ -78,6 +78,9 @@ class NetworkConfig:
     # stored window of `history` steps (docs/encoder.md)
     encoder: Literal["recurrent", "window"] = "recurrent"
     history: int = 16  # window encoder's H (docs/encoder.md: velocity R² 0.95 at noise 0.5)
+    # the actor's own encoder beside the critic's, trained by the actor loss (pomdp-baselines'
+    # separate RNNs); recurrent baselines only (no theta, no bisimulation)
+    separate_encoders: bool = False
 
 
 @dataclass
@@ -240,11 +243,36 @@ def paper_method() -> dict[str, Any]:
     return {k: v for k, v in PRESETS["paper"].items() if k in METHOD_GROUPS}
 
 
+#: pomdp-baselines' strongest recurrent baseline on the -P / -V tasks (``td3-gru-64-oa-
+#: separate``; Ni et al. 2022, configs/pomdp/*_blt/*/td3_rnn.yml): TD3 with separate
+#: 128-unit GRUs over (observation, previous action) for the actor and the critic, trained
+#: from a zero state on 64-step slices (no burn-in), 64 slices an update, 2 x 256 MLPs. What
+#: differs: our GRU feeds a layer-normalised 128-wide latent (theirs: the hidden state with
+#: an embedding of the observation), TorchRL's TD3Loss (policy delay 2).
+TD3_GRU: dict[str, Any] = {
+    "variant": "sac_encoder",
+    "algo": "td3",
+    "network": {"separate_encoders": True, "encoder_hidden": 128, "latent_dim": 128},
+    "buffer": {"burn_in": 0, "block_targets": 64, "batch_size": 64 * 64},
+}
+
+
+#: The recurrent control's options one at a time (docs/encoder.md), for the control
+#: comparison (recipes/conf/experiment/control.yaml): separate actor and critic encoders;
+#: zero-state 64-step slices at pomdp-baselines' batch (64 slices); both with TD3 (td3_gru).
+CONTROLS: dict[str, dict[str, Any]] = {
+    "sac_encoder_separate": {"variant": "sac_encoder", "network": {"separate_encoders": True}},
+    "sac_encoder_slices": {"variant": "sac_encoder", "buffer": TD3_GRU["buffer"]},
+    "td3_gru": TD3_GRU,
+}
+
+
 def methods() -> dict[str, dict[str, Any]]:
     """``method=<name>``, one axis of a sweep (recipes/conf/experiment/): every variant with
-    our defaults, and ``paper``, the paper's CaDiff method on the run's budget."""
+    our defaults, ``paper`` (the paper's CaDiff method on the run's budget) and the recurrent
+    control's options (:data:`CONTROLS`; ``td3_gru``: pomdp-baselines' recurrent TD3)."""
     named = {name: {"variant": name} for name in typing.get_args(Variant)}
-    return {**named, "paper": {"variant": "cadiff", **paper_method()}}
+    return {**named, "paper": {"variant": "cadiff", **paper_method()}, **CONTROLS}
 
 
 def _literal_values(hint) -> tuple | None:

@@ -25,11 +25,11 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-from cadiff_torchrl import RecurrentGRUEncoder, history_from_trajectory, keys
+from cadiff_torchrl import keys
 
 
 @torch.no_grad()
-def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: float, history: int):
+def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: float):
     """Pooled squared errors over ``episodes`` (each one rollout from a reset, ``[T]``).
 
     Returns:
@@ -44,12 +44,11 @@ def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: fl
         sums[name] = sums.get(name, 0.0) + float(value)
 
     for td in episodes:
-        is_init = torch.zeros(td.shape[0], dtype=torch.bool)
-        is_init[0] = True
         s_hat = td.get(keys.STATE_DENOISED if agent.theta is not None else agent.policy_key)
         if agent.encoder is not None:
-            z_clean = _clean_latents(agent.encoder.module, td, is_init, history)
-            gap = _burn_in_gap(agent, td)
+            clean = td.get(keys.OBSERVATION_CLEAN)
+            z_clean = agent.encoder.episode_latents(clean, td.get(keys.ACTION))
+            gap = _burn_in_gap(agent.encoder, td)
             if gap is not None:
                 add("gap", gap[0])
                 add("gap_ref", gap[1])
@@ -103,29 +102,16 @@ def _stored_guidance(td: TensorDictBase, like: torch.Tensor) -> torch.Tensor:
     return torch.cat([state.to(like.dtype), action.to(like.dtype)], dim=-1)
 
 
-def _clean_latents(net, td: TensorDictBase, is_init: torch.Tensor, history: int) -> torch.Tensor:
-    """zeta on the episode's clean observations (and its actions), as acting applies it."""
-    clean = td.get(keys.OBSERVATION_CLEAN)
-    if isinstance(net, RecurrentGRUEncoder):
-        prev = torch.cat([torch.zeros_like(td.get(keys.ACTION)[:1]), td.get(keys.ACTION)[:-1]])
-        return net.latent(net.sequence(clean[None], prev[None], is_init[None])[0])
-    return net(history_from_trajectory(clean, td.get(keys.ACTION), is_init, history=history))
-
-
-def _burn_in_gap(agent, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor] | None:
-    """How far an update's latent (the recurrent encoder started ``burn_in`` steps back from a
-    zero state) is from acting's (carried from the episode start), on the episode's rows
-    ``t >= burn_in``: summed squared difference and summed squared acting latent."""
-    net, burn_in = agent.encoder.module, agent.frontend.burn_in
-    if not isinstance(net, RecurrentGRUEncoder) or td.shape[0] <= burn_in:
+def _burn_in_gap(encoder, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """How far an update's latents (a recurrent encoder started ``burn_in`` steps back from a
+    zero state) are from acting's (carried from the episode start), on the rows the update
+    computes: summed squared difference and summed squared acting latent (None where the
+    update reads acting's latents by construction, or the episode is too short)."""
+    replayed = encoder.replay_latents(td.get(keys.OBSERVATION), td.get(keys.ACTION))
+    if replayed is None:
         return None
-    prev = torch.cat([torch.zeros_like(td.get(keys.ACTION)[:1]), td.get(keys.ACTION)[:-1]])
-    width = burn_in + 1  # each row t with the burn_in rows before it
-    obs = td.get(keys.OBSERVATION).unfold(0, width, 1).movedim(-1, 1)
-    prev = prev.unfold(0, width, 1).movedim(-1, 1)
-    h = net.sequence(obs, prev, torch.zeros(obs.shape[:2], dtype=torch.bool))[:, -1]
-    acting = td.get(keys.LATENT)[burn_in:]
-    return (net.latent(h) - acting).pow(2).sum(), acting.pow(2).sum()
+    acting = td.get(keys.LATENT)[-replayed.shape[0] :]
+    return (replayed - acting).pow(2).sum(), acting.pow(2).sum()
 
 
 def _eps_error_at_read_step(theta, z_clean: torch.Tensor, td: TensorDictBase) -> torch.Tensor:

@@ -36,7 +36,6 @@ from tqdm import tqdm
 from cadiff_torchrl import keys
 from recipes import checkpoint, rundir
 from recipes.agent import Agent
-from recipes.algos import algo_setting
 from recipes.builders import (
     EnvStats,
     build_collector,
@@ -47,7 +46,6 @@ from recipes.builders import (
     env_factory,
     fit_env_stats,
     purpose_seed,
-    recurrent,
     sample,
     seed_everything,
     storable,
@@ -95,8 +93,6 @@ class Trainer:
         validate(cfg)
         if cfg.code_commit is None:
             cfg.code_commit = code_commit()
-        for message in nothing_to_denoise(cfg):
-            warnings.warn(message, UserWarning, stacklevel=2)
         self.cfg = cfg
         seed_everything(cfg.seed)
         torch.set_num_threads(cfg.threads)
@@ -113,10 +109,13 @@ class Trainer:
             self.stats = fit_env_stats(cfg, purpose_seed(cfg.seed, "normalisation"))
         self.agent = Agent(cfg, self.stats)
         self.agent.to(cfg.device)
+        settings = self.agent.settings  # the config resolved once
+        for message in nothing_to_denoise(settings):
+            warnings.warn(message, UserWarning, stacklevel=2)
         self.optimizer = build_optimizer(
-            self.agent, algo_setting(cfg, "lr"), algo_setting(cfg, "adam_beta1")
+            self.agent, settings["optim.lr"], settings["optim.adam_beta1"]
         )
-        self.buffer = build_replay_buffer(cfg)
+        self.buffer = build_replay_buffer(cfg, self.agent.parts)
         self.loss_fn = torch.compile(self.agent.loss) if cfg.compile else self.agent.loss
         self.identity = {
             "variant": cfg.variant,
@@ -133,7 +132,7 @@ class Trainer:
             "encoder": str(cfg.network.encoder),
         }
         # TD3 updates the actor and the targets every 2nd update, CrossQ its actor every 3rd
-        self.policy_delay = algo_setting(cfg, "policy_delay")
+        self.policy_delay = settings["optim.policy_delay"]
         self.frames = self.updates = self.segment = 0
         self.update_credit = 0.0
         self.last_eval_frame = 0
@@ -222,9 +221,8 @@ class Trainer:
     # ------------------------------------------------------------------ eval
     def eval_env(self) -> EnvBase:
         """The evaluation env at the current frame count (its own seed, clean copies kept)."""
-        return build_env(
-            self.cfg, self.stats, seed=purpose_seed(self.cfg.seed, "eval", self.frames)
-        )
+        seed = purpose_seed(self.cfg.seed, "eval", self.frames)
+        return build_env(self.cfg, self.stats, self.agent.env_transforms(), seed=seed)
 
     def evaluate(self) -> dict[str, float]:
         """Deterministic episodes on an env with its own seed: clean and perturbed returns."""
@@ -239,12 +237,7 @@ class Trainer:
                 perturbed.append(float(td[keys.NEXT, "episode_reward"][-1].sum()))
                 episodes.append(td)
         env.close()
-        quality = denoising_quality(
-            self.agent,
-            episodes,
-            reward_scale=self.stats.reward_scale,
-            history=cfg.network.history,
-        )
+        quality = denoising_quality(self.agent, episodes, reward_scale=self.stats.reward_scale)
         return {
             "eval/return_clean": sum(clean) / len(clean),
             "eval/return_perturbed": sum(perturbed) / len(perturbed),
@@ -306,7 +299,7 @@ class Trainer:
         seed = purpose_seed(cfg.seed, "segment", self.segment)
         collector = build_collector(
             cfg,
-            functools.partial(env_factory, cfg, self.stats),
+            functools.partial(env_factory, cfg, self.stats, self.agent.env_transforms()),
             self.agent.policy(),
             seed=seed,
             frames=self.segment_frames(),
@@ -331,7 +324,8 @@ class Trainer:
 
     def store(self, data: TensorDictBase) -> None:
         """Extend the replay buffer with a collector batch (or rollout)."""
-        self.buffer.extend(storable(data, streams=recurrent(self.cfg)))
+        streams = self.agent.parts.encoder == "recurrent"  # blocks of consecutive steps
+        self.buffer.extend(storable(data, streams=streams))
 
     def _after_batch(self, data: TensorDict, metrics: dict[str, float]) -> None:
         cfg = self.cfg

@@ -13,7 +13,7 @@ import math
 from typing import Any
 
 from recipes.algos import algo_setting
-from recipes.variants import components, gradient_table
+from recipes.variants import Components, components_of, gradient_table
 
 #: theta's delta on the latent with ``adm.delta=auto``: re-estimated from the latent noise.
 ESTIMATED = "estimated from the latent noise"
@@ -32,14 +32,15 @@ def known_noise(cfg) -> tuple[float, float]:
     )
 
 
-def resolve(cfg) -> dict[str, Any]:
+def resolve(cfg, parts: Components | None = None) -> dict[str, Any]:
     """The settings one run uses, as a flat ``{name: value}`` dict (JSON-friendly values).
 
     Denoiser entries (``theta.*``, ``phi.*``) appear only when the variant builds that
     denoiser; ``theta.delta`` / ``phi.delta`` is an int or :data:`ESTIMATED` /
-    :data:`FROM_NOISE`.
+    :data:`FROM_NOISE`. ``parts``: the variant's resolution, when the caller holds it (the
+    agent); default :func:`~recipes.variants.components_of`.
     """
-    parts = components(cfg.variant, cfg.bisim.form)
+    parts = components_of(cfg) if parts is None else parts
     adm, bisim, optim = cfg.adm, cfg.bisim, cfg.optim
     obs_std, reward_std = known_noise(cfg)
     out: dict[str, Any] = {
@@ -61,7 +62,8 @@ def resolve(cfg) -> dict[str, Any]:
         ),
         "optim.max_grad_norm": None if optim.max_grad_norm is None else float(optim.max_grad_norm),
         "optim.policy_delay": int(algo_setting(cfg, "policy_delay")),
-        "encoder": cfg.network.encoder if parts.encoder else None,
+        "encoder": parts.encoder,
+        "encoder.separate_actor": bool(cfg.network.separate_encoders),
     }
     table = gradient_table(cfg.zeta_grad)
     losses = ["loss_qvalue", *parts.bisim_terms]
@@ -77,6 +79,7 @@ def resolve(cfg) -> dict[str, Any]:
         out.update(
             {
                 "theta.input": parts.theta,
+                "theta.denoises": parts.denoise_state,  # False: the no_obs_denoise ablation
                 "theta.objective": "adm" if parts.asynchronous else "plain",
                 "theta.network": adm.network,
                 "theta.delta": delta,
@@ -128,16 +131,14 @@ def resolve(cfg) -> dict[str, Any]:
     return out
 
 
-def nothing_to_denoise(cfg) -> list[str]:
-    """One message per denoiser that has nothing to denoise in this config (its input
-    carries no known noise, or its delta is fixed at 0): it is then the identity, and with
-    theta so are both paper-form bisimulation terms."""
-    settings = resolve(cfg)
+def nothing_to_denoise(settings: dict[str, Any]) -> list[str]:
+    """One message per denoiser that has nothing to denoise in a run of these settings
+    (:func:`resolve`; its input carries no known noise, or its delta is fixed at 0): it is
+    then the identity, and with theta so are both paper-form bisimulation terms."""
     messages = []
     auto = (ESTIMATED, FROM_NOISE)
     theta_delta = settings.get("theta.delta")
-    denoises = components(cfg.variant, cfg.bisim.form).denoise_state  # not the ablation
-    if denoises and (
+    if settings.get("theta.denoises") and (
         theta_delta == 0 or (theta_delta in auto and settings["theta.known_obs_noise"] == 0)
     ):
         bisim = (

@@ -26,6 +26,8 @@ if __package__ in (None, ""):  # run as a script: make `recipes` importable
 
 from omegaconf import OmegaConf
 
+from cadiff_torchrl.envs.suites import resolve_task
+
 
 def read_runs(root: Path, until: int | None = None) -> list[dict]:
     """One record per run: its config fields and (frames, return) curve; with ``until``, the
@@ -40,11 +42,12 @@ def read_runs(root: Path, until: int | None = None) -> list[dict]:
         cfg = OmegaConf.load(cfg_path)
         curve = _read_scalar(curve_path, until)
         if curve:
+            env, pomdp = resolve_task(cfg.env.name, cfg.env.pomdp)  # HopperBLT-P-v0 -> Bullet
             runs.append(
                 {
-                    "task": f"{cfg.env.name}-{cfg.env.pomdp or 'full'}",
-                    "env": cfg.env.name,
-                    "pomdp": cfg.env.pomdp,
+                    "task": f"{env}-{pomdp or 'full'}",
+                    "env": env,
+                    "pomdp": pomdp,
                     "noise": float(cfg.env.obs_noise),
                     "variant": variant_label(cfg),
                     "delta": cfg.adm.delta,

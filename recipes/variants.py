@@ -47,7 +47,7 @@ class Components:
     """The parts one (variant, bisimulation form) builds.
 
     Attributes:
-        encoder: zeta exists.
+        encoder: zeta's kind, ``"recurrent"`` or ``"window"`` (``network.encoder``), or None.
         theta: ``"latent"``, ``"raw"`` or None.
         denoise_state: theta denoises on the path (False: ``delta = 0``, a generator only).
         phi: the reward denoiser exists.
@@ -56,7 +56,7 @@ class Components:
         asynchronous: ADM objective (False: plain diffusion, DMBP).
     """
 
-    encoder: bool
+    encoder: str | None
     theta: str | None
     denoise_state: bool
     phi: bool
@@ -65,8 +65,15 @@ class Components:
     asynchronous: bool
 
 
-def components(variant: str, form: str) -> Components:
-    """Resolve ``variant`` with ``bisim.form`` (``"paper"`` or ``"pairwise"``).
+def components_of(cfg) -> Components:
+    """The parts the run of ``cfg`` builds (its variant, ``bisim.form`` and
+    ``network.encoder``): what the agent resolves once and its builders receive."""
+    return components(cfg.variant, cfg.bisim.form, cfg.network.encoder)
+
+
+def components(variant: str, form: str, encoder: str = "recurrent") -> Components:
+    """Resolve ``variant`` with ``bisim.form`` (``"paper"`` or ``"pairwise"``) and the
+    encoder kind (``"recurrent"`` or ``"window"``).
 
     In the paper form the target is guided by ``s_hat_t`` and the prediction by
     ``zeta(o_t)``: with theta the identity (``no_obs_denoise``) the two are equal and both
@@ -90,7 +97,7 @@ def components(variant: str, form: str) -> Components:
     elif bisim == "dbc":
         terms = ("loss_bisim", "loss_transition", "loss_reward")
     return Components(
-        encoder=spec.encoder,
+        encoder=encoder if spec.encoder else None,
         theta=theta,
         denoise_state=spec.denoise_state,
         phi=spec.reward_denoiser,
@@ -103,7 +110,7 @@ def components(variant: str, form: str) -> Components:
 #: The gradient table (docs/method.md §4) for ``zeta_grad=both``: loss -> the groups it reaches.
 GRADIENT_TABLE: dict[str, frozenset[str]] = {
     "loss_qvalue": frozenset({"qvalue", "encoder"}),
-    "loss_actor": frozenset({"actor"}),
+    "loss_actor": frozenset({"actor", "actor_encoder"}),  # its own encoder, when separate
     "loss_alpha": frozenset({"alpha"}),
     "loss_adm_state": frozenset({"theta"}),
     "loss_adm_reward": frozenset({"phi"}),

@@ -137,16 +137,70 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         ["tests/test_recurrent_encoder.py"],
     ),
     "recurrent state not carried": (
-        "cadiff_torchrl/envs/factory.py",
-        "CarryForward(keys.RECURRENT_STATE_OUT, keys.RECURRENT_STATE, shape=(recurrent_state,))",
-        'CarryForward("not_written", keys.RECURRENT_STATE, shape=(recurrent_state,))',
+        "cadiff_torchrl/modules/recurrent_encoder.py",
+        "CarryForward(state_out, state_in, shape=(hidden,))",
+        'CarryForward("not_written", state_in, shape=(hidden,))',
+        ["tests/test_recurrent_encoder.py"],
+    ),
+    "the recurrent encoder's prev_action is not carried": (
+        "cadiff_torchrl/frontend.py",
+        "if reads_prev_action or self.theta is not None:",
+        "if self.theta is not None:",
         ["tests/test_recurrent_encoder.py"],
     ),
     "next latent reads o_t": (
-        "cadiff_torchrl/frontend.py",
-        "s_next, _ = net(rows.get((keys.NEXT, keys.OBSERVATION)), rows.get(keys.ACTION), h_t)",
-        "s_next, _ = net(rows.get(keys.OBSERVATION), rows.get(keys.ACTION), h_t)",
+        "cadiff_torchrl/modules/recurrent_encoder.py",
+        "rows.get((keys.NEXT, keys.OBSERVATION)), rows.get(keys.ACTION), h_t",
+        "rows.get(keys.OBSERVATION), rows.get(keys.ACTION), h_t",
         ["tests/test_recurrent_encoder.py"],
+    ),
+    "the actor's own encoder gets no actor gradient": (
+        "cadiff_torchrl/frontend.py",
+        "= actor_t, actor_next",
+        "= actor_t.detach(), actor_next",
+        ["tests/test_gradient_table.py -k separate"],
+    ),
+    "the actor loss leaves out the actor's own encoder": (
+        "cadiff_torchrl/objectives/cadiff.py",
+        "params += list(self.frontend.actor_encoder.parameters())",
+        "params += []",
+        ["tests/test_gradient_table.py -k separate"],
+    ),
+    "a pomdp-baselines id maps to the wrong mask": (
+        "cadiff_torchrl/envs/suites.py",
+        '-v0": (bullet, kind) for short',
+        '-v0": (bullet, "P") for short',
+        ["tests/test_suites.py"],
+    ),
+    "a POPGym id is looked up without importing the suite": (
+        "cadiff_torchrl/envs/suites.py",
+        "                importlib.import_module(module)",
+        "                pass",
+        ["tests/test_suites.py -k popgym"],
+    ),
+    "the window encoder's next latent reads the window at t": (
+        "cadiff_torchrl/modules/encoder.py",
+        "s_next = self.module(batch.get((keys.NEXT, window)))",
+        "s_next = self.module(batch.get(window))",
+        ["tests/test_encoder.py"],
+    ),
+    "the burn-in gap is never measured": (
+        "cadiff_torchrl/modules/recurrent_encoder.py",
+        "        if observation.shape[0] <= self.burn_in:\n            return None",
+        "        if True:\n            return None",
+        ["tests/test_recipe.py -k evaluation_diagnostics"],
+    ),
+    "an int check ignores its upper bound": (
+        "cadiff_torchrl/_utils.py",
+        "        or (high is not None and value > high)\n",
+        "",
+        ["tests/test_schedule.py", "tests/test_denoiser.py"],
+    ),
+    "the noise kernel ignores the scale": (
+        "cadiff_torchrl/envs/kernels.py",
+        "return torch.addcmul(value, scale, eps)",
+        "return value + eps",
+        ["tests/test_transforms.py", "tests/test_factory.py"],
     ),
     "block sampler crosses the write cursor": (
         "cadiff_torchrl/replay.py",
@@ -155,9 +209,9 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         ["tests/test_recurrent_encoder.py"],
     ),
     "recurrent latent-noise response is zero": (
-        "cadiff_torchrl/frontend.py",
-        "response = encode_blocks(net, bumped, self.burn_in)[0]",
-        "response = encode_blocks(net, blocks, self.burn_in)[0]",
+        "cadiff_torchrl/modules/recurrent_encoder.py",
+        "response = self._targets(bumped)[0]",
+        "response = self._targets(batch)[0]",
         [
             "tests/test_recipe.py::test_before_update_sets_theta_delta_and_whitening_from_the_latent_noise"
         ],
@@ -211,7 +265,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         ["tests/test_samplers.py", "tests/test_denoiser.py"],
     ),
     "actor loss trains the encoder": (
-        "cadiff_torchrl/frontend.py",
+        "cadiff_torchrl/objectives/cadiff.py",
         'ACTOR_LOSSES = ("loss_actor",)',
         "ACTOR_LOSSES = ()",
         ["tests/test_gradient_table.py::test_each_loss_reaches_exactly_its_table_parameters"],
@@ -241,7 +295,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         ["tests/test_seeding.py", "tests/test_factory.py"],
     ),
     "a loaded state dict leaves the transform as built": (
-        "cadiff_torchrl/envs/transforms.py",
+        "cadiff_torchrl/envs/kernels.py",
         "            self._reconfigure(loaded)\n",
         "            pass\n",
         ["tests/test_transform_checklist.py -k state_dict"],
@@ -253,7 +307,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         ["tests/test_transform_checklist.py -k zero"],
     ),
     "stored data: only the root is transformed": (
-        "cadiff_torchrl/envs/transforms.py",
+        "cadiff_torchrl/envs/kernels.py",
         'found = [k for k in (key, unravel_key(("next", key))) if k in td.keys(True, True)]',
         "found = [k for k in (key,) if k in td.keys(True, True)]",
         ["tests/test_transform_checklist.py"],
@@ -337,8 +391,8 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "a run with nothing to denoise starts silently": (
         "recipes/sac_cadiff.py",
-        "        for message in nothing_to_denoise(cfg):\n",
-        "        for message in nothing_to_denoise(cfg)[:0]:\n",
+        "        for message in nothing_to_denoise(settings):\n",
+        "        for message in nothing_to_denoise(settings)[:0]:\n",
         ["tests/test_settings.py::test_a_run_with_nothing_to_denoise_says_so_at_start"],
     ),
     "the paper preset trains zeta with the critic": (
@@ -360,7 +414,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         ["tests/test_adm_loss.py::test_term_b_weighs_the_prediction_by_c_k_in_both_branches"],
     ),
     "a buffer transform's explicit next key is transformed twice": (
-        "cadiff_torchrl/envs/transforms.py",
+        "cadiff_torchrl/envs/kernels.py",
         "            if unravel_key(where) not in found:",
         "            if True:",
         ["tests/test_transforms.py -k explicit_next_keys"],
@@ -379,8 +433,8 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "CaDiffLoss lets the actor loss train the front-end": (
         "cadiff_torchrl/objectives/cadiff.py",
-        "params = self.rl_loss.actor_network_params.values(True, True)",
-        "params = self.parameters()",
+        "params = list(self.rl_loss.actor_network_params.values(True, True))",
+        "params = list(self.parameters())",
         ["tests/test_frontend.py -k update_shape"],
     ),
     "CaDiffLoss ignores the bisimulation weight": (
@@ -422,8 +476,8 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "method=paper is our method": (
         "recipes/config.py",
-        'return {**named, "paper": {"variant": "cadiff", **paper_method()}}',
-        'return {**named, "paper": {"variant": "cadiff"}}',
+        '"paper": {"variant": "cadiff", **paper_method()}',
+        '"paper": {"variant": "cadiff"}',
         ["tests/test_sweep.py"],
     ),
     "the reference tables compare at each run's own last frame": (

@@ -14,12 +14,11 @@ from recipes.builders import (
     EnvStats,
     build_env,
     build_replay_buffer,
-    recurrent,
     sample,
     storable,
 )
 from recipes.sac_cadiff import make_config
-from recipes.variants import VARIANT_SPECS
+from recipes.variants import VARIANT_SPECS, components_of
 
 VARIANTS = tuple(VARIANT_SPECS)
 
@@ -58,7 +57,7 @@ def tiny(tmp_path: Path, variant: str, *extra: str, preset: str = "pendulum"):
 def agent_and_batch(variant: str, tmp_path: Path, *extra: str):
     cfg = tiny(tmp_path, variant, *extra)
     agent = Agent(cfg, PENDULUM)
-    env = build_env(cfg, PENDULUM, seed=0)
+    env = build_env(cfg, PENDULUM, agent.env_transforms(), seed=0)
     with torch.no_grad():
         data = env.rollout(40, agent.policy(), break_when_any_done=False)
     batch = replay_batch(cfg, data)
@@ -70,8 +69,9 @@ def agent_and_batch(variant: str, tmp_path: Path, *extra: str):
 def replay_batch(cfg, data):
     """One batch of the recipe's replay buffer holding the rollout ``data``: transitions, or
     the recurrent encoder's ``[blocks, block_len]`` blocks (``BlockSampler``)."""
-    buffer = build_replay_buffer(cfg)
-    buffer.extend(storable(data, streams=recurrent(cfg)))
+    parts = components_of(cfg)
+    buffer = build_replay_buffer(cfg, parts)
+    buffer.extend(storable(data, streams=parts.encoder == "recurrent"))
     return sample(buffer)
 
 

@@ -43,7 +43,7 @@ def test_stored_guidance_is_the_previous_s_hat_and_the_update_recomputes_s_hat(
 ):
     agent, _ = agent_and_batch(variant, tmp_path)  # theta with a trained-like start
     cfg = tiny(tmp_path, variant)
-    env = build_env(cfg, PENDULUM, seed=1)
+    env = build_env(cfg, PENDULUM, agent.env_transforms(), seed=1)
     with torch.no_grad():
         td = env.rollout(30, agent.policy(), break_when_any_done=False)
     s_hat = td[keys.STATE_DENOISED]
@@ -57,7 +57,7 @@ def test_stored_guidance_is_the_previous_s_hat_and_the_update_recomputes_s_hat(
     with torch.no_grad():
         _, td_t, _ = agent.frontend.causal_states(batch)
     recomputed = td_t.get(keys.STATE_DENOISED)
-    burn_in = agent.frontend.burn_in
+    burn_in = agent.encoder.burn_in
     # exactly acting's theta on the stored (float16) guidance...
     stored = td.clone()
     stored.set(keys.PREV_STATE_DENOISED, stored.get(keys.PREV_STATE_DENOISED).half().float())
@@ -78,7 +78,7 @@ def test_the_buffer_never_holds_a_clean_key(tmp_path: Path):
     stored = [k for k in batch.keys(True, True) if keys.is_clean_key(k)]
     assert stored == []
     cfg = tiny(tmp_path, "cadiff")
-    env = build_env(cfg, PENDULUM, seed=0)
+    env = build_env(cfg, PENDULUM, agent.env_transforms(), seed=0)
     with torch.no_grad():
         data = env.rollout(5, agent.policy())
     # the env does produce them: storable() is what drops them

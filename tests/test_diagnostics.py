@@ -38,7 +38,7 @@ def test_nearest_neighbour_ratio_is_one_on_the_data_and_large_off_it():
 def test_an_untrained_theta_fails_the_sample_diagnostic(tmp_path):
     cfg = tiny(tmp_path, "cadiff")
     agent = Agent(cfg, PENDULUM)  # untrained: its score network predicts eps = 0
-    env = build_env(cfg, PENDULUM, seed=0)
+    env = build_env(cfg, PENDULUM, agent.env_transforms(), seed=0)
     with torch.no_grad():
         data = env.rollout(60, agent.policy(), break_when_any_done=False)
         _, aux = agent.frontend(replay_batch(cfg, data))

@@ -20,7 +20,7 @@ from cadiff_torchrl.envs.history import (
     history_from_trajectory,
     next_history,
 )
-from cadiff_torchrl.modules.encoder import WindowGRUEncoder, encode_transitions, make_encoder
+from cadiff_torchrl.modules.encoder import WindowGRUEncoder, make_encoder
 
 H = 4
 OBS_DIM, ACT_DIM = 2, 1  # Pendulum-P: (cos, sin); torque
@@ -200,27 +200,29 @@ def test_collector_rollout_on_pendulum_p_acts_through_the_encoder() -> None:
     torch.testing.assert_close(again, data[keys.LATENT], rtol=1e-5, atol=1e-6)
 
 
-def test_encode_transitions_on_replay_buffer_batch(rollout: TensorDict) -> None:
+def test_replay_encodes_both_windows_of_a_replay_buffer_batch(rollout: TensorDict) -> None:
     rb = ReplayBuffer(storage=LazyTensorStorage(100), batch_size=8)
     rb.extend(rollout.exclude(keys.LATENT))
     batch = rb.sample()
     snapshot = batch.clone()
     zeta = _encoder()
-    s_t, s_next = encode_transitions(zeta, batch)
-    assert (batch == snapshot).all()  # input unchanged
+    rows, s_t, s_next = zeta.replay(batch)
+    assert rows is batch and (batch == snapshot).all()  # the transitions, unchanged
     assert keys.LATENT not in batch
     with torch.no_grad():
         ref_t = zeta.module(batch[keys.HISTORY])
         ref_next = zeta.module(batch["next", keys.HISTORY])
     torch.testing.assert_close(s_t, ref_t, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(s_next, ref_next, rtol=1e-5, atol=1e-6)
-    (s_t.sum() + s_next.square().sum()).backward()
+    assert s_t.requires_grad and not s_next.requires_grad  # zeta(o_{t+1}): no graph
+    s_t.sum().backward()
     for name, p in zeta.named_parameters():
         assert p.grad is not None and p.grad.abs().sum() > 0, name
+    assert zeta.replay(batch, with_next=False)[2] is None
 
 
-def test_encode_transitions_on_time_batch(rollout: TensorDict) -> None:
-    s_t, s_next = encode_transitions(_encoder(), rollout[:28].reshape(4, 7))
+def test_replay_on_time_batch(rollout: TensorDict) -> None:
+    _, s_t, s_next = _encoder().replay(rollout[:28].reshape(4, 7))
     assert s_t.shape == s_next.shape == (4, 7, 6)
     assert torch.isfinite(s_t).all() and torch.isfinite(s_next).all()
 

@@ -18,7 +18,6 @@ from cadiff_torchrl import (
     GaussianNoise,
     ObservationMask,
     Perturbation,
-    keys,
     make_env,
 )
 
@@ -152,31 +151,27 @@ def test_vector_reward_noise_raises():
         make_env(PENDULUM, reward_noise=[0.1, 0.2])
 
 
-def test_make_env_owns_the_agent_stack_normalisation_window_and_guidance():
-    """normalisation, history and guidance_dim append what the agent reads; the result passes
-    TorchRL's own spec check, and normalises exactly what the bare stack returns."""
+def test_make_env_normalises_exactly_what_the_bare_stack_returns():
+    """normalisation appends ObservationNorm and RewardScaling; the result passes TorchRL's
+    own spec check. (What the agent appends: tests/test_frontend.py, test_carry.py.)"""
 
     def build(**agent):
         return make_env("Pendulum-v1", pomdp="P", obs_noise=0.1, seed=0, **agent)
 
-    agent = dict(normalisation=((0.5, -0.5), (2.0, 4.0), 10.0), history=3, guidance_dim=5)
-    check_env_specs(build(**agent))
+    norm = dict(normalisation=((0.5, -0.5), (2.0, 4.0), 10.0))
+    check_env_specs(build(**norm))
     torch.manual_seed(0)
-    td = build(**agent).rollout(4)
+    td = build(**norm).rollout(4)
     torch.manual_seed(0)
     raw = build().rollout(4)
     expected = (raw["observation"] - torch.tensor([0.5, -0.5])) / torch.tensor([2.0, 4.0])
     torch.testing.assert_close(td["observation"], expected)
     torch.testing.assert_close(td["next", "reward"], raw["next", "reward"] / 10.0)
-    assert td[keys.HISTORY].shape == (4, 3, 2 + 1 + 1)
-    assert td["next", keys.PREV_STATE_DENOISED].shape == (4, 5)
-    assert td["next", keys.PREV_ACTION].shape == (4, 1)
 
 
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        ({"guidance_dim": 0}, "guidance_dim"),
         ({"normalisation": ((0.0,), (1.0, 1.0), 1.0)}, "one value per observation"),
         ({"normalisation": ((0.0, 0.0), (1.0, 0.0), 1.0)}, "obs_scale > 0"),
         ({"normalisation": ((0.0, 0.0), (1.0, 1.0), 0.0)}, "reward_scale"),
@@ -184,7 +179,7 @@ def test_make_env_owns_the_agent_stack_normalisation_window_and_guidance():
         ({"normalisation": (1.0, 2.0)}, r"\(obs_loc, obs_scale, reward_scale\)"),
     ],
 )
-def test_bad_agent_stack_arguments_name_the_parameter(kwargs, match):
+def test_bad_normalisation_arguments_name_the_parameter(kwargs, match):
     with pytest.raises(ValueError, match=match):
         make_env("Pendulum-v1", pomdp="P", **kwargs)
 

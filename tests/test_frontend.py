@@ -6,6 +6,7 @@ import pytest
 import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
+from torchrl.envs.utils import check_env_specs
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.modules.distributions import NormalParamExtractor
 from torchrl.objectives import SACLoss
@@ -21,8 +22,8 @@ from cadiff_torchrl import (
     make_encoder,
     make_env,
 )
-from cadiff_torchrl.frontend import CaDiffFrontEnd, backward
-from cadiff_torchrl.objectives.cadiff import CaDiffLoss
+from cadiff_torchrl.frontend import CaDiffFrontEnd
+from cadiff_torchrl.objectives.cadiff import CaDiffLoss, backward
 
 OBS, ACT, LATENT, H = 2, 1, 8, 4
 
@@ -60,9 +61,9 @@ def parts():
     torch.manual_seed(0)
     env = make_env(
         "Pendulum-v1", pomdp="P", obs_noise=0.1, reward_noise=0.1, seed=0,
-        normalisation=((0.0, 0.0), (0.7, 0.7), 10.0), history=H, guidance_dim=LATENT,
+        normalisation=((0.0, 0.0), (0.7, 0.7), 10.0),
     )  # fmt: skip
-    zeta = make_encoder(OBS, ACT, hidden=16, latent_dim=LATENT)
+    zeta = make_encoder(OBS, ACT, hidden=16, latent_dim=LATENT, history=H)
     theta = _denoiser(LATENT, keys.LATENT, keys.STATE_DENOISED)
     phi = _denoiser(1, keys.REWARD, keys.REWARD_DENOISED)
     frontend = CaDiffFrontEnd(
@@ -73,6 +74,9 @@ def parts():
         adm_reward_loss=ADMLoss(phi),
         bisim_loss=DiffusionBisimulation(BisimulationLoss(), theta, phi),
     )
+    for transform in frontend.env_transforms(ACT):  # the window and theta's carried guidance
+        env.append_transform(transform)
+    check_env_specs(env)
     sac = _sac(frontend.out_key, env.action_spec)
     with torch.no_grad():
         data = env.rollout(40, frontend.policy(sac.actor_network), break_when_any_done=False)

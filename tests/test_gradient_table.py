@@ -6,8 +6,10 @@ from __future__ import annotations
 
 import pytest
 import torch
-from recipe_helpers import VARIANTS, agent_and_batch
+from recipe_helpers import VARIANTS, agent_and_batch, tiny
 
+from cadiff_torchrl import keys
+from recipes.checks import ConfigError, validate
 from recipes.variants import gradient_table
 
 #: every variant at the defaults, then the other bisimulation form and zeta_grad settings
@@ -75,3 +77,34 @@ def _check_gradient_table(agent, batch, variant: str, zeta_grad: str) -> None:
             if any(p.grad is not None and p.grad.abs().sum() > 0 for p in ps)
         }
         assert reached == table[name] & set(groups), (variant, name, reached)
+
+
+@pytest.mark.parametrize("algo", ["sac", "td3"])
+def test_a_separate_actor_encoder_is_trained_by_the_actor_loss_alone(algo, tmp_path):
+    """``network.separate_encoders``: the actor reads its own encoder's latent, which only the
+    actor loss trains; the critic's encoder only the critic loss (pomdp-baselines' separate
+    RNNs); acting runs the actor's encoder."""
+    agent, batch = agent_and_batch(
+        "sac_encoder", tmp_path, f"algo={algo}", "network.separate_encoders=true"
+    )
+    front = agent.frontend
+    assert front.actor_key == keys.ACTOR_LATENT != front.out_key
+    assert "actor_encoder" in agent.module_groups()
+    first, second, *_ = agent.policy().module  # acting runs both encoders
+    assert first is front.encoder and second is front.actor_encoder
+    _check_gradient_table(agent, batch, "sac_encoder", "both")
+    with pytest.raises(ConfigError, match=r"network\.separate_encoders"):
+        validate(tiny(tmp_path, "cadiff", "network.separate_encoders=true"))
+
+
+def test_a_run_with_separate_encoders_acts_stores_and_resumes_its_state(tmp_path):
+    """The recipe end to end (TD3, the pomdp-baselines shape): acting carries both encoders'
+    states, the buffer stores neither, the actor's encoder is checkpointed."""
+    from recipes.sac_cadiff import Trainer
+
+    trainer = Trainer(tiny(tmp_path, "sac_encoder", "algo=td3", "network.separate_encoders=true"))
+    trainer.run()
+    stored = trainer.buffer[:]
+    for key in (keys.ACTOR_LATENT, keys.ACTOR_STATE, keys.RECURRENT_STATE, keys.LATENT):
+        assert key not in stored.keys(True), key
+    assert any(k.startswith("loss.frontend.actor_encoder.") for k in trainer.agent.state_dict())

@@ -235,10 +235,10 @@ def test_evaluation_diagnostics_measure_denoising_against_the_clean_copies(tmp_p
 
     agent, _ = agent_and_batch("cadiff", tmp_path)
     cfg = agent.cfg
-    env = build_env(cfg, PENDULUM, seed=1)
+    env = build_env(cfg, PENDULUM, agent.env_transforms(), seed=1)
     with torch.no_grad():
         episode = env.rollout(30, agent.policy(), break_when_any_done=True)
-    quality = denoising_quality(agent, [episode], reward_scale=3.0, history=cfg.network.history)
+    quality = denoising_quality(agent, [episode], reward_scale=3.0)
     assert quality["latent_noise_true"] > 0 and quality["eps_mse_at_read_step"] > 0
     assert quality["latent_mse_ratio"] != pytest.approx(1.0)  # theta changes the latent
     # the same theta with the 2-step DDIM chain: another estimate, on the same episodes
@@ -250,7 +250,7 @@ def test_evaluation_diagnostics_measure_denoising_against_the_clean_copies(tmp_p
     agent.theta.set_delta(0)  # the identity: exactly the perturbed latent's error
     with torch.no_grad():
         episode = env.rollout(30, agent.policy(), break_when_any_done=True)
-    quality = denoising_quality(agent, [episode], reward_scale=3.0, history=cfg.network.history)
+    quality = denoising_quality(agent, [episode], reward_scale=3.0)
     assert quality["latent_mse_ratio"] == pytest.approx(1.0)
     assert quality["latent_mse_ratio_ddim"] == pytest.approx(1.0)
 

@@ -10,6 +10,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import Compose, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from cadiff_torchrl import BlockSampler, keys, make_env, make_recurrent_encoder
@@ -30,24 +31,37 @@ def _policy(zeta):
 def rollout():
     """230 Pendulum-P steps (a reset at step 200) acted by a recurrent encoder's policy."""
     torch.manual_seed(0)
-    env = make_env("Pendulum-v1", pomdp="P", obs_noise=0.1, seed=0, recurrent_state=HIDDEN)
     zeta = make_recurrent_encoder(2, 1, hidden=HIDDEN, latent_dim=LATENT)
+    env = _with_encoder(make_env("Pendulum-v1", pomdp="P", obs_noise=0.1, seed=0), zeta)
     with torch.no_grad():
         td = env.rollout(230, _policy(zeta), break_when_any_done=False)
     return zeta, td
 
 
-def test_make_env_carries_the_state_and_passes_check_env_specs():
-    env = make_env("Pendulum-v1", pomdp="P", seed=0, recurrent_state=HIDDEN)
+def _with_encoder(env, zeta):
+    """``env`` with what the recurrent encoder's acting reads (the front-end's transforms)."""
+    return TransformedEnv(env, Compose(*CaDiffFrontEnd(encoder=zeta).env_transforms(1)))
+
+
+def test_the_encoders_transforms_carry_the_state_and_pass_check_env_specs():
+    zeta = make_recurrent_encoder(2, 1, hidden=HIDDEN, latent_dim=LATENT)
+    env = _with_encoder(make_env("Pendulum-v1", pomdp="P", seed=0), zeta)
     check_env_specs(env)
     td = env.reset()
     assert td[keys.IS_INIT].all() and (td[keys.RECURRENT_STATE] == 0).all()
     assert td[keys.PREV_ACTION].shape == (1,)
-    check_env_specs(make_env("Pendulum-v1", pomdp="P", seed=0, recurrent_state=4, num_envs=2))
-    with pytest.raises(ValueError, match="recurrent_state"):
-        make_env("Pendulum-v1", recurrent_state=0)
-    with pytest.raises(ValueError, match="exclusive"):
-        make_env("Pendulum-v1", recurrent_state=4, history=4)
+    # around a ParallelEnv (the way TorchRL users wrap one), in the parent process
+    parallel = _with_encoder(make_env("Pendulum-v1", pomdp="P", seed=0, num_envs=2), zeta)
+    try:
+        check_env_specs(parallel)
+        with torch.no_grad():
+            td = parallel.rollout(5, _policy(zeta))
+    finally:
+        parallel.close()  # its workers must not outlive a failing assertion
+    assert td["next", keys.RECURRENT_STATE].shape == (2, 5, HIDDEN)
+    torch.testing.assert_close(td["next", keys.RECURRENT_STATE], td[keys.RECURRENT_STATE_OUT])
+    with pytest.raises(ValueError, match="burn_in"):
+        make_recurrent_encoder(2, 1, burn_in=-1)
 
 
 def test_acting_step_by_step_equals_one_pass_over_the_stored_steps(rollout):
@@ -80,7 +94,9 @@ def test_a_reset_inside_a_block_starts_from_a_zero_state(rollout):
 def test_frontend_trains_on_the_blocks_targets_with_exact_next_latents(rollout):
     zeta, td = rollout
     net = zeta.module
-    front = CaDiffFrontEnd(encoder=zeta, burn_in=4)
+    zeta = make_recurrent_encoder(2, 1, hidden=HIDDEN, latent_dim=LATENT, burn_in=4)
+    zeta.load_state_dict(rollout[0].state_dict())  # the acting encoder, replayed with 4 rows
+    front = CaDiffFrontEnd(encoder=zeta)
     # block 1 starts at the reset; block 2 starts mid-episode 1 and holds the reset at 200
     blocks = torch.stack([td[0:12], td[194:206]])
     blocks = blocks.exclude(keys.RECURRENT_STATE, keys.RECURRENT_STATE_OUT, keys.LATENT)

@@ -107,7 +107,7 @@ def _flat(cfg, prefix: str = "") -> dict:
 def _batch(agent, cfg):
     from recipe_helpers import replay_batch
 
-    env = build_env(cfg, PENDULUM, seed=0)
+    env = build_env(cfg, PENDULUM, agent.env_transforms(), seed=0)
     with torch.no_grad():
         data = env.rollout(40, agent.policy(), break_when_any_done=False)
     return replay_batch(cfg, data)
@@ -165,7 +165,7 @@ def test_default_denoisers_train_but_stay_off_the_rl_path(tmp_path):
     assert not rl_batch.get(("next", keys.LATENT)).requires_grad
     # theta still runs (acting carries its s_hat as guidance) and both denoisers still train
     assert not torch.allclose(td_t.get(keys.STATE_DENOISED), td_t.get(keys.LATENT))
-    env = build_env(agent.cfg, PENDULUM, seed=0)
+    env = build_env(agent.cfg, PENDULUM, agent.env_transforms(), seed=0)
     with torch.no_grad():
         acted = env.rollout(3, agent.policy())
     assert keys.STATE_DENOISED in acted and keys.PREV_STATE_DENOISED in acted

@@ -11,6 +11,8 @@ import pytest
 from omegaconf import OmegaConf
 from recipe_helpers import TINY
 
+from recipes.builders import default_exp_name
+from recipes.checks import validate
 from recipes.config import CONF_DIR, METHOD_GROUPS, PRESETS, compose
 from recipes.sac_cadiff import make_config
 from recipes.tables import variant_label
@@ -26,7 +28,7 @@ def plain(cfg) -> dict:
     return fields
 
 
-@pytest.mark.parametrize("method", ["sac", "cadiff", "paper"])
+@pytest.mark.parametrize("method", ["sac", "cadiff", "paper", "td3_gru"])
 def test_method_composes_as_make_config_builds_it(method):
     overrides = ["collector.total_frames=50000", "seed=2"]
     composed = compose([f"+method={method}", *overrides])
@@ -66,6 +68,17 @@ def test_campaign_tier1_composes_the_same_schedule_for_every_method():
         )
     assert len(schedules) == 1, schedules
     assert OmegaConf.create(schedules.pop()).collector.total_frames == 50_000
+
+
+def test_the_control_comparison_runs_each_option_in_its_own_folder_on_one_schedule():
+    grid = OmegaConf.load(CONF_DIR / "experiment" / "control.yaml").hydra.sweeper.params
+    names, schedules = set(), set()
+    for method in grid["+method"].split(","):
+        cfg = compose(["preset=pendulum", "+experiment=control", f"+method={method}"])
+        validate(cfg)  # td3_gru's 4,096-row first batch fits the warm-up
+        names.add(default_exp_name(cfg))
+        schedules.add(OmegaConf.to_yaml(OmegaConf.masked_copy(cfg, ["collector", "eval"])))
+    assert len(names) == 4 and len(schedules) == 1, (names, schedules)
 
 
 @pytest.mark.slow

@@ -166,10 +166,13 @@ def test_clean_copy_plus_injected_noise_equals_perturbed_exactly():
     td = env.rollout(6)
     replay = torch.Generator().manual_seed(7)
     eps = [torch.randn(3, generator=replay) for _ in range(7)]  # reset + 6 steps
-    expected = torch.stack([td["observation_clean"][t] + std * eps[t] for t in range(6)])
+    # x + std * eps in one fused multiply-add (the kernel the fused Perturbation shares)
+    expected = torch.stack(
+        [torch.addcmul(td["observation_clean"][t], std, eps[t]) for t in range(6)]
+    )
     assert torch.equal(td["observation"], expected)
     next_expected = torch.stack(
-        [td["next", "observation_clean"][t] + std * eps[t + 1] for t in range(6)]
+        [torch.addcmul(td["next", "observation_clean"][t], std, eps[t + 1]) for t in range(6)]
     )
     assert torch.equal(td["next", "observation"], next_expected)
 

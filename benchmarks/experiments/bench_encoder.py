@@ -36,7 +36,7 @@ from torchrl.modules import GRUModule, set_recurrent_mode
 
 from cadiff_torchrl import BlockSampler, keys, make_env
 from cadiff_torchrl.envs.history import encoder_transforms, history_from_trajectory
-from cadiff_torchrl.modules.encoder import encode_transitions, make_encoder
+from cadiff_torchrl.modules.encoder import WindowEncoder, make_encoder
 from cadiff_torchrl.modules.recurrent_encoder import RecurrentGRUEncoder, encode_blocks
 
 OBS, ACT, HIDDEN, LATENT, EP_LEN = 2, 1, 64, 16, 200
@@ -331,8 +331,8 @@ def bench_training(histories: list[int]) -> None:
         rb_b.extend(td)
         zeta_b = make_encoder(OBS, ACT, hidden=HIDDEN, latent_dim=LATENT)
 
-        def step_b(rb_b: ReplayBuffer = rb_b, zeta_b: TensorDictModule = zeta_b) -> None:
-            s_t, s_next = encode_transitions(zeta_b, rb_b.sample())
+        def step_b(rb_b: ReplayBuffer = rb_b, zeta_b: WindowEncoder = zeta_b) -> None:
+            _, s_t, s_next = zeta_b.replay(rb_b.sample())  # zeta(o_{t+1}) without its graph
             (s_t.sum() + s_next.square().sum()).backward()
 
         fns[f"(b) window H={h:<3d} [256] x 2, i.i.d. sample"] = step_b

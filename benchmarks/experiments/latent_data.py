@@ -33,7 +33,7 @@ def load(run: Path) -> Trainer:
 def held_out(trainer: Trainer, episodes: int) -> dict[str, torch.Tensor]:
     """Latents of deterministic episodes on an unseen env seed: perturbed, clean, guidance."""
     agent, cfg = trainer.agent, trainer.cfg
-    env = build_env(cfg, trainer.stats, seed=12345)
+    env = build_env(cfg, trainer.stats, agent.env_transforms(), seed=12345)
     names = ("tilde", "clean", "prev", "action", "next_action", "reward", "reward_clean", "window")
     parts: dict[str, list[torch.Tensor]] = {k: [] for k in names}
     with set_exploration_type(ExplorationType.DETERMINISTIC):

@@ -17,6 +17,7 @@ from typing import Protocol
 import torch
 from torch import Tensor
 
+from cadiff_torchrl._utils import check_int
 from cadiff_torchrl.diffusion.schedule import NoiseSchedule
 
 __all__ = [
@@ -50,8 +51,7 @@ def sampling_timesteps(start_step: int, num_steps: int, end_step: int = 0) -> li
         List of ``min(num_steps, start_step - end_step) + 1`` ints (``[end_step]`` when
         ``start_step <= end_step``).
     """
-    if isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 1:
-        raise ValueError(f"num_sampling_steps must be an int >= 1, got {num_steps!r}.")
+    check_int("num_sampling_steps", num_steps)
     span = start_step - end_step
     if span <= 0:
         return [end_step]

@@ -14,6 +14,8 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
+from cadiff_torchrl._utils import check_int
+
 __all__ = ["NoiseSchedule"]
 
 ScheduleKind = Literal["linear", "cosine"]
@@ -74,8 +76,7 @@ class NoiseSchedule(nn.Module):
         beta_end: float | None = None,
     ) -> None:
         super().__init__()
-        if isinstance(num_steps, bool) or not isinstance(num_steps, int) or num_steps < 1:
-            raise ValueError(f"num_steps must be a positive int, got {num_steps!r}.")
+        check_int("num_steps", num_steps)
         if kind == "linear":
             scale = 1000.0 / num_steps
             b0 = 1e-4 * scale if beta_start is None else float(beta_start)
@@ -122,9 +123,7 @@ class NoiseSchedule(nn.Module):
     # ------------------------------------------------------------------ checks
     def check_step(self, k: int, name: str = "k") -> int:
         """Validate a scalar step ``k`` in ``[0, K]`` and return it as an int."""
-        if isinstance(k, bool) or not isinstance(k, int) or not 0 <= k <= self.num_steps:
-            raise ValueError(f"{name} must be an int in [0, {self.num_steps}], got {k!r}.")
-        return k
+        return check_int(name, k, low=0, high=self.num_steps)
 
     def _gather(self, buf: Tensor, k: Tensor | int, like: Tensor) -> Tensor:
         """``buf[k]`` broadcast against ``like`` ``(*batch, dim)``; ``k`` int or ``(*batch,)``."""

@@ -13,7 +13,6 @@ from torchrl.envs import (
     DoubleToFloat,
     EnvBase,
     GymEnv,
-    InitTracker,
     ObservationNorm,
     ParallelEnv,
     RewardScaling,
@@ -23,12 +22,12 @@ from torchrl.envs import (
 )
 
 from cadiff_torchrl import keys
-from cadiff_torchrl._utils import check_positive_int
-from cadiff_torchrl.envs.carry import CarryForward
-from cadiff_torchrl.envs.history import HistoryWindow
+from cadiff_torchrl._utils import check_int
+from cadiff_torchrl.envs.kernels import as_noise_scale, check_noise_width
 from cadiff_torchrl.envs.perturbation import Perturbation
+from cadiff_torchrl.envs.pomdp import pomdp_indices
 from cadiff_torchrl.envs.seeding import PerturbedEnv, derive_seed, seed_transforms
-from cadiff_torchrl.envs.transforms import ObservationMask, as_noise_scale
+from cadiff_torchrl.envs.suites import import_suite, resolve_task
 
 _POMDP_KINDS = (None, "P", "V")
 
@@ -56,7 +55,7 @@ def _check_args(pomdp: str | None, reward_noise: torch.Tensor, num_envs: int) ->
         raise ValueError(f"pomdp must be one of {_POMDP_KINDS}, got {pomdp!r}")
     if reward_noise.numel() != 1:
         raise ValueError(f"reward_noise must be a scalar, got {reward_noise.tolist()}")
-    check_positive_int("num_envs", num_envs)
+    check_int("num_envs", num_envs)
 
 
 def _normalisation(value) -> tuple[torch.Tensor, torch.Tensor, float]:
@@ -89,13 +88,8 @@ def _make_single_env(
     clean_copies: bool,
     device: str,
     normalisation: tuple[torch.Tensor, torch.Tensor, float] | None,
-    history: int | None,
-    recurrent_state: int | None,
-    guidance_dim: int | None,
 ) -> PerturbedEnv:
-    # Imported here so that spawned worker processes see the PyBullet registrations.
-    import pybullet_envs_gymnasium  # noqa: F401
-
+    import_suite(env_id)  # here, so that spawned worker processes see the registrations
     try:
         base = GymEnv(env_id, device=device)
     except DependencyNotInstalled as error:  # e.g. the MuJoCo tasks without mujoco
@@ -111,11 +105,7 @@ def _make_single_env(
         if perturbation.keep
         else base.observation_spec[keys.OBSERVATION].shape[-1]
     )
-    if obs_noise.numel() > 1 and obs_noise.numel() != width:
-        raise ValueError(
-            f"obs_noise has {obs_noise.numel()} entries but the (masked) observation has last "
-            f"dimension {width}; pass a scalar or one value per kept dimension"
-        )
+    check_noise_width("obs_noise", obs_noise, width, "the (masked) observation")
     reward_keys = [keys.REWARD, keys.REWARD_CLEAN] if clean_copies else [keys.REWARD]
     transforms = [DoubleToFloat(), perturbation, RewardSum(in_keys=reward_keys), StepCounter()]
     env = PerturbedEnv(base, Compose(*transforms))
@@ -134,20 +124,6 @@ def _make_single_env(
             ObservationNorm(loc=loc, scale=scale, in_keys=obs_keys, standard_normal=True)
         )
         env.append_transform(RewardScaling(loc=0.0, scale=reward_scale, standard_normal=True))
-    if history is not None:
-        env.append_transform(HistoryWindow(history=history))
-    if recurrent_state is not None:
-        env.append_transform(InitTracker(init_key=keys.IS_INIT))
-        env.append_transform(
-            CarryForward(keys.RECURRENT_STATE_OUT, keys.RECURRENT_STATE, shape=(recurrent_state,))
-        )
-    if guidance_dim is not None or recurrent_state is not None:
-        action_dim = base.action_spec.shape[-1]
-        env.append_transform(CarryForward(keys.ACTION, keys.PREV_ACTION, shape=(action_dim,)))
-    if guidance_dim is not None:
-        env.append_transform(
-            CarryForward(keys.STATE_DENOISED, keys.PREV_STATE_DENOISED, shape=(guidance_dim,))
-        )
     if seed is not None:  # the physics, and the noise on its own stream (None: fresh entropy)
         TransformedEnv.set_seed(env, seed)
         seed_transforms(env, derive_seed(seed, _BUILD_STREAM))
@@ -165,20 +141,25 @@ def make_env(
     clean_copies: bool = True,
     device: str = "cpu",
     normalisation: tuple[Sequence[float], Sequence[float], float] | None = None,
-    history: int | None = None,
-    recurrent_state: int | None = None,
-    guidance_dim: int | None = None,
     mp_start_method: str | None = None,
 ) -> EnvBase:
-    """Builds ``env_id`` as a P²OMDP with every transform the agent reads, in one place.
+    """Builds ``env_id`` as a P²OMDP: the task, its perturbation and its normalisation.
 
     GymEnv -> float32 -> :class:`Perturbation` (mask -> clean copies -> noise) -> ``RewardSum``
     (``episode_reward`` and, with clean copies, ``episode_reward_clean``, in raw units) ->
-    ``StepCounter`` -> [normalisation] -> [history window] -> [``InitTracker`` and the carried
-    encoder state] -> [carried previous action] -> [carried ADM guidance].
+    ``StepCounter`` -> [normalisation], in one ``Compose``.
+
+    The agent adds what its policy reads (a history window, a carried encoder state, the
+    carried ADM guidance): ``env.append_transform(t)`` for each of
+    :meth:`CaDiffFrontEnd.env_transforms(action_dim)
+    <cadiff_torchrl.frontend.CaDiffFrontEnd.env_transforms>` (with ``num_envs > 1``:
+    ``TransformedEnv(env, Compose(*transforms))`` around the ``ParallelEnv``).
 
     Args:
-        env_id: a Gymnasium id (PyBullet ids such as ``"HopperBulletEnv-v0"`` included).
+        env_id: a Gymnasium id: PyBullet's (``"HopperBulletEnv-v0"``), pomdp-baselines'
+            (``"HopperBLT-P-v0"``: the PyBullet task with its mask; ``pomdp`` None or the
+            same), POPGym's (``"popgym-PositionOnlyPendulumEasy-v0"``, extra ``popgym``:
+            the suite masks by itself) or any registered one (:mod:`~cadiff_torchrl.envs.suites`).
         pomdp: ``None`` (full observation), ``"P"`` (positions) or ``"V"`` (velocities).
         obs_noise: std of the Gaussian observation noise in raw units, a scalar or one value
             per kept observation dimension.
@@ -195,15 +176,6 @@ def make_env(
         normalisation: ``(obs_loc, obs_scale, reward_scale)``: ``ObservationNorm`` on the
             observation (and its clean copy, so evaluation compares like with like) and
             ``RewardScaling`` of the reward, both to standard-normal units.
-        history: window length ``H``: appends a :class:`HistoryWindow` (the encoder's input).
-        recurrent_state: hidden width of a recurrent encoder
-            (:func:`~cadiff_torchrl.modules.recurrent_encoder.make_recurrent_encoder`):
-            appends TorchRL's ``InitTracker`` (``is_init``) and a :class:`CarryForward` of its
-            state ``encoder_state_out`` -> ``encoder_state`` (zeros at reset), and the
-            carried ``prev_action`` it reads.
-        guidance_dim: width of the denoised state ``s_hat``: appends :class:`CarryForward`
-            transforms that write the ADM guidance ``prev_state_denoised`` and
-            ``prev_action`` into every step.
         mp_start_method: the ``ParallelEnv``'s start method with ``num_envs > 1``
             (``"fork"``, ``"spawn"``; ``None``: TorchRL's default).
 
@@ -214,14 +186,10 @@ def make_env(
     """
     obs_std = as_noise_scale(obs_noise, "obs_noise")
     reward_std = as_noise_scale(reward_noise, "reward_noise")
+    env_id, pomdp = resolve_task(env_id, pomdp)
     _check_args(pomdp, reward_std, num_envs)
     if pomdp is not None:
-        ObservationMask.pomdp(env_id, pomdp)  # fail fast on an env without a preset
-    for name, value in (("guidance_dim", guidance_dim), ("recurrent_state", recurrent_state)):
-        if value is not None:
-            check_positive_int(name, value)
-    if history is not None and recurrent_state is not None:
-        raise ValueError("history (window encoder) and recurrent_state are exclusive, got both")
+        pomdp_indices(env_id, pomdp)  # fail fast on an env without a preset
     norm = None if normalisation is None else _normalisation(normalisation)
     factory = functools.partial(
         _make_single_env,
@@ -232,9 +200,6 @@ def make_env(
         clean_copies=clean_copies,
         device=device,
         normalisation=norm,
-        history=history,
-        recurrent_state=recurrent_state,
-        guidance_dim=guidance_dim,
     )
     if num_envs == 1:
         return factory(seed=seed)

@@ -23,7 +23,7 @@ from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.transforms import Transform
 
 from cadiff_torchrl import keys
-from cadiff_torchrl._utils import check_positive_int
+from cadiff_torchrl._utils import check_int
 
 __all__ = [
     "DEFAULT_HISTORY",
@@ -82,7 +82,7 @@ class HistoryWindow(Transform):
         action_key: NestedKey = keys.ACTION,
         out_key: NestedKey = keys.HISTORY,
     ) -> None:
-        check_positive_int("history", history)
+        check_int("history", history)
         if keys.is_clean_key(observation_key):
             raise ValueError(f"observation_key must not be a clean key, got {observation_key!r}")
         super().__init__(in_keys=[observation_key, action_key], out_keys=[out_key])
@@ -173,7 +173,7 @@ def history_from_trajectory(
     Returns:
         ``(*batch, T, H, obs_dim + action_dim + 1)``: the window at each ``t``.
     """
-    check_positive_int("history", history)
+    check_int("history", history)
     if is_init.shape == (*observation.shape[:-1], 1):
         is_init = is_init.squeeze(-1)
     if observation.shape[:-1] != action.shape[:-1] or is_init.shape != observation.shape[:-1]:

@@ -18,17 +18,19 @@ from torch import Tensor
 from torchrl.data import Composite
 
 from cadiff_torchrl import keys
-from cadiff_torchrl.envs.pomdp import pomdp_indices
-from cadiff_torchrl.envs.seeding import RandomStream, RandomTransformMixin
-from cadiff_torchrl.envs.transforms import (
-    _ConfiguredTransform,
-    _unbounded_like,
-    _validated_keep,
+from cadiff_torchrl.envs.kernels import (
+    ConfiguredTransform,
+    add_noise,
     as_noise_scale,
     check_keep_dim,
+    check_noise_width,
     mask_spec,
     stored_keys,
+    unbounded_like,
+    validated_keep,
 )
+from cadiff_torchrl.envs.pomdp import pomdp_indices
+from cadiff_torchrl.envs.seeding import RandomStream, RandomTransformMixin
 
 __all__ = ["Perturbation"]
 
@@ -36,7 +38,7 @@ _OBS, _REWARD = keys.OBSERVATION, keys.REWARD
 _OBS_CLEAN, _REWARD_CLEAN = keys.OBSERVATION_CLEAN, keys.REWARD_CLEAN
 
 
-class Perturbation(RandomTransformMixin, _ConfiguredTransform):
+class Perturbation(RandomTransformMixin, ConfiguredTransform):
     """Masks ``"observation"``, keeps clean copies, then adds Gaussian noise to both entries.
 
     At reset and at every step: ``observation <- observation[..., keep]``;
@@ -79,7 +81,7 @@ class Perturbation(RandomTransformMixin, _ConfiguredTransform):
         super().__init__(in_keys=in_keys, out_keys=out_keys)
         self.clean_copies = bool(clean_copies)
         self._stream = stream
-        keep_index = torch.tensor(() if keep is None else _validated_keep(keep), dtype=torch.long)
+        keep_index = torch.tensor(() if keep is None else validated_keep(keep), dtype=torch.long)
         self.register_buffer("keep_index", keep_index)
         self.register_buffer("obs_std", as_noise_scale(obs_std, "obs_std"))
         self.register_buffer("reward_std", as_noise_scale(reward_std, "reward_std"))
@@ -102,7 +104,7 @@ class Perturbation(RandomTransformMixin, _ConfiguredTransform):
     def _reconfigure(self, values: dict[str, Tensor]) -> None:
         if "keep_index" in values:
             index = values["keep_index"]
-            keep = _validated_keep(index) if index.numel() else ()
+            keep = validated_keep(index) if index.numel() else ()
             self.keep_index = torch.tensor(keep, dtype=torch.long, device=self.keep_index.device)
         for name in ("obs_std", "reward_std"):
             if name in values:
@@ -112,9 +114,7 @@ class Perturbation(RandomTransformMixin, _ConfiguredTransform):
     def _noise(self, value: Tensor, std: Tensor) -> Tensor:
         gen = self.generator
         eps = torch.randn(value.shape, generator=gen, device=gen.device, dtype=value.dtype)
-        if eps.device != value.device:
-            eps, std = eps.to(value.device), std.to(value.device)
-        return torch.addcmul(value, std, eps)  # value + std * eps, one kernel
+        return add_noise(value, std, eps)
 
     def _observation(self, td: TensorDictBase, key=_OBS, clean_key=_OBS_CLEAN) -> None:
         obs = td.get(key)
@@ -165,14 +165,10 @@ class Perturbation(RandomTransformMixin, _ConfiguredTransform):
         spec = observation_spec[_OBS]
         if self.keep is not None:
             spec = mask_spec(spec, self.keep)
-        if self._obs_noisy and self.obs_std.numel() > 1 and self.obs_std.numel() != spec.shape[-1]:
-            raise ValueError(
-                f"obs_std has {self.obs_std.numel()} entries but the (masked) observation has "
-                f"last dimension {spec.shape[-1]}; pass a scalar or one value per kept dimension"
-            )
+        check_noise_width("obs_std", self.obs_std, spec.shape[-1], "the (masked) observation")
         if self.clean_copies:
             observation_spec[_OBS_CLEAN] = spec.clone()
-        observation_spec[_OBS] = _unbounded_like(spec) if self._obs_noisy else spec
+        observation_spec[_OBS] = unbounded_like(spec) if self._obs_noisy else spec
         return observation_spec
 
     def transform_reward_spec(self, reward_spec: Composite) -> Composite:
@@ -180,7 +176,7 @@ class Perturbation(RandomTransformMixin, _ConfiguredTransform):
         if self.clean_copies:
             reward_spec[_REWARD_CLEAN] = spec.clone()
         if self._reward_noisy:
-            reward_spec[_REWARD] = _unbounded_like(spec)
+            reward_spec[_REWARD] = unbounded_like(spec)
         return reward_spec
 
     def __repr__(self) -> str:

@@ -22,125 +22,31 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey, unravel_key, unravel_key_to_tuple
 from torch import Tensor
-from torchrl.data import Binary, Bounded, Composite, TensorSpec, Unbounded
+from torchrl.data import Binary, Bounded, Composite, TensorSpec
 from torchrl.envs.transforms import ObservationTransform, Transform
 
 from cadiff_torchrl import keys
+from cadiff_torchrl.envs.kernels import (
+    ConfiguredTransform,
+    add_noise,
+    apply_to_stored,
+    as_noise_scale,
+    check_keep_dim,
+    check_noise_width,
+    map_present,
+    mask_spec,
+    stored_keys,
+    stored_locations,
+    unbounded_like,
+    validated_keep,
+)
 from cadiff_torchrl.envs.pomdp import pomdp_indices
 from cadiff_torchrl.envs.seeding import RandomStream, RandomTransformMixin
 
 __all__ = ["CleanCopy", "GaussianNoise", "ObservationDropout", "ObservationMask", "UniformNoise"]
 
 
-def as_noise_scale(value: float | Sequence[float] | Tensor, name: str) -> Tensor:
-    """Validated non-negative, finite noise scale as a float32 tensor (scalar or 1-D)."""
-    if isinstance(value, (bool, str, bytes)) or not isinstance(
-        value, (int, float, Sequence, Tensor)
-    ):
-        raise TypeError(f"{name} must be a float or a 1-D tensor, got {type(value).__name__}")
-    scale = torch.as_tensor(value, dtype=torch.float32).detach().clone()
-    if scale.ndim > 1:
-        raise ValueError(f"{name} must be a scalar or 1-D, got shape {tuple(scale.shape)}")
-    if not torch.isfinite(scale).all():
-        raise ValueError(f"{name} must be finite, got {value}")
-    if (scale < 0).any():
-        raise ValueError(f"{name} must be >= 0, got {value}")
-    return scale
-
-
-def _map_present(td: TensorDictBase, in_keys: Sequence[NestedKey], fn) -> TensorDictBase:
-    """Applies ``fn`` in place to each of ``in_keys`` that ``td`` holds."""
-    for key in in_keys:
-        value = td.get(key, default=None)
-        if value is not None:
-            td.set(key, fn(value))
-    return td
-
-
-def stored_keys(td: TensorDictBase, key: NestedKey, owner: str) -> list[NestedKey]:
-    """Where ``key`` lives in stored data: at the root and/or under ``"next"``.
-
-    Transition data keeps the reward only under ``"next"``; a key in neither place is an
-    error that names the transform and the key.
-    """
-    found = [k for k in (key, unravel_key(("next", key))) if k in td.keys(True, True)]
-    if not found:
-        raise KeyError(
-            f"{owner}: {key!r} is neither at the root nor under 'next' of the data "
-            f"(keys: {sorted(map(str, td.keys(True, True)))})"
-        )
-    return found
-
-
-def stored_locations(
-    td: TensorDictBase, in_keys: Sequence[NestedKey], owner: str
-) -> list[NestedKey]:
-    """Each entry ``in_keys`` name in stored data, once: ``"observation"`` at the root and
-    under ``"next"``, and an explicit ``("next", "observation")`` (the way TorchRL users list
-    a replay-buffer transform's keys) only where it is, not twice."""
-    found: list[NestedKey] = []
-    for key in in_keys:
-        for where in stored_keys(td, key, owner):
-            if unravel_key(where) not in found:
-                found.append(unravel_key(where))
-    return found
-
-
-def apply_to_stored(transform: Transform, td: TensorDictBase) -> TensorDictBase:
-    """``transform._apply_transform`` on each of its in_keys at the root and under "next"
-    (each stored entry once)."""
-    for where in stored_locations(td, transform.in_keys, type(transform).__name__):
-        td.set(where, transform._apply_transform(td.get(where)))
-    return td
-
-
-def forget_specs(transform: Transform) -> None:
-    """Drops the specs cached by ``transform``'s env, so that they follow a reconfiguration."""
-    transform.empty_cache()
-    try:
-        env = transform.container
-    except AttributeError:  # not attached to an env
-        return
-    if env is not None:
-        env.empty_cache()
-
-
-class _ConfiguredTransform(Transform):
-    """Keeps configuration buffers in ``state_dict`` and applies them, whole, on load.
-
-    Subclasses list the buffer names in ``_config_names`` and apply loaded values in
-    :meth:`_reconfigure` (validated like constructor arguments). Entries absent from the
-    loaded dict keep their built value: ``EnvCreator`` shares only tensordicts and
-    TorchRL's ``ParallelEnv`` loads without ``strict``.
-    """
-
-    _config_names: tuple[str, ...] = ()
-
-    def _reconfigure(self, values: dict[str, Tensor]) -> None:
-        raise NotImplementedError
-
-    def _load_from_state_dict(
-        self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, errors
-    ) -> None:
-        names = {prefix + name: name for name in self._config_names}
-        loaded = {name: state_dict[key] for key, name in names.items() if key in state_dict}
-        rest = {k: v for k, v in state_dict.items() if k not in names}
-        own_missing: list[str] = []
-        super()._load_from_state_dict(
-            rest, prefix, local_metadata, strict, own_missing, unexpected_keys, errors
-        )
-        missing_keys.extend(k for k in own_missing if k not in names)
-        if loaded:
-            self._reconfigure(loaded)
-            forget_specs(self)
-
-
-def _unbounded_like(spec: TensorSpec) -> TensorSpec:
-    """Additive noise leaves any box: the perturbed entry is unbounded, same shape/dtype."""
-    return Unbounded(shape=spec.shape, device=spec.device, dtype=spec.dtype)
-
-
-class _AdditiveNoise(RandomTransformMixin, _ConfiguredTransform):
+class _AdditiveNoise(RandomTransformMixin, ConfiguredTransform):
     """Adds ``scale * eps`` to each in_key at reset and at every step.
 
     Subclasses define :meth:`_draw` (the standardised noise ``eps``). Keys missing
@@ -178,35 +84,21 @@ class _AdditiveNoise(RandomTransformMixin, _ConfiguredTransform):
     def _draw(self, shape: torch.Size, device: torch.device) -> Tensor:
         raise NotImplementedError
 
-    def _check_dim(self, last_dim: int, key: NestedKey) -> None:
-        if self.scale.numel() > 1 and self.scale.numel() != last_dim:
-            raise ValueError(
-                f"{self._scale_name} has {self.scale.numel()} entries but {key!r} has "
-                f"last dimension {last_dim}; pass a scalar or one value per dimension"
-            )
-
     def _apply_transform(self, value: Tensor) -> Tensor:
         if self._identity:
             return value  # std == 0 draws nothing.
-        scale = self.scale
-        if scale.numel() > 1:
-            self._check_dim(value.shape[-1], "input")
-        eps = self._draw(value.shape, self.generator.device)
-        if eps.device != value.device:
-            eps = eps.to(value.device)
-        if scale.device != value.device:
-            scale = scale.to(value.device)
-        return value + scale * eps
+        check_noise_width(self._scale_name, self.scale, value.shape[-1], "the input")
+        return add_noise(value, self.scale, self._draw(value.shape, self.generator.device))
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase):
         # Rewards are absent at reset: perturb whatever in_keys are present.
-        return _map_present(tensordict_reset, self.in_keys, self._apply_transform)
+        return map_present(tensordict_reset, self.in_keys, self._apply_transform)
 
     def _perturb_specs(self, spec: Composite) -> Composite:
         for key in self.in_keys:
             if key in spec.keys(True, True):
-                self._check_dim(spec[key].shape[-1], key)
-                spec[key] = _unbounded_like(spec[key])
+                check_noise_width(self._scale_name, self.scale, spec[key].shape[-1], repr(key))
+                spec[key] = unbounded_like(spec[key])
         return spec
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
@@ -280,45 +172,7 @@ class UniformNoise(_AdditiveNoise):
         return torch.rand(shape, generator=self.generator, device=device) * 2.0 - 1.0
 
 
-def _validated_keep(keep: Sequence[int] | Tensor) -> tuple[int, ...]:
-    if isinstance(keep, (str, bytes)) or not isinstance(keep, (Sequence, Tensor)):
-        raise TypeError(f"keep must be a sequence of ints, got {type(keep).__name__}")
-    values = [int(i) for i in (keep.tolist() if isinstance(keep, Tensor) else keep)]
-    if not values:
-        raise ValueError("keep must list at least one observation index, got []")
-    if len(set(values)) != len(values):
-        raise ValueError(f"keep has duplicate indices: {values}")
-    if min(values) < 0:
-        raise ValueError(f"keep indices must be >= 0, got {values}")
-    return tuple(values)
-
-
-def check_keep_dim(keep: Sequence[int], dim: int) -> None:
-    """Raises if an index of ``keep`` is out of range for an observation of width ``dim``."""
-    if max(keep) >= dim:
-        raise ValueError(
-            f"keep={list(keep)} has an index out of range for an observation of "
-            f"dimension {dim} (valid: 0..{dim - 1})"
-        )
-
-
-def mask_spec(spec: TensorSpec, keep: Sequence[int]) -> TensorSpec:
-    """``spec`` restricted to the ``keep`` indices of its last dim; box bounds are sliced."""
-    check_keep_dim(keep, spec.shape[-1])
-    shape = (*spec.shape[:-1], len(keep))
-    idx = list(keep)
-    if isinstance(spec, Bounded):
-        return Bounded(
-            low=spec.space.low[..., idx],
-            high=spec.space.high[..., idx],
-            shape=shape,
-            device=spec.device,
-            dtype=spec.dtype,
-        )
-    return Unbounded(shape=shape, device=spec.device, dtype=spec.dtype)
-
-
-class ObservationMask(_ConfiguredTransform, ObservationTransform):
+class ObservationMask(ConfiguredTransform, ObservationTransform):
     """Keeps the listed indices of the last observation dim, in the given order (method.md §1).
 
     The observation spec shrinks accordingly; box bounds are sliced, not lost.
@@ -349,12 +203,12 @@ class ObservationMask(_ConfiguredTransform, ObservationTransform):
     ) -> None:
         in_keys = list(in_keys)
         super().__init__(in_keys=in_keys, out_keys=list(in_keys))
-        self.keep = _validated_keep(keep)
+        self.keep = validated_keep(keep)
         self._max_index = max(self.keep)
         self.register_buffer("keep_index", torch.tensor(self.keep, dtype=torch.long))
 
     def _reconfigure(self, values: dict[str, Tensor]) -> None:
-        self.keep = _validated_keep(values["keep_index"])
+        self.keep = validated_keep(values["keep_index"])
         self._max_index = max(self.keep)
         device = self.keep_index.device
         self.keep_index = torch.tensor(self.keep, dtype=torch.long, device=device)

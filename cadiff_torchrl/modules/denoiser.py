@@ -13,7 +13,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 
 from cadiff_torchrl import keys
-from cadiff_torchrl._utils import check_finite
+from cadiff_torchrl._utils import check_finite, check_int, check_number
 from cadiff_torchrl.diffusion.samplers import (
     ddim_sample,
     ddpm_sample,
@@ -125,8 +125,6 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         for attr in ("x_dim", "guidance_dim"):
             if not isinstance(getattr(network, attr, None), int):
                 raise TypeError(f"network must expose an int attribute {attr!r}.")
-        if not math.isfinite(float(data_std)) or float(data_std) <= 0:
-            raise ValueError(f"data_std must be a finite float > 0, got {data_std!r}.")
         guidance_keys = list(guidance_keys)
         all_keys: list[Any] = [in_key, *guidance_keys]
         for key in all_keys:
@@ -138,14 +136,12 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
                 "an unconditional network needs guidance_keys=() and vice versa."
             )
         _check_sampler(sampler)
-        if isinstance(score_offset, bool) or not isinstance(score_offset, int) or score_offset < 0:
-            raise ValueError(f"score_offset must be an int >= 0, got {score_offset!r}.")
-        self.score_offset = score_offset
+        self.score_offset = check_int("score_offset", score_offset, low=0)
         self.network = network
         self.schedule = schedule
         self.in_keys = all_keys
         self.out_keys = cast("list[Any]", [out_key])
-        self.data_std = float(data_std)
+        self.data_std = check_number("data_std", data_std, gt=0)
         # A persistent buffer, not an int attribute: a delta re-estimated during training
         # (latent theta, docs/diffusion.md) travels with state_dicts, checkpoints and the
         # weights a collector ships to its workers.
@@ -154,11 +150,7 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         self._explicit_start = start_step
         self._resolve_start(start_step)
         self.sampler = sampler
-        if isinstance(num_sampling_steps, bool) or not isinstance(num_sampling_steps, int):
-            raise ValueError(f"num_sampling_steps must be an int >= 1, got {num_sampling_steps!r}.")
-        if num_sampling_steps < 1:
-            raise ValueError(f"num_sampling_steps must be an int >= 1, got {num_sampling_steps!r}.")
-        self.num_sampling_steps = num_sampling_steps
+        self.num_sampling_steps = check_int("num_sampling_steps", num_sampling_steps)
         self.guidance_weight = float(guidance_weight)
         self.generator = generator
         self.project: nn.Module | None = project
@@ -173,7 +165,7 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
             if noise_std is None:
                 raise ValueError('delta="auto" needs noise_std (the known perturbation std).')
             return self.schedule.delta_for_std(noise_std, self.data_std)
-        if isinstance(delta, bool) or not isinstance(delta, int):
+        if isinstance(delta, str):
             raise ValueError(f'delta must be an int in [0, K] or "auto", got {delta!r}.')
         return self.schedule.check_step(delta, "delta")
 
@@ -308,45 +300,31 @@ class AsyncDiffusionDenoiser(TensorDictModuleBase):
         n = batch.numel()
         xd = self.to_diffusion(x.reshape(n, x.shape[-1]), delta)
         g = None if guidance is None else guidance.reshape(n, guidance.shape[-1])
+        net, sched = self.network, self.schedule
+        common: dict[str, Any] = dict(
+            guidance_weight=self.guidance_weight, requires_grad=requires_grad
+        )
         if sampler == "tweedie":  # one call at delta: no SDEdit jump, no chain
+            project = self._diffusion_projection()
             x0 = tweedie_denoise(
-                self.network,
-                self.schedule,
+                net,
+                sched,
                 xd,
                 g,
                 delta=delta,
                 score_step=self.score_step,
-                guidance_weight=self.guidance_weight,
-                requires_grad=requires_grad,
-                project_x0=self._diffusion_projection(),
-            )
-            return self.from_diffusion(x0).reshape(*batch, x.shape[-1])
-        with torch.set_grad_enabled(requires_grad):
-            x_start = diffuse_forward(self.schedule, xd, delta, k_star, generator=gen)
-        if sampler == "ddim":
-            x0 = ddim_sample(
-                self.network,
-                self.schedule,
-                x_start,
-                g,
-                start_step=k_star,
-                num_steps=self.num_sampling_steps,
-                guidance_weight=self.guidance_weight,
-                requires_grad=requires_grad,
-                project_x0=self._diffusion_projection(),
+                project_x0=project,
+                **common,
             )
         else:
-            x0 = ddpm_sample(
-                self.network,
-                self.schedule,
-                x_start,
-                g,
-                start_step=k_star,
-                num_steps=self.num_sampling_steps,
-                guidance_weight=self.guidance_weight,
-                generator=gen,
-                requires_grad=requires_grad,
-            )
+            with torch.set_grad_enabled(requires_grad):
+                x_start = diffuse_forward(sched, xd, delta, k_star, generator=gen)
+            chain = dict(start_step=k_star, num_steps=self.num_sampling_steps, **common)
+            if sampler == "ddim":
+                project = self._diffusion_projection()
+                x0 = ddim_sample(net, sched, x_start, g, project_x0=project, **chain)
+            else:
+                x0 = ddpm_sample(net, sched, x_start, g, generator=gen, **chain)
         return self.from_diffusion(x0).reshape(*batch, x.shape[-1])
 
     def generate(

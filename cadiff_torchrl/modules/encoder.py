@@ -12,27 +12,78 @@ and its measured cost and effect: ``docs/encoder.md``.
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import torch
-from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictModuleBase
-from tensordict.utils import NestedKey, unravel_key
-from torch import nn
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torch import Tensor, nn
+from torchrl.envs.transforms import Transform
 
 from cadiff_torchrl import keys
-from cadiff_torchrl._utils import check_finite, check_positive_int
-from cadiff_torchrl.envs.history import history_row_dim
+from cadiff_torchrl._utils import check_finite, check_int
+from cadiff_torchrl.envs.history import (
+    DEFAULT_HISTORY,
+    HistoryWindow,
+    history_from_trajectory,
+    history_row_dim,
+)
+from cadiff_torchrl.modules.latent_noise import LatentNoiseEstimator
 
 __all__ = [
+    "Encoder",
+    "WindowEncoder",
     "WindowGRUEncoder",
-    "encode_transitions",
     "make_encoder",
 ]
+
+
+class Encoder(Protocol):
+    """What the front-end asks of ``zeta``, whichever history it reads (a stored window:
+    :class:`WindowEncoder`; a state carried by the env:
+    :class:`~cadiff_torchrl.modules.recurrent_encoder.RecurrentEncoder`).
+
+    Besides a ``TensorDictModule``'s acting call (writes ``keys.LATENT``):
+
+    * ``env_transforms()``: fresh env transforms acting needs (appended after the
+      perturbation and the normalisation);
+    * ``replay(batch, with_next)``: ``(transitions, s_tilde_t, s_tilde_{t+1})`` of a replay
+      batch, ``s_tilde_t`` with its graph, ``s_tilde_{t+1}`` without (None unless
+      ``with_next``);
+    * ``estimate_noise(batch, estimator)``: fold zeta's response to one draw of the
+      observation noise into a :class:`LatentNoiseEstimator`, return its estimate;
+    * ``episode_latents(observation, action)``: the acting latents of one episode ``[T]``
+      (from its reset) recomputed from its rows, e.g. on its clean observations;
+    * ``replay_latents(observation, action)``: the latents an update computes for that
+      episode's rows, or None where they are the acting latents by construction.
+    """
+
+    in_keys: list
+    out_keys: list
+    module: nn.Module
+
+    def env_transforms(self) -> list[Transform]: ...
+
+    def replay(
+        self, batch: TensorDictBase, with_next: bool = True
+    ) -> tuple[TensorDictBase, Tensor, Tensor | None]: ...
+
+    def estimate_noise(self, batch: TensorDictBase, estimator: LatentNoiseEstimator) -> float: ...
+
+    def episode_latents(self, observation: Tensor, action: Tensor) -> Tensor: ...
+
+    def replay_latents(self, observation: Tensor, action: Tensor) -> Tensor | None: ...
+
+    def __call__(self, tensordict: TensorDictBase) -> TensorDictBase: ...
+
+    def parameters(self): ...
 
 
 def check_encoder_sizes(**sizes: int) -> None:
     """Every size an int >= 1, ``latent_dim`` >= 2 (the layer-normalised head)."""
     for name, value in sizes.items():
-        check_positive_int(name, value)
+        check_int(name, value)
     if sizes["latent_dim"] < 2:
         raise ValueError(
             f"latent_dim must be >= 2 for a layer-normalised head, got {sizes['latent_dim']}"
@@ -124,6 +175,54 @@ class WindowGRUEncoder(nn.Module):
         return z.reshape(*batch, z.shape[-1])
 
 
+class WindowEncoder(TensorDictModule):
+    """``zeta`` reading the stored window of the last ``history`` steps
+    (:class:`~cadiff_torchrl.envs.history.HistoryWindow`): the :class:`Encoder` interface
+    over a :class:`WindowGRUEncoder`. A replay batch is i.i.d. transitions, each with its
+    window at ``t`` and at ``t + 1`` (``("next", in_key)``)."""
+
+    module: WindowGRUEncoder
+
+    def __init__(
+        self, net: WindowGRUEncoder, *, history: int, in_key: NestedKey, out_key: NestedKey
+    ) -> None:
+        check_int("history", history)
+        super().__init__(net, in_keys=[in_key], out_keys=[out_key])
+        self.history = history
+
+    def env_transforms(self) -> list[Transform]:
+        """A :class:`HistoryWindow` writing this encoder's window."""
+        return [HistoryWindow(history=self.history, out_key=self.in_keys[0])]
+
+    def replay(
+        self, batch: TensorDictBase, with_next: bool = True
+    ) -> tuple[TensorDictBase, Tensor, Tensor | None]:
+        """zeta on each transition's stored windows (the batch is the transitions)."""
+        window = self.in_keys[0]
+        s_t = self.module(batch.get(window))
+        if not with_next:
+            return batch, s_t, None
+        with torch.no_grad():
+            s_next = self.module(batch.get((keys.NEXT, window)))
+        return batch, s_t, s_next
+
+    def estimate_noise(self, batch: TensorDictBase, estimator: LatentNoiseEstimator) -> float:
+        """Re-perturb the stored windows (:meth:`LatentNoiseEstimator.update`)."""
+        window = batch.get(self.in_keys[0])
+        return estimator.update(self.module, window, obs_dim=self.module.obs_dim)
+
+    def episode_latents(self, observation: Tensor, action: Tensor) -> Tensor:
+        """zeta on the windows of one episode's rows (:func:`history_from_trajectory`)."""
+        is_init = torch.zeros(observation.shape[0], dtype=torch.bool, device=observation.device)
+        is_init[0] = True
+        windows = history_from_trajectory(observation, action, is_init, history=self.history)
+        return self.module(windows)
+
+    def replay_latents(self, observation: Tensor, action: Tensor) -> None:
+        """None: an update reads the stored windows, i.e. the acting latents exactly."""
+        return None
+
+
 def make_encoder(
     obs_dim: int,
     action_dim: int,
@@ -131,10 +230,11 @@ def make_encoder(
     hidden: int = 64,
     latent_dim: int = 16,
     num_layers: int = 1,
+    history: int = DEFAULT_HISTORY,
     in_key: NestedKey = keys.HISTORY,
     out_key: NestedKey = keys.LATENT,
-) -> TensorDictModule:
-    """Build ``zeta`` as a ``TensorDictModule`` reading the window, writing ``s_tilde``.
+) -> WindowEncoder:
+    """Build ``zeta`` over a stored window: reads the window, writes ``s_tilde``.
 
     Args:
         obs_dim: observation width (after masking).
@@ -142,14 +242,17 @@ def make_encoder(
         hidden: GRU hidden size.
         latent_dim: width of ``s_tilde``.
         num_layers: GRU layers.
-        in_key: window entry written by :func:`encoder_transforms`.
+        history: window length ``H`` of the :class:`HistoryWindow` that
+            :meth:`WindowEncoder.env_transforms` gives the env.
+        in_key: the window entry.
         out_key: output entry, ``keys.LATENT`` by default.
 
     Returns:
-        ``TensorDictModule`` with ``in_keys == [in_key]`` and ``out_keys == [out_key]``;
-        its ``.module`` is the :class:`WindowGRUEncoder`.
+        a :class:`WindowEncoder` (a ``TensorDictModule``, ``in_keys == [in_key]``,
+        ``out_keys == [out_key]``) whose ``.module`` is the :class:`WindowGRUEncoder`.
 
     Example:
+        >>> from tensordict import TensorDict
         >>> zeta = make_encoder(2, 1, hidden=32, latent_dim=8)
         >>> td = TensorDict({keys.HISTORY: torch.zeros(3, 8, 4)}, batch_size=[3])
         >>> zeta(td)[keys.LATENT].shape
@@ -164,30 +267,4 @@ def make_encoder(
         latent_dim=latent_dim,
         num_layers=num_layers,
     )
-    return TensorDictModule(net, in_keys=[in_key], out_keys=[out_key])
-
-
-def encode_transitions(
-    encoder: TensorDictModuleBase, batch: TensorDictBase
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Run ``encoder`` on ``o_t`` and ``o_{t+1}`` of a transition batch in one call.
-
-    Reads the encoder's ``in_keys`` at the root and under ``"next"``; ``batch`` is not
-    modified. Gradients flow to the encoder's parameters.
-
-    Args:
-        encoder: module whose single out_key is the latent (e.g. :func:`make_encoder`).
-        batch: transitions of batch size ``[*B]`` (``[B]`` or ``[B, T]``).
-
-    Returns:
-        ``(s_tilde_t, s_tilde_{t+1})``, each ``(*B, latent_dim)``.
-    """
-    if len(encoder.out_keys) != 1:
-        raise ValueError(f"encoder must have one out_key, got {encoder.out_keys}")
-    stacked = {
-        key: torch.stack([batch.get(key), batch.get(unravel_key((keys.NEXT, key)))], dim=0)
-        for key in encoder.in_keys
-    }
-    pair = TensorDict(stacked, batch_size=[2, *batch.batch_size])
-    out = encoder(pair).get(encoder.out_keys[0])
-    return out[0], out[1]
+    return WindowEncoder(net, history=history, in_key=in_key, out_key=out_key)

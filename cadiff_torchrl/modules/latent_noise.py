@@ -20,7 +20,7 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor, nn
 
-from cadiff_torchrl._utils import check_positive_int
+from cadiff_torchrl._utils import check_int, check_number
 
 __all__ = ["LatentNoiseEstimator", "latent_noise_response"]
 
@@ -88,10 +88,9 @@ class LatentNoiseEstimator(nn.Module):
         std = torch.as_tensor(obs_noise_std, dtype=torch.float32)
         if not bool(torch.isfinite(std).all()) or bool((std < 0).any()):
             raise ValueError(f"obs_noise_std must be finite and >= 0, got {obs_noise_std!r}")
-        if not 0.0 < float(momentum) <= 1.0:
-            raise ValueError(f"momentum must be in (0, 1], got {momentum!r}")
-        check_positive_int("max_rows", max_rows)
-        check_positive_int("latent_dim", latent_dim)
+        check_number("momentum", momentum, gt=0, le=1)
+        check_int("max_rows", max_rows)
+        check_int("latent_dim", latent_dim)
         self.register_buffer("obs_noise_std", std, persistent=False)
         self.register_buffer("noise_cov", torch.zeros(latent_dim, latent_dim))
         self.register_buffer("num_updates", torch.zeros((), dtype=torch.long))

@@ -24,12 +24,16 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
+from torchrl.envs import InitTracker
+from torchrl.envs.transforms import Transform
 
 from cadiff_torchrl import keys
-from cadiff_torchrl._utils import check_finite
+from cadiff_torchrl._utils import check_finite, check_int
+from cadiff_torchrl.envs.carry import CarryForward
 from cadiff_torchrl.modules.encoder import check_encoder_sizes
+from cadiff_torchrl.modules.latent_noise import LatentNoiseEstimator
 
-__all__ = ["RecurrentGRUEncoder", "encode_blocks", "make_recurrent_encoder"]
+__all__ = ["RecurrentEncoder", "RecurrentGRUEncoder", "encode_blocks", "make_recurrent_encoder"]
 
 
 class RecurrentGRUEncoder(nn.Module):
@@ -131,20 +135,141 @@ class RecurrentGRUEncoder(nn.Module):
         return out[segment, offset].reshape(n, t, self.hidden)
 
 
+class RecurrentEncoder(TensorDictModule):
+    """``zeta`` carried over the episode: the :class:`~cadiff_torchrl.modules.encoder.Encoder`
+    interface over a :class:`RecurrentGRUEncoder`. Acting reads ``observation``,
+    ``prev_action`` and the carried ``encoder_state``; a replay batch is ``(N, T)`` blocks of
+    consecutive steps (:class:`~cadiff_torchrl.replay.BlockSampler`) of which the rows after
+    the first ``burn_in`` are the transitions trained on."""
+
+    module: RecurrentGRUEncoder
+
+    def __init__(
+        self,
+        net: RecurrentGRUEncoder,
+        *,
+        burn_in: int,
+        out_key: NestedKey,
+        state_keys: tuple[NestedKey, NestedKey] = (keys.RECURRENT_STATE, keys.RECURRENT_STATE_OUT),
+    ) -> None:
+        check_int("burn_in", burn_in, low=0)
+        state_in, state_out = state_keys
+        super().__init__(
+            net,
+            in_keys=[keys.OBSERVATION, keys.PREV_ACTION, state_in],
+            out_keys=[out_key, state_out],
+        )
+        self.burn_in = burn_in
+
+    def env_transforms(self) -> list[Transform]:
+        """TorchRL's ``InitTracker`` (``is_init``) and a :class:`CarryForward` of the state
+        ``encoder_state_out`` -> ``encoder_state`` (zeros at reset). The carried
+        ``prev_action`` it also reads is the front-end's to add (theta reads it too)."""
+        hidden, state_in, state_out = self.module.hidden, self.in_keys[2], self.out_keys[1]
+        return [
+            InitTracker(init_key=keys.IS_INIT),
+            CarryForward(state_out, state_in, shape=(hidden,)),
+        ]
+
+    def _check_blocks(self, batch: TensorDictBase) -> None:
+        if batch.ndim != 2 or batch.shape[1] <= self.burn_in:
+            raise ValueError(
+                f"a recurrent encoder reads (N, T) blocks of consecutive steps with "
+                f"T > burn_in={self.burn_in} (BlockSampler: sample.reshape(-1, block_len)), "
+                f"got batch_size {list(batch.batch_size)}"
+            )
+
+    def _targets(self, blocks: TensorDictBase) -> tuple[Tensor, Tensor]:
+        return encode_blocks(self.module, blocks, self.burn_in)
+
+    def replay(
+        self, batch: TensorDictBase, with_next: bool = True
+    ) -> tuple[TensorDictBase, Tensor, Tensor | None]:
+        """One GRU pass over each block gives ``h_t`` of its rows ``[:, burn_in:]`` (the
+        transitions returned, flattened); one more step on ``("next", observation)`` and
+        ``a_t`` gives ``s_tilde_{t+1}``."""
+        self._check_blocks(batch)
+        s_t, h_t = self._targets(batch)
+        rows = batch[:, self.burn_in :].reshape(-1)
+        s_t, h_t = s_t.reshape(rows.numel(), -1), h_t.reshape(rows.numel(), -1)
+        if not with_next:
+            return rows, s_t, None
+        with torch.no_grad():
+            s_next, _ = self.module(
+                rows.get((keys.NEXT, keys.OBSERVATION)), rows.get(keys.ACTION), h_t
+            )
+        return rows, s_t, s_next
+
+    def estimate_noise(self, batch: TensorDictBase, estimator: LatentNoiseEstimator) -> float:
+        """zeta's response on the target rows to one draw of the observation noise added to
+        every row of the blocks."""
+        self._check_blocks(batch)
+        obs = batch.get(keys.OBSERVATION)
+        std = estimator.obs_noise_std.to(obs)
+        bumped = batch.clone(False).set(keys.OBSERVATION, obs + std * torch.randn_like(obs))
+        response = self._targets(bumped)[0]
+        return estimator.fold(response - self._targets(batch)[0])
+
+    def episode_latents(self, observation: Tensor, action: Tensor) -> Tensor:
+        """The GRU carried from the episode's reset, as acting runs it."""
+        net = self.module
+        is_init = torch.zeros(observation.shape[0], dtype=torch.bool, device=observation.device)
+        is_init[0] = True
+        prev = _previous(action)
+        return net.latent(net.sequence(observation[None], prev[None], is_init[None])[0])
+
+    def replay_latents(self, observation: Tensor, action: Tensor) -> Tensor | None:
+        """Rows ``t >= burn_in`` as an update computes them: the GRU started ``burn_in``
+        steps back from a zero state (None for an episode of at most ``burn_in`` rows)."""
+        if observation.shape[0] <= self.burn_in:
+            return None
+        net, width = self.module, self.burn_in + 1  # each row t with the burn_in rows before it
+        obs = observation.unfold(0, width, 1).movedim(-1, 1)
+        prev = _previous(action).unfold(0, width, 1).movedim(-1, 1)
+        h = net.sequence(obs, prev, torch.zeros(obs.shape[:2], dtype=torch.bool))[:, -1]
+        return net.latent(h)
+
+
+def encode_blocks(
+    net: RecurrentGRUEncoder, blocks: TensorDictBase, burn_in: int
+) -> tuple[Tensor, Tensor]:
+    """``(s_tilde_t, h_t)`` of the target rows ``blocks[:, burn_in:]`` of ``(N, T)`` blocks
+    (``observation``, ``prev_action``, ``is_init``), each ``(N, T - burn_in, ...)``: one GRU
+    pass over the blocks."""
+    h = net.sequence(
+        blocks.get(keys.OBSERVATION),
+        blocks.get(keys.PREV_ACTION),
+        blocks.get(keys.IS_INIT).reshape(blocks.batch_size),
+    )[:, burn_in:]
+    return net.latent(h), h
+
+
+def _previous(action: Tensor) -> Tensor:
+    """``a_{t-1}`` of an episode's rows (zeros at its first row)."""
+    return torch.cat([torch.zeros_like(action[:1]), action[:-1]])
+
+
 def make_recurrent_encoder(
     obs_dim: int,
     action_dim: int,
     *,
     hidden: int = 64,
     latent_dim: int = 16,
+    burn_in: int = 0,
     out_key: NestedKey = keys.LATENT,
-) -> TensorDictModule:
-    """``zeta`` as a ``TensorDictModule`` for acting: reads ``observation``, ``prev_action``
-    and the carried ``encoder_state`` (:data:`keys.RECURRENT_STATE`), writes ``out_key`` and
-    ``encoder_state_out`` (``h_t``, carried into the next step by ``make_env``).
+    state_keys: tuple[NestedKey, NestedKey] = (keys.RECURRENT_STATE, keys.RECURRENT_STATE_OUT),
+) -> RecurrentEncoder:
+    """``zeta`` carried over the episode: reads ``observation``, ``prev_action`` and the
+    carried ``encoder_state`` (:data:`keys.RECURRENT_STATE`), writes ``out_key`` and
+    ``encoder_state_out`` (``h_t``, carried into the next step by the transforms of
+    :meth:`RecurrentEncoder.env_transforms`); an update replays ``(N, T)`` blocks whose
+    first ``burn_in`` rows are context (``BlockSampler(burn_in=...)``). ``state_keys``:
+    the carried state's ``(h_{t-1}, h_t)`` entries (another pair for a second encoder, e.g.
+    the actor's own: ``keys.ACTOR_STATE, keys.ACTOR_STATE_OUT``).
 
-    Its ``.module`` is a :class:`RecurrentGRUEncoder`; an update calls
-    :meth:`RecurrentGRUEncoder.sequence` on replayed blocks.
+    Returns:
+        a :class:`RecurrentEncoder` (a ``TensorDictModule``) whose ``.module`` is a
+        :class:`RecurrentGRUEncoder`.
 
     Example:
         >>> from tensordict import TensorDict
@@ -157,21 +282,4 @@ def make_recurrent_encoder(
     net = RecurrentGRUEncoder(
         obs_dim=obs_dim, action_dim=action_dim, hidden=hidden, latent_dim=latent_dim
     )
-    return TensorDictModule(
-        net,
-        in_keys=[keys.OBSERVATION, keys.PREV_ACTION, keys.RECURRENT_STATE],
-        out_keys=[out_key, keys.RECURRENT_STATE_OUT],
-    )
-
-
-def encode_blocks(
-    net: RecurrentGRUEncoder, blocks: TensorDictBase, burn_in: int
-) -> tuple[Tensor, Tensor]:
-    """``(s_tilde_t, h_t)`` of the target rows ``blocks[:, burn_in:]`` of ``(N, T)`` blocks
-    (``observation``, ``prev_action``, ``is_init``), each ``(N, T - burn_in, ...)``."""
-    h = net.sequence(
-        blocks.get(keys.OBSERVATION),
-        blocks.get(keys.PREV_ACTION),
-        blocks.get(keys.IS_INIT).reshape(blocks.batch_size),
-    )[:, burn_in:]
-    return net.latent(h), h
+    return RecurrentEncoder(net, burn_in=burn_in, out_key=out_key, state_keys=state_keys)

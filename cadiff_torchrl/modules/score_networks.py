@@ -15,6 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from cadiff_torchrl._utils import check_int
+
 __all__ = ["ResidualMLPScoreNet", "UNet1DScoreNet", "sinusoidal_embedding"]
 
 
@@ -38,9 +40,7 @@ def sinusoidal_embedding(k: Tensor, dim: int, max_period: float = 10000.0) -> Te
 
 
 def _check_dim(name: str, value: int, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}.")
-    return value
+    return check_int(name, value, low=minimum)
 
 
 class _Conditioning(nn.Module):

@@ -24,7 +24,6 @@ used: term B's kernel from step 0, i.e. the perturbed input is treated as clean 
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -36,6 +35,7 @@ from torch import Tensor
 from torchrl.objectives import LossModule
 
 from cadiff_torchrl import keys
+from cadiff_torchrl._utils import check_int, check_number
 from cadiff_torchrl.modules.denoiser import AsyncDiffusionDenoiser
 
 __all__ = ["ADMLoss"]
@@ -125,18 +125,11 @@ class ADMLoss(LossModule):
                 f"denoiser must be an AsyncDiffusionDenoiser, got {type(denoiser).__name__}."
             )
         num_steps = denoiser.schedule.num_steps
-        if k0 != "delta" and (
-            isinstance(k0, bool) or not isinstance(k0, int) or not 1 <= k0 <= num_steps
-        ):
-            raise ValueError(f'k0 must be "delta" or an int in [1, {num_steps}], got {k0!r}.')
-        if not 0.0 <= float(guidance_dropout) <= 1.0:
-            raise ValueError(f"guidance_dropout must be in [0, 1], got {guidance_dropout!r}.")
-        if not 0.0 <= float(low_step_fraction) <= 1.0:
-            raise ValueError(f"low_step_fraction must be in [0, 1], got {low_step_fraction!r}.")
-        if not 0.0 <= float(term_a_weight) < math.inf:
-            raise ValueError(f"term_a_weight must be >= 0, got {term_a_weight!r}.")
-        self.low_step_fraction = float(low_step_fraction)
-        self.term_a_weight = float(term_a_weight)
+        if k0 != "delta":
+            check_int('k0 (or "delta")', k0, low=1, high=num_steps)
+        check_number("guidance_dropout", guidance_dropout, ge=0, le=1)
+        self.low_step_fraction = check_number("low_step_fraction", low_step_fraction, ge=0, le=1)
+        self.term_a_weight = check_number("term_a_weight", term_a_weight, ge=0)
         self.denoiser = denoiser
         self.asynchronous = bool(asynchronous)
         self.k0 = k0

@@ -30,7 +30,7 @@ from torch import Tensor
 from torchrl.objectives import LossModule
 
 from cadiff_torchrl import keys
-from cadiff_torchrl._utils import check_finite
+from cadiff_torchrl._utils import check_finite, check_number
 from cadiff_torchrl.metrics.wasserstein import diagonal_gaussian_w2, safe_sqrt, sample_mean_std
 
 __all__ = ["BisimulationLoss", "PairwiseBisimulationLoss", "check_bisimulation_weights"]
@@ -47,8 +47,7 @@ def check_bisimulation_weights(c_r: float, c_s: float, gamma: float | None = Non
         Whether the premise holds.
     """
     for name, value in (("c_r", c_r), ("c_s", c_s)):
-        if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < 1:
-            raise ValueError(f"{name} must be a number in (0, 1), got {value!r}")
+        check_number(name, value, gt=0, lt=1)
     problems = []
     if not c_r + c_s < 1:
         problems.append(f"c_r + c_s = {c_r + c_s:g} >= 1")
@@ -153,12 +152,8 @@ class BisimulationLoss(LossModule):
         self, *, state_weight: float = 0.5, reward_weight: float = 0.5, reward: bool = True
     ) -> None:
         super().__init__()
-        for name, value in (("state_weight", state_weight), ("reward_weight", reward_weight)):
-            if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
-                raise ValueError(f"{name} must be a number > 0, got {value!r}")
-            if not math.isfinite(value):
-                raise ValueError(f"{name} must be finite, got {value!r}")
-        self.state_weight, self.reward_weight = float(state_weight), float(reward_weight)
+        self.state_weight = check_number("state_weight", state_weight, gt=0)
+        self.reward_weight = check_number("reward_weight", reward_weight, gt=0)
         self.reward = bool(reward)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:

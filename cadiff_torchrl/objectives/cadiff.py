@@ -16,13 +16,43 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
+import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.objectives import LossModule
 
-from cadiff_torchrl.frontend import CaDiffFrontEnd, backward
+from cadiff_torchrl.frontend import CaDiffFrontEnd
 
-__all__ = ["CaDiffLoss"]
+__all__ = ["ACTOR_LOSSES", "CaDiffLoss", "backward"]
+
+#: TorchRL's actor losses (SAC, TD3, CrossQ) evaluate the critic on the state entry the
+#: critic loss reads, which carries the graph to zeta: :func:`backward` stops them at the actor.
+ACTOR_LOSSES = ("loss_actor",)
+
+
+def backward(
+    losses: TensorDictBase,
+    weights: dict[str, float],
+    actor_params: list[nn.Parameter],
+    *,
+    retain_graph: bool = False,
+) -> None:
+    """Back-propagate the ``loss_*`` entries of ``losses`` named in ``weights``, each times
+    its weight: an actor loss (:data:`ACTOR_LOSSES`) only into ``actor_params``
+    (``torch.autograd.backward(inputs=...)``), every other loss in one ordinary backward.
+
+    Without it, the actor loss of the RL loss behind :class:`CaDiffFrontEnd` would also
+    train zeta (and theta's chain) through the critic's input.
+    """
+    rest: torch.Tensor | None = None
+    for name, weight in weights.items():
+        value = losses.get(name) * weight
+        if name in ACTOR_LOSSES:
+            torch.autograd.backward(value, inputs=actor_params, retain_graph=True)
+        else:
+            rest = value if rest is None else rest + value
+    if rest is not None and rest.requires_grad:
+        rest.backward(retain_graph=retain_graph)
 
 
 class CaDiffLoss(LossModule):
@@ -69,9 +99,12 @@ class CaDiffLoss(LossModule):
         return {n: self.bisim_weight if n.startswith("loss_bisim") else 1.0 for n in names}
 
     def actor_parameters(self) -> list[nn.Parameter]:
-        """The parameters the actor loss trains: the actor's, nothing of the front-end."""
+        """The parameters the actor loss trains: the actor's, and the actor's own encoder
+        (``frontend.actor_encoder``) when it has one; nothing else of the front-end."""
         if self._actor_params is None:
-            params = self.rl_loss.actor_network_params.values(True, True)
+            params = list(self.rl_loss.actor_network_params.values(True, True))
+            if self.frontend.actor_encoder is not None:
+                params += list(self.frontend.actor_encoder.parameters())
             self._actor_params = [p for p in params if p.requires_grad]
         return self._actor_params
 
@@ -85,7 +118,7 @@ class CaDiffLoss(LossModule):
         """Back-propagate the ``loss_*`` entries named in ``weights``, each times its weight
         (default: every entry of ``loss_td``, weighted by :meth:`weights`; a delayed actor
         leaves its entries out); the actor loss only into the actor
-        (:func:`~cadiff_torchrl.frontend.backward`)."""
+        (:func:`backward`)."""
         if weights is None:
             weights = self.weights(n for n in loss_td.keys() if n.startswith("loss_"))  # noqa: SIM118
         backward(loss_td, weights, self.actor_parameters(), retain_graph=retain_graph)

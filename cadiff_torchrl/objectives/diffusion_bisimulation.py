@@ -18,7 +18,7 @@ from torch import Tensor
 from torchrl.objectives import LossModule
 
 from cadiff_torchrl import keys
-from cadiff_torchrl._utils import check_positive_int, frozen_parameters
+from cadiff_torchrl._utils import check_int, frozen_parameters
 from cadiff_torchrl.metrics.nearest_neighbour import nearest_neighbour_ratio
 from cadiff_torchrl.modules.denoiser import AsyncDiffusionDenoiser
 from cadiff_torchrl.objectives.bisimulation import BisimulationLoss, PairwiseBisimulationLoss
@@ -118,8 +118,8 @@ class DiffusionBisimulation(LossModule):
             )
         if not isinstance(theta, AsyncDiffusionDenoiser):
             raise TypeError(f"theta must be an AsyncDiffusionDenoiser, got {theta!r}")
-        check_positive_int("num_samples", num_samples)
-        check_positive_int("generation_steps", generation_steps)
+        check_int("num_samples", num_samples)
+        check_int("generation_steps", generation_steps)
         self.loss, self.theta, self.phi = loss, theta, phi
         self.num_samples, self.generation_steps = num_samples, generation_steps
         self.end_at_delta = bool(end_at_delta)
