@@ -1,6 +1,8 @@
-"""Recurrent encoder ``zeta``: a GRU over a fixed history window (docs/method.md §3).
+"""The encoder ``zeta``: the interface every encoder gives the front-end (:class:`Encoder`),
+and the window encoder, a GRU over a fixed history window (docs/method.md §3; the default,
+carried encoder is :mod:`cadiff_torchrl.modules.recurrent_encoder`).
 
-``zeta`` maps the window of the last ``H`` (observation, previous action) rows (built by
+The window encoder maps the window of the last ``H`` (observation, previous action) rows (built by
 :class:`~cadiff_torchrl.envs.history.HistoryWindow`) to the noised causal state
 ``s_tilde_t`` (paper §IV: "an RNN zeta(o_t) approximates P(s_tilde_t | o_t)"). The output
 head is layer-normalised without affine parameters, so ``s_tilde`` has per-sample mean 0
