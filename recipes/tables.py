@@ -77,9 +77,10 @@ def _is_paper_method(cfg) -> bool:
 
 
 def variant_label(cfg) -> str:
-    """``variant``, plus ``paper`` for the paper's method (``preset=paper``), else the
-    bisimulation form / zeta_grad / k0 where they are not the defaults and ``on-path`` for
-    denoisers the RL loss reads (runs of versions before the field existed had them there)."""
+    """``variant`` (``@algo`` behind TD3 or CrossQ), plus ``paper`` for the paper's method
+    (``preset=paper``), else the bisimulation form / zeta_grad / k0 / separate encoders /
+    replayed blocks where they are not the defaults and ``on-path`` for denoisers the RL loss
+    reads (runs of versions before the field existed had them there)."""
     if _is_paper_method(cfg):
         return f"{cfg.variant}[paper]"
     extra = []
@@ -95,7 +96,16 @@ def variant_label(cfg) -> str:
     k0 = OmegaConf.select(cfg, "adm.k0", default=1)
     if k0 != 1 and cfg.variant not in ("sac", "sac_encoder", "dbc"):
         extra.append(f"k0={k0}")
-    return cfg.variant + (f"[{','.join(extra)}]" if extra else "")
+    # the recurrent control's options (docs/encoder.md) and the TorchRL loss behind it
+    if OmegaConf.select(cfg, "network.separate_encoders", default=False):
+        extra.append("separate")
+    blocks = (OmegaConf.select(cfg, "buffer.burn_in", default=16),
+              OmegaConf.select(cfg, "buffer.block_targets", default=8))  # fmt: skip
+    if blocks != (16, 8) and cfg.variant != "sac":
+        extra.append(f"blocks={blocks[0]}+{blocks[1]}")
+    algo = OmegaConf.select(cfg, "algo", default="sac")
+    label = cfg.variant if algo == "sac" else f"{cfg.variant}@{algo}"
+    return label + (f"[{','.join(extra)}]" if extra else "")
 
 
 def _read_scalar(path: Path, until: int | None = None) -> list[tuple[int, float]]:
