@@ -178,6 +178,12 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "                pass",
         ["tests/test_suites.py -k popgym"],
     ),
+    "the tables merge the control's options into one row": (
+        "recipes/tables.py",
+        '        extra.append("separate")',
+        "        pass",
+        ["tests/test_tables.py"],
+    ),
     "the window encoder's next latent reads the window at t": (
         "cadiff_torchrl/modules/encoder.py",
         "s_next = self.module(batch.get((keys.NEXT, window)))",

@@ -93,3 +93,13 @@ def test_reference_tables_compare_at_equal_frames_beside_the_published_lines(tmp
     assert "| Markovian SAC on -P (pomdp-baselines, clean, 1.5M steps) | 477.911 |" in table
     assert normalised(19.9634, hopper) == 0.0 and normalised(2434.0, hopper) == 1.0
     assert "| full-observation SAC (pomdp-baselines, clean, 1.5M steps) | 2434 | | 1.000 |" in table
+
+
+def test_labels_name_the_algo_and_the_recurrent_control_options():
+    from recipes.tables import variant_label
+
+    label = lambda method: variant_label(make_config("pendulum", method=method))  # noqa: E731
+    assert label("sac_encoder") == "sac_encoder"
+    assert label("sac_encoder_separate") == "sac_encoder[separate]"
+    assert label("sac_encoder_slices") == "sac_encoder[blocks=0+64]"
+    assert label("td3_gru") == "sac_encoder@td3[separate,blocks=0+64]"
