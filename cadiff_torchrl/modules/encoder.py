@@ -41,6 +41,13 @@ __all__ = [
 ]
 
 
+def episode_start(observation: Tensor) -> Tensor:
+    """The ``is_init`` flags ``[T]`` of one episode's rows from its reset: only row 0."""
+    is_init = torch.zeros(observation.shape[0], dtype=torch.bool, device=observation.device)
+    is_init[0] = True
+    return is_init
+
+
 class Encoder(Protocol):
     """What the front-end asks of ``zeta``, whichever history it reads (a stored window:
     :class:`WindowEncoder`; a state carried by the env:
@@ -215,8 +222,7 @@ class WindowEncoder(TensorDictModule):
 
     def episode_latents(self, observation: Tensor, action: Tensor) -> Tensor:
         """zeta on the windows of one episode's rows (:func:`history_from_trajectory`)."""
-        is_init = torch.zeros(observation.shape[0], dtype=torch.bool, device=observation.device)
-        is_init[0] = True
+        is_init = episode_start(observation)
         windows = history_from_trajectory(observation, action, is_init, history=self.history)
         return self.module(windows)
 

@@ -30,7 +30,7 @@ from torchrl.envs.transforms import Transform
 from cadiff_torchrl import keys
 from cadiff_torchrl._utils import check_finite, check_int
 from cadiff_torchrl.envs.carry import CarryForward
-from cadiff_torchrl.modules.encoder import check_encoder_sizes
+from cadiff_torchrl.modules.encoder import check_encoder_sizes, episode_start
 from cadiff_torchrl.modules.latent_noise import LatentNoiseEstimator
 
 __all__ = ["RecurrentEncoder", "RecurrentGRUEncoder", "encode_blocks", "make_recurrent_encoder"]
@@ -213,8 +213,7 @@ class RecurrentEncoder(TensorDictModule):
     def episode_latents(self, observation: Tensor, action: Tensor) -> Tensor:
         """The GRU carried from the episode's reset, as acting runs it."""
         net = self.module
-        is_init = torch.zeros(observation.shape[0], dtype=torch.bool, device=observation.device)
-        is_init[0] = True
+        is_init = episode_start(observation)
         prev = _previous(action)
         return net.latent(net.sequence(observation[None], prev[None], is_init[None])[0])
 
