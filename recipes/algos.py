@@ -51,6 +51,12 @@ def algo_setting(cfg, name: str):
     return cfg.network.hidden if default is None else default
 
 
+#: CrossQ's BatchRenorm: plain batch normalisation for this many updates, then
+#: renormalisation by the running statistics. TorchRL's ``BatchRenorm1d`` defaults to 10,000;
+#: the CrossQ recipes of TorchRL (sota-implementations) and of SB3-contrib use 100,000, and
+#: the abrupt switch at 10,000 updates fell inside a Pendulum run's budget (docs/recipe.md).
+CROSSQ_RENORM_WARMUP = 100_000
+
 #: TD3's noise, as fractions of the half-range of the actions (Fujimoto et al., 2018: std 0.1
 #: for exploration; 0.2, clipped at 0.5, for target-policy smoothing).
 TD3_EXPLORATION_STD, TD3_POLICY_NOISE, TD3_NOISE_CLIP = 0.1, 0.2, 0.5
@@ -145,14 +151,14 @@ class _BatchRenormCritic(nn.Module):
 
     def __init__(self, in_features: int, hidden: int) -> None:
         super().__init__()
-        self.input_norm = BatchRenorm1d(in_features)
+        self.input_norm = BatchRenorm1d(in_features, warmup_steps=CROSSQ_RENORM_WARMUP)
         self.mlp = MLP(
             in_features=in_features,
             num_cells=[hidden, hidden],
             out_features=1,
             activation_class=nn.ReLU,
             norm_class=BatchRenorm1d,
-            norm_kwargs={"num_features": hidden},
+            norm_kwargs={"num_features": hidden, "warmup_steps": CROSSQ_RENORM_WARMUP},
         )
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:

@@ -492,6 +492,12 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         'curve = [v for step, v in run["curve"]]',
         ["tests/test_tables.py"],
     ),
+    "CrossQ's BatchRenorm keeps TorchRL's 10,000-update warm-up": (
+        "recipes/algos.py",
+        "CROSSQ_RENORM_WARMUP = 100_000",
+        "CROSSQ_RENORM_WARMUP = 10_000",
+        ["tests/test_recipe.py::test_auto_settings_per_algo"],
+    ),
 }
 
 

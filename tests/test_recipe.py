@@ -379,12 +379,16 @@ def test_td3_noises_are_fractions_of_the_action_half_range(tmp_path):
 )
 def test_auto_settings_per_algo(tmp_path, algo, width, lr, beta1, delay):
     """'auto' gives SAC and TD3 the recipe's settings and CrossQ its paper's (1,024-wide
-    critic with BatchRenorm on its input, lr 1e-3, Adam beta1 0.5, actor every 3rd update)."""
+    critic with BatchRenorm on its input, warm-up 100,000 updates, lr 1e-3, Adam beta1 0.5,
+    actor every 3rd update)."""
     trainer = Trainer(tiny(tmp_path, "sac", f"algo={algo}"))  # tiny: network.hidden=32
     qnet = trainer.agent.rl_loss.qvalue_network.module
     first = next(m for m in qnet.modules() if isinstance(m, torch.nn.Linear))
     assert first.out_features == width
-    assert any(type(m).__name__ == "BatchRenorm1d" for m in qnet.modules()) == (algo == "crossq")
+    renorms = [m for m in qnet.modules() if type(m).__name__ == "BatchRenorm1d"]
+    assert bool(renorms) == (algo == "crossq")
+    # the CrossQ recipes' warm-up (TorchRL's and SB3-contrib's), not BatchRenorm1d's 10,000
+    assert all(m.warmup_steps == 100_000 for m in renorms)
     group = trainer.optimizer.param_groups[0]
     assert group["lr"] == lr and group["betas"] == (beta1, 0.999)
     assert trainer.policy_delay == delay
