@@ -91,7 +91,14 @@ def make_rl_parts(
             passing = TensorDictModule(nn.Identity(), in_keys=[in_key], out_keys=[in_key])
             actor = TensorDictSequential(passing, actor)
     else:
-        actor = _stochastic_actor(actor_key, state_dim, action_dim, action_spec, hidden)
+        actor = _stochastic_actor(
+            actor_key,
+            state_dim,
+            action_dim,
+            action_spec,
+            hidden,
+            batch_renorm=cfg.network.actor_batch_renorm,
+        )
     qvalue = _critic(
         in_key,
         state_dim + action_dim,
@@ -117,7 +124,8 @@ def make_rl_parts(
         )
         acting: TensorDictModuleBase = TensorDictSequential(actor, noise)
     else:
-        acting = actor
+        # a BatchRenorm actor acts on its running statistics (one env step is a batch of 1)
+        acting = _ActsInEvalMode(actor) if cfg.network.actor_batch_renorm else actor
         common = dict(
             actor_network=actor,
             qvalue_network=qvalue,
@@ -179,15 +187,52 @@ def _critic(in_key: str, in_features: int, hidden: int, *, batch_renorm: bool) -
     return ValueOperator(net, in_keys=[in_key, keys.ACTION])
 
 
+class _RowBatchRenorm(BatchRenorm1d):
+    """``BatchRenorm1d`` over the last dimension of any batch shape (an env step's ``(F,)``
+    too), with CrossQ's warm-up."""
+
+    def __init__(self, num_features: int) -> None:
+        super().__init__(num_features, warmup_steps=CROSSQ_RENORM_WARMUP)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return super().forward(x.reshape(-1, x.shape[-1])).reshape(x.shape)
+
+
+class _ActsInEvalMode(TensorDictModuleBase):
+    """The actor as it acts: its BatchRenorm layers on their running statistics (eval mode),
+    then back to the mode it was in (the loss trains it in train mode, as CrossQLoss does)."""
+
+    def __init__(self, actor: TensorDictModuleBase) -> None:
+        super().__init__()
+        self.actor = actor
+        self.in_keys, self.out_keys = actor.in_keys, actor.out_keys
+
+    def forward(self, tensordict):
+        training = self.actor.training
+        self.actor.eval()
+        try:
+            return self.actor(tensordict)
+        finally:
+            self.actor.train(training)
+
+
 def _stochastic_actor(
-    in_key: str, state_dim: int, action_dim: int, action_spec: Bounded, hidden: int
+    in_key: str,
+    state_dim: int,
+    action_dim: int,
+    action_spec: Bounded,
+    hidden: int,
+    *,
+    batch_renorm: bool = False,
 ) -> ProbabilisticActor:
+    norm = {"norm_class": _RowBatchRenorm, "norm_kwargs": {"num_features": hidden}}
     net = nn.Sequential(
         MLP(
             in_features=state_dim,
             num_cells=[hidden, hidden],
             out_features=2 * action_dim,
             activation_class=nn.ReLU,
+            **(norm if batch_renorm else {}),
         ),
         NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=0.1),
     )

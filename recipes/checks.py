@@ -165,6 +165,11 @@ def validate(cfg: Any) -> None:
             f"{per_stream} steps per stream available at the first update",
         )
     _require(
+        not cfg.network.actor_batch_renorm or cfg.algo == "crossq",
+        "network.actor_batch_renorm",
+        f"is CrossQ's actor layout (algo=crossq); algo={cfg.algo!r}",
+    )
+    _require(
         not cfg.network.separate_encoders
         or (parts.encoder == "recurrent" and parts.theta is None and parts.bisim is None),
         "network.separate_encoders",

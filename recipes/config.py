@@ -81,6 +81,9 @@ class NetworkConfig:
     # the actor's own encoder beside the critic's, trained by the actor loss (pomdp-baselines'
     # separate RNNs); recurrent baselines only (no theta, no bisimulation)
     separate_encoders: bool = False
+    # crossq only: BatchRenorm after each hidden layer of the actor too (TorchRL's and
+    # SB3-contrib's CrossQ recipes); it acts on the running statistics (docs/recipe.md)
+    actor_batch_renorm: bool = False
 
 
 @dataclass

@@ -498,6 +498,12 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "CROSSQ_RENORM_WARMUP = 10_000",
         ["tests/test_recipe.py::test_auto_settings_per_algo"],
     ),
+    "a BatchRenorm actor acts on batch statistics": (
+        "recipes/algos.py",
+        "        self.actor.eval()\n",
+        "        pass\n",
+        ["tests/test_recipe.py::test_crossq_batch_renorm_actor_acts_on_its_running_statistics"],
+    ),
 }
 
 

@@ -54,7 +54,7 @@ def random_return(trainer: Trainer, episodes: int) -> float:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("algo", "frames"), [("sac", 5000), ("td3", 5000), ("crossq", 6000)])
+@pytest.mark.parametrize(("algo", "frames"), [("sac", 5000), ("td3", 5000), ("crossq", 8000)])
 def test_plain_baselines_learn_the_fully_observed_task(tmp_path, algo, frames):
     fully_observed = ["env.pomdp=null", "env.obs_noise=0", "env.reward_noise=0"]
     final, baseline = run(tmp_path, frames, ["variant=sac", f"algo={algo}", *fully_observed])

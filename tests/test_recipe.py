@@ -50,6 +50,7 @@ from recipes.variants import components
         ("optim.adam_beta1=1.0", "optim.adam_beta1"),
         ("network.critic_hidden=0", "network.critic_hidden"),
         ("optim.policy_delay=0", "optim.policy_delay"),
+        ("network.actor_batch_renorm=true", "network.actor_batch_renorm"),  # algo=sac
     ],
 )
 def test_bad_config_fails_before_training_naming_the_field(tmp_path, override, field):
@@ -332,6 +333,29 @@ def test_config_literals_name_every_variant_and_validate_choices(tmp_path):
     assert choices()["env.pomdp"] == ("P", "V", None)
     with pytest.raises(ConfigError, match=r"algo: expected one of \('sac', 'td3', 'crossq'\)"):
         main(tiny(tmp_path, "cadiff", "algo=ppo"))
+
+
+def test_crossq_batch_renorm_actor_acts_on_its_running_statistics(tmp_path):
+    """network.actor_batch_renorm: BatchRenorm after each of the actor's hidden layers; the
+    loss trains it on batch statistics, acting (an env step: a batch of 1) reads the running
+    ones and leaves them and the train mode as they were."""
+    cfg = tiny(tmp_path, "sac_encoder", "algo=crossq", "network.actor_batch_renorm=true")
+    trainer = Trainer(cfg)
+    actor = trainer.agent.actor
+    renorms = [m for m in actor.modules() if type(m).__name__ == "_RowBatchRenorm"]
+    assert len(renorms) == 2 and all(m.warmup_steps == 100_000 for m in renorms)
+    trainer.run()
+    tracked = [int(m.num_batches_tracked) for m in renorms]
+    assert min(tracked) > 0  # the loss's train-mode batches updated them
+    state = {k: v.clone() for k, v in actor.state_dict().items()}
+    env = trainer.eval_env()
+    with torch.no_grad():
+        env.rollout(5, trainer.agent.policy())
+    env.close()
+    assert actor.training
+    for name, value in actor.state_dict().items():  # acting moved no statistic
+        assert torch.equal(value, state[name]), name
+    assert [int(m.num_batches_tracked) for m in renorms] == tracked
 
 
 @pytest.mark.parametrize(("algo", "delay"), [("td3", 2), ("crossq", 3)])
