@@ -339,7 +339,13 @@ def test_crossq_batch_renorm_actor_acts_on_its_running_statistics(tmp_path):
     """network.actor_batch_renorm: BatchRenorm after each of the actor's hidden layers; the
     loss trains it on batch statistics, acting (an env step: a batch of 1) reads the running
     ones and leaves them and the train mode as they were."""
-    cfg = tiny(tmp_path, "sac_encoder", "algo=crossq", "network.actor_batch_renorm=true")
+    cfg = tiny(
+        tmp_path,
+        "sac_encoder",
+        "algo=crossq",
+        "network.actor_batch_renorm=true",
+        "network.critic_hidden=32",
+    )
     trainer = Trainer(cfg)
     actor = trainer.agent.actor
     renorms = [m for m in actor.modules() if type(m).__name__ == "_RowBatchRenorm"]
