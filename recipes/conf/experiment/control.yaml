@@ -7,7 +7,8 @@
 #
 #   python recipes/sac_cadiff.py -m preset=pendulum +experiment=control hydra/launcher=joblib hydra.launcher.n_jobs=2
 # and the short Hopper-P runs, at the campaign's settings (docs/encoder.md):
-#   python recipes/sac_cadiff.py -m +experiment=campaign_tier1 +method=sac_encoder_separate,sac_encoder_slices,td3_gru env.name=HopperBulletEnv-v0 seed=0 collector.total_frames=15000 logger.log_dir=runs/control
+#   python recipes/sac_cadiff.py -m +experiment=campaign_tier1 +method=sac_encoder_separate,sac_encoder_slices env.name=HopperBulletEnv-v0 seed=0 collector.total_frames=15000 logger.log_dir=runs/control
+#   python recipes/sac_cadiff.py -m +experiment=campaign_tier1 +method=td3_gru env.name=HopperBulletEnv-v0 seed=0 collector.total_frames=10000 logger.log_dir=runs/control
 hydra:
   sweeper:
     params:
