@@ -270,8 +270,9 @@ def main() -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument(
         "--variants",
-        default="sac,dbc,dmbp,sac_encoder,cadiff,sac@td3,cadiff@td3,sac@crossq,cadiff@crossq",
-        help="recipe variants; variant@algo runs it on TorchRL's TD3Loss or CrossQLoss",
+        default="sac,dbc,dmbp,sac_encoder,cadiff,paper,sac@td3,cadiff@td3,sac@crossq,cadiff@crossq",
+        help="recipe variants or +method= names (paper: the paper's CaDiff); variant@algo "
+        "runs it on TorchRL's TD3Loss or CrossQLoss",
     )
     parser.add_argument("--compile", action="store_true", help="torch.compile every update")
     parser.add_argument("--updates", type=int, default=30)

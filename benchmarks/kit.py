@@ -231,21 +231,28 @@ def recipe_trainer(
     compile: bool = False,
     overrides: Sequence[str] = (),
 ):
-    """A recipe ``Trainer`` of ``variant`` (``variant@algo`` picks the TorchRL loss) whose
-    replay buffer holds frames of its own policy; ``trainer.env`` is that env.
+    """A recipe ``Trainer`` of ``variant`` whose replay buffer holds frames of its own
+    policy; ``trainer.env`` is that env. ``variant`` is any ``+method=`` name (a variant,
+    ``paper``: the paper's CaDiff method, or a recurrent-control option); ``variant@algo``
+    picks the TorchRL loss.
 
     ``recipe_trainer("sac", ...)`` is the SAC every benchmark compares with.
     """
     if str(ROOT) not in sys.path:
         sys.path.insert(0, str(ROOT))
     from recipes.builders import build_env
+    from recipes.config import methods
     from recipes.sac_cadiff import Trainer, make_config
 
     name, _, algo = variant.partition("@")
+    if name not in methods():
+        raise ValueError(
+            f"variant: expected one of {sorted(methods())} (optionally @algo), got {name!r}"
+        )
     cfg = make_config(
         preset,
-        [
-            f"variant={name}",
+        method=name,
+        overrides=[
             f"algo={algo or 'sac'}",
             f"buffer.batch_size={batch}",
             f"device={device}",

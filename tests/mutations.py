@@ -504,6 +504,12 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "        pass\n",
         ["tests/test_recipe.py::test_crossq_batch_renorm_actor_acts_on_its_running_statistics"],
     ),
+    "benchmark kit ignores the method": (
+        "benchmarks/kit.py",
+        "method=name,",
+        "method=None,",
+        ["tests/test_cost_table.py::test_recipe_trainer_builds_any_method_and_names_a_wrong_one"],
+    ),
 }
 
 
