@@ -5,9 +5,11 @@
     python recipes/tables.py runs/ --until 15000    # only the evaluations up to 15k frames
 
 Reads every ``<run>/config.yaml`` and ``<run>/scalars/eval/return_clean.csv`` (CSV
-logger). Table 1: clean return per task x variant (mean ± std over seeds), final and
-averaged over the run's evaluations. Table 2: the mechanism diagnostics (docs/recipe.md).
-Table 3 (paper Table III): CaDiff's final clean return per task, noise scale x delta.
+logger). The ranking: per task, variants by final clean return, each gap to the leader
+with its exact permutation p over seeds. Table 1: clean return per task x variant (mean ±
+std over seeds), final and averaged over the run's evaluations. Table 2: the mechanism
+diagnostics (docs/recipe.md). Table 3 (paper Table III): CaDiff's final clean return per
+task, noise scale x delta.
 A variant's label names a non-default bisimulation form, ``zeta_grad`` or ``adm.k0``
 (``cadiff[pairwise]``, ``cadiff[zeta_grad=bisim]``, ``cadiff[k0=delta]``).
 """
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import itertools
 import statistics
 import sys
 from collections import defaultdict
@@ -185,22 +188,32 @@ def normalised(value: float, env: str) -> float:
     return (value - lines["random"]) / (lines["full"] - lines["random"])
 
 
-def reference_tables(runs: list[dict]) -> str:
-    """Per (task, noise) on a task with reference lines: each variant's final clean return and
-    its mean over evaluations (mean ± std over seeds, at the frames every run of the task
-    reached), the normalised final return, then the paper's and pomdp-baselines' lines."""
+def _at_equal_frames(runs: list[dict]) -> list[tuple[tuple, int, dict]]:
+    """Per (env, pomdp, noise), sorted: the frames every run of the task reached and, per
+    variant, its runs' (final clean returns, means over evaluations) up to those frames."""
     groups: dict = defaultdict(list)
     for run in runs:
-        if run["env"] in POMDP_BASELINES:
-            groups[(run["env"], run["pomdp"], run["noise"])].append(run)
-    sections = []
-    for (env, pomdp, noise), group in sorted(groups.items()):
+        groups[(run["env"], run["pomdp"], run["noise"])].append(run)
+    out = []
+    for task, group in sorted(groups.items(), key=lambda item: str(item[0])):
         frames = min(run["curve"][-1][0] for run in group)
         by_variant: dict = defaultdict(lambda: ([], []))
         for run in group:
             curve = [v for step, v in run["curve"] if step <= frames]
             by_variant[run["variant"]][0].append(curve[-1])
             by_variant[run["variant"]][1].append(statistics.mean(curve))
+        out.append((task, frames, dict(by_variant)))
+    return out
+
+
+def reference_tables(runs: list[dict]) -> str:
+    """Per (task, noise) on a task with reference lines: each variant's final clean return and
+    its mean over evaluations (mean ± std over seeds, at the frames every run of the task
+    reached), the normalised final return, then the paper's and pomdp-baselines' lines."""
+    sections = []
+    for (env, pomdp, noise), frames, by_variant in _at_equal_frames(runs):
+        if env not in POMDP_BASELINES:
+            continue
         lines = [
             f"### {env}-{pomdp}, noise {noise}: {frames:,} frames, clean return\n",
             "| variant | final | mean over evaluations | normalised final |",
@@ -221,6 +234,54 @@ def reference_tables(runs: list[dict]) -> str:
         ]
         for name, value in refs:
             lines.append(f"| {name} | {value:g} | | {normalised(value, env):.3f} |")
+        sections.append("\n".join(lines))
+    return "\n\n".join(sections)
+
+
+def permutation_p(higher: list[float], lower: list[float]) -> float:
+    """One-sided exact permutation p of ``mean(higher) - mean(lower)``: the share of the
+    ways to split the pooled values into groups of these sizes whose difference is at least
+    the observed one. With 3 seeds against 3 its smallest value is 1/20 = 0.05: every value
+    of ``higher`` above every value of ``lower``."""
+    pooled, n = higher + lower, len(higher)
+    observed = statistics.mean(higher) - statistics.mean(lower)
+    splits = list(itertools.combinations(range(len(pooled)), n))
+    at_least = 0
+    for chosen in splits:
+        first = [pooled[i] for i in chosen]
+        rest = [pooled[i] for i in range(len(pooled)) if i not in chosen]
+        at_least += statistics.mean(first) - statistics.mean(rest) >= observed - 1e-9
+    return at_least / len(splits)
+
+
+#: p at or under which a variant's gap to the leader is reported as outside the seeds' spread
+SEPARATED_P = 0.05
+
+
+def ranking_tables(runs: list[dict]) -> str:
+    """Per (task, noise): variants ranked by mean final clean return at equal frames, each
+    one's gap to the leader and its one-sided exact permutation p over seeds; a gap with p
+    above :data:`SEPARATED_P` is within the seeds' spread."""
+    sections = []
+    for (env, pomdp, noise), frames, by_variant in _at_equal_frames(runs):
+        ranked = sorted(by_variant, key=lambda v: -statistics.mean(by_variant[v][0]))
+        lead = by_variant[ranked[0]][0]
+        lines = [
+            f"### {env}-{pomdp or 'full'}, noise {noise}: {frames:,} frames, final clean return\n",
+            "| rank | variant | final | below the leader by | p (one-sided, exact) | |",
+            "|---|---|---|---|---|---|",
+            f"| 1 | {ranked[0]} | {_mean_std(lead)} | | | leads |",
+        ]
+        for rank, variant in enumerate(ranked[1:], start=2):
+            finals = by_variant[variant][0]
+            p = permutation_p(lead, finals)
+            verdict = (
+                "outside the seeds' spread" if p <= SEPARATED_P else "within the seeds' spread"
+            )
+            gap = statistics.mean(lead) - statistics.mean(finals)
+            lines.append(
+                f"| {rank} | {variant} | {_mean_std(finals)} | {gap:.1f} | {p:.2f} | {verdict} |"
+            )
         sections.append("\n".join(lines))
     return "\n\n".join(sections)
 
@@ -377,6 +438,14 @@ def main() -> None:
     if references:
         print("## Per task, beside the paper's and pomdp-baselines' lines\n")
         print(references + "\n")
+    print("## Which variant leads, per task (gaps to the leader against the seeds' spread)\n")
+    print(
+        "p: the share of the ways to split the two variants' pooled seeds into groups of their"
+        " sizes that gives a gap at least this large; with 3 seeds each its smallest value is"
+        " 0.05 (every seed of the leader above every seed of the other). A gap with p above"
+        f" {SEPARATED_P} is within the seeds' spread.\n"
+    )
+    print(ranking_tables(runs) + "\n")
     print("## Final clean return per variant\n")
     print(variant_table(runs))
     print("\n## Clean return, mean of each run's last three evaluations\n")

@@ -510,6 +510,18 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "method=None,",
         ["tests/test_cost_table.py::test_recipe_trainer_builds_any_method_and_names_a_wrong_one"],
     ),
+    "permutation p drops the observed split": (
+        "recipes/tables.py",
+        "at_least += statistics.mean(first) - statistics.mean(rest) >= observed - 1e-9",
+        "at_least += statistics.mean(first) - statistics.mean(rest) > observed + 1e-9",
+        ["tests/test_tables.py"],
+    ),
+    "ranking never separates": (
+        "recipes/tables.py",
+        "if p <= SEPARATED_P",
+        "if p < SEPARATED_P",
+        ["tests/test_tables.py"],
+    ),
 }
 
 

@@ -103,3 +103,34 @@ def test_labels_name_the_algo_and_the_recurrent_control_options():
     assert label("sac_encoder_separate") == "sac_encoder[separate]"
     assert label("sac_encoder_slices") == "sac_encoder[blocks=0+64]"
     assert label("td3_gru") == "sac_encoder@td3[separate,blocks=0+64]"
+
+
+def test_permutation_p_counts_the_splits_at_least_as_far_apart():
+    from recipes.tables import permutation_p
+
+    assert permutation_p([4.0, 5.0, 6.0], [1.0, 2.0, 3.0]) == 1 / 20  # the one extreme split
+    # [1, 5, 6] vs [2, 3, 4]: gap 1, i.e. a triple summing to >= 12: 456, 356, 256, 346, 156,
+    # 246, 345
+    assert permutation_p([1.0, 5.0, 6.0], [2.0, 3.0, 4.0]) == 7 / 20
+    # no gap: of the 6 splits of [2, 3, 2, 3] only {2, 2} against {3, 3} falls below it
+    assert permutation_p([2.0, 3.0], [2.0, 3.0]) == 5 / 6
+    assert permutation_p([10.0, 20.0], [0.0, 1.0, 2.0]) == 1 / 10
+
+
+def test_ranking_orders_by_final_return_and_separates_only_outside_the_spread(tmp_path):
+    from recipes.tables import ranking_tables
+
+    hopper = "HopperBulletEnv-v0"
+    for seed, (sac, enc, cad) in enumerate(
+        [(20.0, 70.0, 60.0), (22.0, 90.0, 95.0), (21.0, 80.0, 40.0)]
+    ):
+        _fake_task_run(tmp_path, "sac", seed, hopper, [10.0, sac])
+        _fake_task_run(tmp_path, "sac_encoder", seed, hopper, [10.0, enc])
+        _fake_task_run(tmp_path, "cadiff", seed, hopper, [10.0, cad])
+    table = ranking_tables(read_runs(tmp_path)).splitlines()
+    assert table[0] == "### HopperBulletEnv-v0-P, noise 0.5: 10,000 frames, final clean return"
+    assert table[4] == "| 1 | sac_encoder | 80.0 ± 10.0 (n=3) | | | leads |"
+    # cadiff 65 (40, 60, 95): gap 15, i.e. a triple of {40, 60, 70, 80, 90, 95} summing to
+    # >= 240: {95, 90, 80}, {95, 90, 70}, {95, 90, 60}, {95, 80, 70}, {90, 80, 70}: 5 of 20
+    assert table[5] == "| 2 | cadiff | 65.0 ± 27.8 (n=3) | 15.0 | 0.25 | within the seeds' spread |"
+    assert table[6] == "| 3 | sac | 21.0 ± 1.0 (n=3) | 59.0 | 0.05 | outside the seeds' spread |"
