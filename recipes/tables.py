@@ -389,7 +389,9 @@ def delta_table(runs: list[dict]) -> str:
 
 
 def plot_curves(runs: list[dict], out_dir: Path) -> list[Path]:
-    """One PNG per (task, noise): clean return vs frames, mean ± std over seeds per variant."""
+    """One PNG per (task, noise): clean return vs frames, mean ± std over seeds (the tables'
+    sample std; no band for one seed) per variant, with the random policy's line and the
+    paper's Table III value where they exist."""
     try:
         import matplotlib
 
@@ -399,15 +401,17 @@ def plot_curves(runs: list[dict], out_dir: Path) -> list[Path]:
         raise SystemExit('--plots needs matplotlib: pip install -e ".[plots]"') from err
     groups: dict = defaultdict(lambda: defaultdict(list))
     for run in runs:
-        groups[(run["task"], run["noise"])][run["variant"]].append(dict(run["curve"]))
+        key = (run["task"], run["env"], run["pomdp"], run["noise"])
+        groups[key][run["variant"]].append(dict(run["curve"]))
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
-    for (task, noise), by_variant in sorted(groups.items()):
+    for (task, env, pomdp, noise), by_variant in sorted(groups.items(), key=lambda g: str(g[0])):
         fig, ax = plt.subplots(figsize=(6, 4))
         for variant, curves in sorted(by_variant.items()):
             steps = sorted(set.intersection(*(set(c) for c in curves)))
-            mean = [statistics.mean(c[s] for c in curves) for s in steps]
-            std = [statistics.pstdev([c[s] for c in curves]) for s in steps]
+            values = [[c[s] for c in curves] for s in steps]
+            mean = [statistics.mean(v) for v in values]
+            std = [statistics.stdev(v) if len(v) > 1 else 0.0 for v in values]
             ax.plot(steps, mean, label=f"{variant} (n={len(curves)})")
             ax.fill_between(
                 steps,
@@ -415,8 +419,15 @@ def plot_curves(runs: list[dict], out_dir: Path) -> list[Path]:
                 [m + s for m, s in zip(mean, std, strict=True)],
                 alpha=0.2,
             )
+        if env in POMDP_BASELINES:
+            random_line = POMDP_BASELINES[env]["random"]
+            ax.axhline(random_line, color="grey", ls=":", label="random policy (pomdp-baselines)")
+        if (env, pomdp, noise) in PAPER_TABLE_III:
+            delta, value = PAPER_TABLE_III[(env, pomdp, noise)]
+            label = f"paper's CaDiff, Table III (600k iterations, delta={delta})"
+            ax.axhline(value, color="black", ls="--", label=label)
         ax.set(xlabel="frames", ylabel="clean eval return", title=f"{task}, noise {noise}")
-        ax.legend()
+        ax.legend(fontsize="small")
         path = out_dir / f"{task}_noise{noise}.png"
         fig.savefig(path, dpi=100, bbox_inches="tight")
         plt.close(fig)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 from omegaconf import OmegaConf
 from torchrl.record.loggers.csv import CSVLogger
 
@@ -134,3 +135,16 @@ def test_ranking_orders_by_final_return_and_separates_only_outside_the_spread(tm
     # >= 240: {95, 90, 80}, {95, 90, 70}, {95, 90, 60}, {95, 80, 70}, {90, 80, 70}: 5 of 20
     assert table[5] == "| 2 | cadiff | 65.0 ± 27.8 (n=3) | 15.0 | 0.25 | within the seeds' spread |"
     assert table[6] == "| 3 | sac | 21.0 ± 1.0 (n=3) | 59.0 | 0.05 | outside the seeds' spread |"
+
+
+def test_plots_one_png_per_task(tmp_path):
+    pytest.importorskip("matplotlib")  # the optional `plots` extra
+    from recipes.tables import plot_curves
+
+    _fake_task_run(tmp_path / "runs", "sac", 0, "HopperBulletEnv-v0", [20.0, 40.0])
+    _fake_task_run(tmp_path / "runs", "sac", 1, "HopperBulletEnv-v0", [30.0, 50.0])
+    _fake_task_run(tmp_path / "runs", "cadiff", 0, "Pendulum-v1", [-900.0])  # no reference lines
+    written = plot_curves(read_runs(tmp_path / "runs"), tmp_path / "plots")
+    names = sorted(p.name for p in written)
+    assert names == ["HopperBulletEnv-v0-P_noise0.5.png", "Pendulum-v1-P_noise0.5.png"]
+    assert all(p.stat().st_size > 1000 for p in written)
