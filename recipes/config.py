@@ -318,6 +318,22 @@ def structured():
     return OmegaConf.structured(_schema(Config))
 
 
+def load_run_config(path: str | Path):
+    """A run's saved ``config.yaml`` in today's schema, to rerun it: fields added since it
+    was written take their defaults (every option added since runs record ``code_commit``
+    defaults to the behaviour before it; benchmarks/results/fingerprints.md), and a field
+    the schema no longer has is refused. A config without ``code_commit`` predates that
+    (theta's place on the RL path got a field then, with a new default) and is refused."""
+    saved = OmegaConf.load(path)
+    if OmegaConf.select(saved, "code_commit", default=None) is None:
+        raise ValueError(
+            f"{path}: code_commit: expected the commit the run was written by; a config without "
+            "one predates the options added since, whose defaults may not be its behaviour: "
+            "run it at its own version of the code"
+        )
+    return OmegaConf.merge(structured(), saved)
+
+
 def choices(cls: type = Config, prefix: str = "") -> dict[str, tuple]:
     """``field path -> allowed values`` of every field typed ``Literal[...]`` (or ``| None``)."""
     out: dict[str, tuple] = {}

@@ -522,6 +522,12 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "if p < SEPARATED_P",
         ["tests/test_tables.py"],
     ),
+    "a rerun's config loses what it saved": (
+        "recipes/config.py",
+        "return OmegaConf.merge(structured(), saved)",
+        "return OmegaConf.merge(saved, structured())",
+        ["tests/test_campaign_results.py"],
+    ),
 }
 
 
