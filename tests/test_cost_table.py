@@ -83,16 +83,12 @@ def test_recipe_trainer_builds_any_method_and_names_a_wrong_one(tmp_path):
     """``paper`` (a ``+method=`` name, not a variant) gets the paper's method fields; an
     unknown name is refused naming the parameter."""
     import kit
-    from omegaconf import OmegaConf
 
-    from recipes.config import paper_method
+    from recipes.tables import _is_paper_method
 
     with pytest.raises(ValueError, match=r"variant: expected one of .*'paper'.*got 'bogus'"):
         kit.recipe_trainer("bogus", log_dir=str(tmp_path))
     trainer = kit.recipe_trainer("paper@td3", log_dir=str(tmp_path), preset="pendulum", batch=32)
-    cfg = OmegaConf.to_container(trainer.cfg)
-    assert cfg["variant"] == "cadiff" and cfg["algo"] == "td3" and cfg["buffer"]["batch_size"] == 32
-    for group, fields in paper_method().items():
-        expected = fields if isinstance(fields, dict) else {group: fields}
-        actual = cfg[group] if isinstance(fields, dict) else {group: cfg[group]}
-        assert {k: actual[k] for k in expected} == expected, group
+    cfg = trainer.cfg
+    assert cfg.variant == "cadiff" and cfg.algo == "td3" and cfg.buffer.batch_size == 32
+    assert _is_paper_method(cfg)  # every field of paper_method() as the paper preset sets it
