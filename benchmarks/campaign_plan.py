@@ -22,16 +22,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import kit
 import torch
-from omegaconf import OmegaConf
 from throughput import config_fps
 
-from recipes.config import CONF_DIR, compose
-
-
-def grid(experiment: str) -> dict[str, list[str]]:
-    """The experiment's sweep axes, ``name -> values``, in its order."""
-    params = OmegaConf.load(CONF_DIR / "experiment" / f"{experiment}.yaml").hydra.sweeper.params
-    return {name: str(values).split(",") for name, values in params.items()}
+from recipes.config import compose, grid
 
 
 def main() -> None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 import types
 import typing
 from dataclasses import dataclass, field
@@ -362,6 +363,22 @@ def compose(overrides: list[str]):
         cfg = hydra_compose("config", overrides=overrides)
     GlobalHydra.instance().clear()
     return cfg
+
+
+def grid(experiment: str) -> dict[str, list[str]]:
+    """An experiment's sweep axes, ``name -> values``, in its order."""
+    params = OmegaConf.load(CONF_DIR / "experiment" / f"{experiment}.yaml").hydra.sweeper.params
+    return {name: str(values).split(",") for name, values in params.items()}
+
+
+def grid_overrides(experiment: str) -> list[list[str]]:
+    """One override list per run of the experiment's grid, in the sweep's order (the first
+    axis outermost), each starting with ``+experiment=<experiment>``."""
+    axes = grid(experiment)
+    return [
+        [f"+experiment={experiment}", *(f"{k}={v}" for k, v in zip(axes, values, strict=True))]
+        for values in itertools.product(*axes.values())
+    ]
 
 
 def register_configs() -> None:

@@ -61,6 +61,10 @@ def make_config(
 ) -> DictConfig:
     """The config ``python recipes/sac_cadiff.py preset=<preset> [+method=<method>]
     <overrides>`` would get."""
+    if preset not in PRESETS:
+        raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {preset!r}")
+    if method is not None and method not in methods():
+        raise ValueError(f"method: expected one of {sorted(methods())}, got {method!r}")
     chosen = methods()[method] if method is not None else {}
     dotlist = OmegaConf.from_dotlist(overrides or [])
     return OmegaConf.merge(structured(), PRESETS[preset], chosen, dotlist)

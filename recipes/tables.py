@@ -3,6 +3,7 @@
     python recipes/tables.py runs/                  # prints both tables (markdown)
     python recipes/tables.py runs/ --plots plots/   # + learning-curve PNGs (needs matplotlib)
     python recipes/tables.py runs/ --until 15000    # only the evaluations up to 15k frames
+    python recipes/tables.py runs/ --readme README.md  # the report into README's section
 
 Reads every ``<run>/config.yaml`` and ``<run>/scalars/eval/return_clean.csv`` (CSV
 logger). The ranking: per task, variants by final clean return, each gap to the leader
@@ -435,42 +436,82 @@ def plot_curves(runs: list[dict], out_dir: Path) -> list[Path]:
     return written
 
 
+def report(runs: list[dict], per_run: bool = False) -> str:
+    """Everything the command prints for ``runs`` (markdown): the reference tables, the
+    ranking, the return tables, the mechanisms and, where CaDiff ran, noise x delta."""
+    parts = []
+    references = reference_tables(runs)
+    if references:
+        parts += ["## Per task, beside the paper's and pomdp-baselines' lines", references]
+    parts += [
+        "## Which variant leads, per task (gaps to the leader against the seeds' spread)",
+        "p: the share of the ways to split the two variants' pooled seeds into groups of their"
+        " sizes that gives a gap at least this large; with 3 seeds each its smallest value is"
+        " 0.05 (every seed of the leader above every seed of the other). A gap with p above"
+        f" {SEPARATED_P} is within the seeds' spread.",
+        ranking_tables(runs),
+        "## Final clean return per variant",
+        variant_table(runs),
+        "## Clean return, mean of each run's last three evaluations",
+        variant_table(runs, last=3),
+        "## Clean return averaged over each run's evaluations",
+        variant_table(runs, average=True),
+        "## Mechanisms (docs/recipe.md)",
+        mechanism_table(runs),
+    ]
+    if per_run:
+        parts += ["## Mechanisms per run", mechanism_table(runs, per_run=True)]
+    if any(run["variant"].split("[")[0] == "cadiff" for run in runs):
+        parts += ["## CaDiff: noise scale x delta (paper Table III)", delta_table(runs)]
+    return "\n\n".join(parts)
+
+
+# The README's results section lies between these lines; ``--readme`` rewrites it.
+README_START = (
+    "<!-- tables.py: python recipes/tables.py benchmarks/results/campaign --readme README.md -->"
+)
+README_END = "<!-- tables.py: end -->"
+
+
+def readme_section(text: str) -> str:
+    """The report as a README section's body: every heading one level down."""
+    return "\n".join("#" + line if line.startswith("#") else line for line in text.split("\n"))
+
+
+def with_readme_section(readme: str, body: str) -> str:
+    """``readme`` with the text between its README_START and README_END lines replaced by
+    ``body``; refused unless each marker is there exactly once, start before end."""
+    if (
+        readme.count(README_START) != 1
+        or readme.count(README_END) != 1
+        or readme.index(README_START) > readme.index(README_END)
+    ):
+        raise ValueError(f"readme: expected one {README_START!r} line, then one {README_END!r}")
+    head, rest = readme.split(README_START)
+    tail = rest.split(README_END)[1]
+    return f"{head}{README_START}\n\n{body}\n\n{README_END}{tail}"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("log_dir", type=Path)
     parser.add_argument("--plots", type=Path, default=None, help="folder for learning-curve PNGs")
     parser.add_argument("--until", type=int, default=None, help="evaluations up to this frame")
     parser.add_argument("--per-run", action="store_true", help="mechanism table per run too")
+    parser.add_argument(
+        "--readme", type=Path, default=None, help="write the report into this file's section"
+    )
     args = parser.parse_args()
     runs = read_runs(args.log_dir, args.until)
     if not runs:
         raise SystemExit(f"no runs with config.yaml and eval/return_clean.csv under {args.log_dir}")
-    references = reference_tables(runs)
-    if references:
-        print("## Per task, beside the paper's and pomdp-baselines' lines\n")
-        print(references + "\n")
-    print("## Which variant leads, per task (gaps to the leader against the seeds' spread)\n")
-    print(
-        "p: the share of the ways to split the two variants' pooled seeds into groups of their"
-        " sizes that gives a gap at least this large; with 3 seeds each its smallest value is"
-        " 0.05 (every seed of the leader above every seed of the other). A gap with p above"
-        f" {SEPARATED_P} is within the seeds' spread.\n"
-    )
-    print(ranking_tables(runs) + "\n")
-    print("## Final clean return per variant\n")
-    print(variant_table(runs))
-    print("\n## Clean return, mean of each run's last three evaluations\n")
-    print(variant_table(runs, last=3))
-    print("\n## Clean return averaged over each run's evaluations\n")
-    print(variant_table(runs, average=True))
-    print("\n## Mechanisms (docs/recipe.md)\n")
-    print(mechanism_table(runs))
-    if args.per_run:
-        print("\n## Mechanisms per run\n")
-        print(mechanism_table(runs, per_run=True))
-    if any(run["variant"].split("[")[0] == "cadiff" for run in runs):
-        print("\n## CaDiff: noise scale x delta (paper Table III)\n")
-        print(delta_table(runs))
+    text = report(runs, per_run=args.per_run)
+    if args.readme is None:
+        print(text)
+    else:
+        body = readme_section(text)
+        args.readme.write_text(with_readme_section(args.readme.read_text(), body))
+        print(f"wrote the report into {args.readme}")
     if args.plots is not None:
         for path in plot_curves(runs, args.plots):
             print(f"wrote {path}")

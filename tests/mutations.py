@@ -528,6 +528,24 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "return OmegaConf.merge(saved, structured())",
         ["tests/test_campaign_results.py"],
     ),
+    "the README section keeps the report's heading levels": (
+        "recipes/tables.py",
+        '"#" + line if line.startswith("#") else line',
+        "line",
+        ["tests/test_tables.py"],
+    ),
+    "the README section loses the text after it": (
+        "recipes/tables.py",
+        'return f"{head}{README_START}\\n\\n{body}\\n\\n{README_END}{tail}"',
+        'return f"{head}{README_START}\\n\\n{body}\\n\\n{README_END}"',
+        ["tests/test_tables.py"],
+    ),
+    "make_config takes an unknown method": (
+        "recipes/sac_cadiff.py",
+        "if method is not None and method not in methods():",
+        "if False:",
+        ["tests/test_settings.py::test_make_config_names_a_wrong_preset_or_method"],
+    ),
 }
 
 

@@ -9,10 +9,13 @@ from pathlib import Path
 import pytest
 from omegaconf import OmegaConf
 
-from recipes.config import load_run_config
+from recipes import tables
+from recipes.builders import default_exp_name
+from recipes.config import compose, grid_overrides, load_run_config
 from recipes.sac_cadiff import main
 
-RESULTS = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "campaign"
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results" / "campaign"
 
 
 def committed(variant: str) -> list[Path]:
@@ -68,3 +71,23 @@ def test_a_committed_config_loads_into_todays_schema(tmp_path):
     OmegaConf.save(saved, tmp_path / "unknown.yaml")
     with pytest.raises(ConfigKeyError, match="retired_option"):
         load_run_config(tmp_path / "unknown.yaml")
+
+
+def test_the_readme_results_section_is_the_tables_output_once_tier_1_is_complete():
+    """When every run of tier 1's grid has its summary committed, the README has its results
+    section, and that section is ``tables.py --readme`` on the committed runs, to the
+    character. Before, a section there must match the committed runs all the same."""
+    readme = (ROOT / "README.md").read_text()
+    names = [default_exp_name(compose(o)) for o in grid_overrides("campaign_tier1")]
+    missing = [n for n in names if not (RESULTS / n / "summary.json").is_file()]
+    if tables.README_START not in readme:
+        assert missing, (
+            "tier 1 is complete: write the README's results section with "
+            "python recipes/tables.py benchmarks/results/campaign --readme README.md"
+        )
+        return
+    body = tables.readme_section(tables.report(tables.read_runs(RESULTS)))
+    assert readme == tables.with_readme_section(readme, body), (
+        "the README's results section is not the committed runs' tables: rerun "
+        "python recipes/tables.py benchmarks/results/campaign --readme README.md"
+    )

@@ -221,3 +221,11 @@ def test_paper_preset_runs_on_hopper_p_and_pendulum_p(tmp_path, env):
     assert summary["train/delta_state"] == 2 and summary["train/delta_reward"] == 2
     assert "train/grad_zeta/loss_qvalue" not in summary  # Alg. 1: the critic leaves zeta alone
     assert summary["train/loss_bisim_state"] > 0 and summary["train/loss_bisim_reward"] > 0
+
+
+def test_make_config_names_a_wrong_preset_or_method():
+    with pytest.raises(ValueError, match=r"preset: expected one of \[.*'paper'.*\], got 'bogus'"):
+        make_config("bogus")
+    with pytest.raises(ValueError, match=r"method: expected one of \[.*'sac_encoder'.*\], got 'x'"):
+        make_config(method="x")
+    assert make_config(method="sac_encoder").variant == "sac_encoder"

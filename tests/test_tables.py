@@ -148,3 +148,32 @@ def test_plots_one_png_per_task(tmp_path):
     names = sorted(p.name for p in written)
     assert names == ["HopperBulletEnv-v0-P_noise0.5.png", "Pendulum-v1-P_noise0.5.png"]
     assert all(p.stat().st_size > 1000 for p in written)
+
+
+def test_readme_option_rewrites_only_its_section_with_the_report(tmp_path, monkeypatch, capsys):
+    from recipes import tables
+
+    _fake_task_run(tmp_path / "runs", "sac", 0, "HopperBulletEnv-v0", [20.0, 40.0])
+    _fake_task_run(tmp_path / "runs", "cadiff", 0, "HopperBulletEnv-v0", [30.0, 60.0])
+    readme = tmp_path / "README.md"
+    section = f"{tables.README_START}\nold numbers\n{tables.README_END}"
+    stale = f"# Title\n\n## Results\n\n{section}\n\nkept\n"
+    readme.write_text(stale)
+    monkeypatch.setattr("sys.argv", ["tables.py", str(tmp_path / "runs"), "--readme", str(readme)])
+    tables.main()
+    assert "wrote the report into" in capsys.readouterr().out
+    written = readme.read_text()
+    head, rest = written.split(tables.README_START)
+    body, tail = rest.split(tables.README_END)
+    assert head == "# Title\n\n## Results\n\n" and tail == "\n\nkept\n"
+    report = tables.report(tables.read_runs(tmp_path / "runs"))
+    assert body.strip("\n") == tables.readme_section(report)
+    # headings one level down, the rest line for line
+    lines = body.strip("\n").splitlines()
+    assert lines[0] == "### Per task, beside the paper's and pomdp-baselines' lines"
+    assert "#### HopperBulletEnv-v0-P, noise 0.5: 10,000 frames, final clean return" in body
+    assert len(lines) == len(report.splitlines())
+    assert "| 1 | cadiff | 60.0 (n=1) | | | leads |" in body
+    for bad in ("no markers", f"{tables.README_END}\n{tables.README_START}", stale + stale):
+        with pytest.raises(ValueError, match="readme: expected one"):
+            tables.with_readme_section(bad, "x")
