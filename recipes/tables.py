@@ -191,18 +191,20 @@ def normalised(value: float, env: str) -> float:
 
 def _at_equal_frames(runs: list[dict]) -> list[tuple[tuple, int, dict]]:
     """Per (env, pomdp, noise), sorted: the frames every run of the task reached and, per
-    variant, its runs' (final clean returns, means over evaluations) up to those frames."""
+    variant, its runs' (final clean returns, means over evaluations, seeds) up to those
+    frames."""
     groups: dict = defaultdict(list)
     for run in runs:
         groups[(run["env"], run["pomdp"], run["noise"])].append(run)
     out = []
     for task, group in sorted(groups.items(), key=lambda item: str(item[0])):
         frames = min(run["curve"][-1][0] for run in group)
-        by_variant: dict = defaultdict(lambda: ([], []))
+        by_variant: dict = defaultdict(lambda: ([], [], []))
         for run in group:
             curve = [v for step, v in run["curve"] if step <= frames]
             by_variant[run["variant"]][0].append(curve[-1])
             by_variant[run["variant"]][1].append(statistics.mean(curve))
+            by_variant[run["variant"]][2].append(run["seed"])
         out.append((task, frames, dict(by_variant)))
     return out
 
@@ -220,7 +222,7 @@ def reference_tables(runs: list[dict]) -> str:
             "| variant | final | mean over evaluations | normalised final |",
             "|---|---|---|---|",
         ]
-        for variant, (finals, means) in sorted(by_variant.items()):
+        for variant, (finals, means, _) in sorted(by_variant.items()):
             score = normalised(statistics.mean(finals), env)
             lines.append(f"| {variant} | {_mean_std(finals)} | {_mean_std(means)} | {score:.3f} |")
         base = POMDP_BASELINES[env]
@@ -261,30 +263,44 @@ SEPARATED_P = 0.05
 
 def ranking_tables(runs: list[dict]) -> str:
     """Per (task, noise): variants ranked by mean final clean return at equal frames, each
-    one's gap to the leader and its one-sided exact permutation p over seeds; a gap with p
-    above :data:`SEPARATED_P` is within the seeds' spread."""
+    one's seeds, its gap to the leader and the gap's one-sided exact permutation p over
+    seeds, then a sentence saying which variant leads and which are within the seeds' spread
+    of it (p above :data:`SEPARATED_P`) or below it."""
     sections = []
     for (env, pomdp, noise), frames, by_variant in _at_equal_frames(runs):
         ranked = sorted(by_variant, key=lambda v: -statistics.mean(by_variant[v][0]))
-        lead = by_variant[ranked[0]][0]
+        lead, leader_seeds = by_variant[ranked[0]][0], _seeds(by_variant[ranked[0]])
+        task = f"{env}-{pomdp or 'full'}, noise {noise}"
         lines = [
-            f"### {env}-{pomdp or 'full'}, noise {noise}: {frames:,} frames, final clean return\n",
-            "| rank | variant | final | below the leader by | p (one-sided, exact) | |",
-            "|---|---|---|---|---|---|",
-            f"| 1 | {ranked[0]} | {_mean_std(lead)} | | | leads |",
+            f"### {task}: {frames:,} frames, final clean return\n",
+            "| rank | variant | seeds | final | below the leader by | p (one-sided, exact) | |",
+            "|---|---|---|---|---|---|---|",
+            f"| 1 | {ranked[0]} | {leader_seeds} | {_mean_std(lead)} | | | leads |",
         ]
+        within, below = [], []
         for rank, variant in enumerate(ranked[1:], start=2):
             finals = by_variant[variant][0]
             p = permutation_p(lead, finals)
-            verdict = (
-                "outside the seeds' spread" if p <= SEPARATED_P else "within the seeds' spread"
-            )
+            separated = p <= SEPARATED_P
+            verdict = "outside the seeds' spread" if separated else "within the seeds' spread"
+            (below if separated else within).append(f"{variant} (p {p:.2f})")
             gap = statistics.mean(lead) - statistics.mean(finals)
             lines.append(
-                f"| {rank} | {variant} | {_mean_std(finals)} | {gap:.1f} | {p:.2f} | {verdict} |"
+                f"| {rank} | {variant} | {_seeds(by_variant[variant])} | {_mean_std(finals)} "
+                f"| {gap:.1f} | {p:.2f} | {verdict} |"
             )
-        sections.append("\n".join(lines))
+        plural = "s" if len(lead) > 1 else ""
+        sentence = f"\n{task}: {ranked[0]} leads (seed{plural} {leader_seeds})."
+        if within:
+            sentence += f" Within the seeds' spread of it: {', '.join(within)}."
+        if below:
+            sentence += f" Below it, outside the seeds' spread: {', '.join(below)}."
+        sections.append("\n".join([*lines, sentence]))
     return "\n\n".join(sections)
+
+
+def _seeds(finals_means_seeds: tuple[list, list, list]) -> str:
+    return ", ".join(str(seed) for seed in sorted(finals_means_seeds[2]))
 
 
 #: Mechanism columns: (heading, how a run's logged scalars reduce to one number).

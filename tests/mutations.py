@@ -518,8 +518,8 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "ranking never separates": (
         "recipes/tables.py",
-        "if p <= SEPARATED_P",
-        "if p < SEPARATED_P",
+        "separated = p <= SEPARATED_P",
+        "separated = p < SEPARATED_P",
         ["tests/test_tables.py"],
     ),
     "a rerun's config loses what it saved": (
@@ -545,6 +545,12 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "if method is not None and method not in methods():",
         "if False:",
         ["tests/test_settings.py::test_make_config_names_a_wrong_preset_or_method"],
+    ),
+    "the ranking's sentence swaps within and below the spread": (
+        "recipes/tables.py",
+        "(below if separated else within).append",
+        "(within if separated else below).append",
+        ["tests/test_tables.py"],
     ),
 }
 

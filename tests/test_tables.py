@@ -130,11 +130,25 @@ def test_ranking_orders_by_final_return_and_separates_only_outside_the_spread(tm
         _fake_task_run(tmp_path, "cadiff", seed, hopper, [10.0, cad])
     table = ranking_tables(read_runs(tmp_path)).splitlines()
     assert table[0] == "### HopperBulletEnv-v0-P, noise 0.5: 10,000 frames, final clean return"
-    assert table[4] == "| 1 | sac_encoder | 80.0 ± 10.0 (n=3) | | | leads |"
+    assert table[4] == "| 1 | sac_encoder | 0, 1, 2 | 80.0 ± 10.0 (n=3) | | | leads |"
     # cadiff 65 (40, 60, 95): gap 15, i.e. a triple of {40, 60, 70, 80, 90, 95} summing to
     # >= 240: {95, 90, 80}, {95, 90, 70}, {95, 90, 60}, {95, 80, 70}, {90, 80, 70}: 5 of 20
-    assert table[5] == "| 2 | cadiff | 65.0 ± 27.8 (n=3) | 15.0 | 0.25 | within the seeds' spread |"
-    assert table[6] == "| 3 | sac | 21.0 ± 1.0 (n=3) | 59.0 | 0.05 | outside the seeds' spread |"
+    within = "15.0 | 0.25 | within the seeds' spread |"
+    assert table[5] == f"| 2 | cadiff | 0, 1, 2 | 65.0 ± 27.8 (n=3) | {within}"
+    assert (
+        table[6]
+        == "| 3 | sac | 0, 1, 2 | 21.0 ± 1.0 (n=3) | 59.0 | 0.05 | outside the seeds' spread |"
+    )
+    assert table[8] == (
+        "HopperBulletEnv-v0-P, noise 0.5: sac_encoder leads (seeds 0, 1, 2)."
+        " Within the seeds' spread of it: cadiff (p 0.25)."
+        " Below it, outside the seeds' spread: sac (p 0.05)."
+    )
+    _fake_task_run(tmp_path, "dbc", 1, hopper, [10.0, 99.0])  # one seed, ahead of all
+    table = ranking_tables(read_runs(tmp_path)).splitlines()
+    assert table[4] == "| 1 | dbc | 1 | 99.0 (n=1) | | | leads |"
+    assert table[9].startswith("HopperBulletEnv-v0-P, noise 0.5: dbc leads (seed 1). Within")
+    assert "Below it" not in table[9]  # one seed against three: p >= 0.25
 
 
 def test_plots_one_png_per_task(tmp_path):
@@ -173,7 +187,7 @@ def test_readme_option_rewrites_only_its_section_with_the_report(tmp_path, monke
     assert lines[0] == "### Per task, beside the paper's and pomdp-baselines' lines"
     assert "#### HopperBulletEnv-v0-P, noise 0.5: 10,000 frames, final clean return" in body
     assert len(lines) == len(report.splitlines())
-    assert "| 1 | cadiff | 60.0 (n=1) | | | leads |" in body
+    assert "| 1 | cadiff | 0 | 60.0 (n=1) | | | leads |" in body
     for bad in ("no markers", f"{tables.README_END}\n{tables.README_START}", stale + stale):
         with pytest.raises(ValueError, match="readme: expected one"):
             tables.with_readme_section(bad, "x")
