@@ -52,15 +52,20 @@ def test_method_paper_is_the_paper_preset_method_at_the_run_budget():
     }
 
 
-def test_campaign_tier1_composes_the_same_schedule_for_every_method():
-    grid = OmegaConf.load(CONF_DIR / "experiment" / "campaign_tier1.yaml").hydra.sweeper.params
+@pytest.mark.parametrize(
+    ("experiment", "pomdp"), [("campaign_tier1", "P"), ("campaign_tier2_v", "V")]
+)
+def test_a_campaign_composes_the_same_schedule_for_every_method(experiment, pomdp):
+    grid = OmegaConf.load(CONF_DIR / "experiment" / f"{experiment}.yaml").hydra.sweeper.params
+    tier1 = OmegaConf.load(CONF_DIR / "experiment" / "campaign_tier1.yaml").hydra.sweeper.params
+    assert grid == tier1  # tier 2's -V part: tier 1's methods, tasks and seeds
     methods = grid["+method"].split(",")
     assert methods[-1] == "paper"  # the slowest last
     schedules = set()
     for method in methods:
-        cfg = compose(["+experiment=campaign_tier1", f"+method={method}"])
+        cfg = compose([f"+experiment={experiment}", f"+method={method}"])
         assert cfg.resume == "auto"
-        assert (cfg.env.pomdp, cfg.env.obs_noise, cfg.env.reward_noise) == ("P", 0.5, 0.5)
+        assert (cfg.env.pomdp, cfg.env.obs_noise, cfg.env.reward_noise) == (pomdp, 0.5, 0.5)
         schedules.add(
             OmegaConf.to_yaml(
                 OmegaConf.masked_copy(cfg, ["collector", "eval", "checkpoint", "buffer"])
@@ -68,6 +73,10 @@ def test_campaign_tier1_composes_the_same_schedule_for_every_method():
         )
     assert len(schedules) == 1, schedules
     assert OmegaConf.create(schedules.pop()).collector.total_frames == 50_000
+    for method in methods:  # everything but the task's masking as tier 1's
+        base = compose(["+experiment=campaign_tier1", f"+method={method}"])
+        base.env.pomdp = pomdp
+        assert plain(compose([f"+experiment={experiment}", f"+method={method}"])) == plain(base)
 
 
 def test_the_control_comparison_runs_each_option_in_its_own_folder_on_one_schedule():
