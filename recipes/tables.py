@@ -4,6 +4,7 @@
     python recipes/tables.py runs/ --plots plots/   # + learning-curve PNGs (needs matplotlib)
     python recipes/tables.py runs/ --until 15000    # only the evaluations up to 15k frames
     python recipes/tables.py runs/ --readme README.md  # the report into README's section
+    python recipes/tables.py runs/ --readme README.md --plots runs/plots  # with the curves
 
 Reads every ``<run>/config.yaml`` and ``<run>/scalars/eval/return_clean.csv`` (CSV
 logger). The ranking: per task, variants by final clean return, each gap to the leader
@@ -20,6 +21,7 @@ from __future__ import annotations
 import argparse
 import csv
 import itertools
+import os
 import statistics
 import sys
 from collections import defaultdict
@@ -405,6 +407,17 @@ def delta_table(runs: list[dict]) -> str:
     return _table(rows, sorted(rows), deltas, "task")
 
 
+def plot_path(out_dir: Path, task: str, noise: float) -> Path:
+    """Where :func:`plot_curves` draws a (task, noise)."""
+    return out_dir / f"{task}_noise{noise}.png"
+
+
+def plot_paths(runs: list[dict], out_dir: Path) -> list[Path]:
+    """The PNGs :func:`plot_curves` draws for ``runs``, in its order (none drawn here)."""
+    tasks = sorted({(run["task"], run["noise"]) for run in runs})
+    return [plot_path(out_dir, task, noise) for task, noise in tasks]
+
+
 def plot_curves(runs: list[dict], out_dir: Path) -> list[Path]:
     """One PNG per (task, noise): clean return vs frames, mean ± std over seeds (the tables'
     sample std; no band for one seed) per variant, with the random policy's line and the
@@ -422,7 +435,7 @@ def plot_curves(runs: list[dict], out_dir: Path) -> list[Path]:
         groups[key][run["variant"]].append(dict(run["curve"]))
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
-    for (task, env, pomdp, noise), by_variant in sorted(groups.items(), key=lambda g: str(g[0])):
+    for (task, env, pomdp, noise), by_variant in sorted(groups.items()):
         fig, ax = plt.subplots(figsize=(6, 4))
         for variant, curves in sorted(by_variant.items()):
             steps = sorted(set.intersection(*(set(c) for c in curves)))
@@ -445,7 +458,7 @@ def plot_curves(runs: list[dict], out_dir: Path) -> list[Path]:
             ax.axhline(value, color="black", ls="--", label=label)
         ax.set(xlabel="frames", ylabel="clean eval return", title=f"{task}, noise {noise}")
         ax.legend(fontsize="small")
-        path = out_dir / f"{task}_noise{noise}.png"
+        path = plot_path(out_dir, task, noise)
         fig.savefig(path, dpi=100, bbox_inches="tight")
         plt.close(fig)
         written.append(path)
@@ -489,9 +502,14 @@ README_START = (
 README_END = "<!-- tables.py: end -->"
 
 
-def readme_section(text: str) -> str:
-    """The report as a README section's body: every heading one level down."""
-    return "\n".join("#" + line if line.startswith("#") else line for line in text.split("\n"))
+def readme_section(text: str, images: list[str] | None = None) -> str:
+    """The report as a README section's body: every heading one level down, then the
+    learning-curve ``images`` (paths relative to the README), one per line."""
+    body = "\n".join("#" + line if line.startswith("#") else line for line in text.split("\n"))
+    if images:
+        links = "\n\n".join(f"![{Path(image).stem}]({image})" for image in images)
+        body += f"\n\n### Learning curves\n\n{links}"
+    return body
 
 
 def with_readme_section(readme: str, body: str) -> str:
@@ -522,15 +540,16 @@ def main() -> None:
     if not runs:
         raise SystemExit(f"no runs with config.yaml and eval/return_clean.csv under {args.log_dir}")
     text = report(runs, per_run=args.per_run)
+    written = plot_curves(runs, args.plots) if args.plots is not None else []
     if args.readme is None:
         print(text)
     else:
-        body = readme_section(text)
+        images = [os.path.relpath(path, args.readme.resolve().parent) for path in written]
+        body = readme_section(text, [image.replace(os.sep, "/") for image in images])
         args.readme.write_text(with_readme_section(args.readme.read_text(), body))
         print(f"wrote the report into {args.readme}")
-    if args.plots is not None:
-        for path in plot_curves(runs, args.plots):
-            print(f"wrote {path}")
+    for path in written:
+        print(f"wrote {path}")
 
 
 if __name__ == "__main__":

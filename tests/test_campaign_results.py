@@ -16,6 +16,8 @@ from recipes.sac_cadiff import main
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "campaign"
+PLOTS = "benchmarks/results/campaign/plots"
+WRITE = f"python recipes/tables.py benchmarks/results/campaign --readme README.md --plots {PLOTS}"
 
 
 def committed(variant: str) -> list[Path]:
@@ -75,19 +77,21 @@ def test_a_committed_config_loads_into_todays_schema(tmp_path):
 
 def test_the_readme_results_section_is_the_tables_output_once_tier_1_is_complete():
     """When every run of tier 1's grid has its summary committed, the README has its results
-    section, and that section is ``tables.py --readme`` on the committed runs, to the
-    character. Before, a section there must match the committed runs all the same."""
+    section, and that section is ``tables.py --readme README.md --plots <PLOTS>`` on the
+    committed runs, to the character, with every learning curve it links committed. Before,
+    a section there must match the committed runs all the same."""
     readme = (ROOT / "README.md").read_text()
     names = [default_exp_name(compose(o)) for o in grid_overrides("campaign_tier1")]
     missing = [n for n in names if not (RESULTS / n / "summary.json").is_file()]
     if tables.README_START not in readme:
-        assert missing, (
-            "tier 1 is complete: write the README's results section with "
-            "python recipes/tables.py benchmarks/results/campaign --readme README.md"
-        )
+        assert missing, f"tier 1 is complete: write the README's results section with {WRITE}"
         return
-    body = tables.readme_section(tables.report(tables.read_runs(RESULTS)))
+    runs = tables.read_runs(RESULTS)
+    plots = tables.plot_paths(runs, RESULTS / "plots")
+    missing_plots = [str(p.relative_to(ROOT)) for p in plots if not p.is_file()]
+    assert not missing_plots, f"learning curves not committed: {missing_plots}"
+    images = [p.relative_to(ROOT).as_posix() for p in plots]
+    body = tables.readme_section(tables.report(runs), images)
     assert readme == tables.with_readme_section(readme, body), (
-        "the README's results section is not the committed runs' tables: rerun "
-        "python recipes/tables.py benchmarks/results/campaign --readme README.md"
+        f"the README's results section is not the committed runs' tables: rerun {WRITE}"
     )

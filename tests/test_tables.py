@@ -188,6 +188,33 @@ def test_readme_option_rewrites_only_its_section_with_the_report(tmp_path, monke
     assert "#### HopperBulletEnv-v0-P, noise 0.5: 10,000 frames, final clean return" in body
     assert len(lines) == len(report.splitlines())
     assert "| 1 | cadiff | 0 | 60.0 (n=1) | | | leads |" in body
+    assert "Learning curves" not in body  # no --plots, no images
     for bad in ("no markers", f"{tables.README_END}\n{tables.README_START}", stale + stale):
         with pytest.raises(ValueError, match="readme: expected one"):
             tables.with_readme_section(bad, "x")
+
+
+def test_readme_with_plots_links_each_drawn_curve_relative_to_the_readme(tmp_path, monkeypatch):
+    pytest.importorskip("matplotlib")  # the optional `plots` extra
+    from recipes import tables
+
+    runs = tmp_path / "results" / "campaign"
+    _fake_task_run(runs, "sac", 0, "HopperBulletEnv-v0", [20.0, 40.0])
+    _fake_task_run(runs, "sac", 0, "AntBulletEnv-v0", [300.0, 400.0])
+    readme = tmp_path / "README.md"
+    readme.write_text(f"{tables.README_START}\n{tables.README_END}\n")
+    argv = ["tables.py", str(runs), "--readme", str(readme), "--plots", str(runs / "plots")]
+    monkeypatch.setattr("sys.argv", argv)
+    tables.main()
+    drawn = tables.plot_paths(tables.read_runs(runs), runs / "plots")
+    assert [p.name for p in drawn] == [
+        "AntBulletEnv-v0-P_noise0.5.png",
+        "HopperBulletEnv-v0-P_noise0.5.png",
+    ]
+    assert all(p.is_file() for p in drawn)
+    body = readme.read_text().split(tables.README_START)[1].split(tables.README_END)[0]
+    assert body.rstrip("\n").endswith(
+        "### Learning curves\n\n"
+        "![AntBulletEnv-v0-P_noise0.5](results/campaign/plots/AntBulletEnv-v0-P_noise0.5.png)\n\n"
+        "![HopperBulletEnv-v0-P_noise0.5](results/campaign/plots/HopperBulletEnv-v0-P_noise0.5.png)"
+    )
