@@ -552,6 +552,12 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "(within if separated else below).append",
         ["tests/test_tables.py"],
     ),
+    "the README section drops its learning curves": (
+        "recipes/tables.py",
+        "    if images:\n",
+        "    if False:\n",
+        ["tests/test_tables.py::test_readme_option_rewrites_only_its_section_with_the_report"],
+    ),
 }
 
 

@@ -189,6 +189,11 @@ def test_readme_option_rewrites_only_its_section_with_the_report(tmp_path, monke
     assert len(lines) == len(report.splitlines())
     assert "| 1 | cadiff | 0 | 60.0 (n=1) | | | leads |" in body
     assert "Learning curves" not in body  # no --plots, no images
+    linked = tables.readme_section("## A\n| x |", ["plots/a_noise0.5.png", "plots/b.png"])
+    assert linked == (
+        "### A\n| x |\n\n### Learning curves\n\n"
+        "![a_noise0.5](plots/a_noise0.5.png)\n\n![b](plots/b.png)"
+    )
     for bad in ("no markers", f"{tables.README_END}\n{tables.README_START}", stale + stale):
         with pytest.raises(ValueError, match="readme: expected one"):
             tables.with_readme_section(bad, "x")
