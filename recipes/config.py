@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import itertools
 import types
 import typing
 from dataclasses import dataclass, field
@@ -365,20 +364,33 @@ def compose(overrides: list[str]):
     return cfg
 
 
-def grid(experiment: str) -> dict[str, list[str]]:
-    """An experiment's sweep axes, ``name -> values``, in its order."""
+def _sweep(experiment: str) -> list:
+    """The experiment's sweep axes as hydra parses them, then the command line's
+    ``+experiment=<experiment>`` (hydra's basic sweeper puts them in this order)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
     params = OmegaConf.load(CONF_DIR / "experiment" / f"{experiment}.yaml").hydra.sweeper.params
-    return {name: str(values).split(",") for name, values in params.items()}
+    lines = [*(f"{k}={v}" for k, v in params.items()), f"+experiment={experiment}"]
+    return OverridesParser.create().parse_overrides(lines)
+
+
+def grid(experiment: str) -> dict[str, list[str]]:
+    """An experiment's sweep axes, ``name -> values``, in its order (the experiment's own
+    file: its ``hydra.sweeper.params``)."""
+    return {
+        o.get_key_element(): [str(v) for v in o.sweep_string_iterator()]
+        for o in _sweep(experiment)
+        if o.is_sweep_override()
+    }
 
 
 def grid_overrides(experiment: str) -> list[list[str]]:
-    """One override list per run of the experiment's grid, in the sweep's order (the first
-    axis outermost), each starting with ``+experiment=<experiment>``."""
-    axes = grid(experiment)
-    return [
-        [f"+experiment={experiment}", *(f"{k}={v}" for k, v in zip(axes, values, strict=True))]
-        for values in itertools.product(*axes.values())
-    ]
+    """One override list per job of ``python recipes/sac_cadiff.py -m +experiment=<name>``,
+    as hydra's basic sweeper launches them: the same lists in the same order (the first axis
+    outermost)."""
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+
+    return BasicSweeper.split_arguments(_sweep(experiment), None)[0]
 
 
 def register_configs() -> None:

@@ -7,11 +7,13 @@
     python recipes/tables.py runs/ --readme README.md --plots runs/plots  # with the curves
 
 Reads every ``<run>/config.yaml`` and ``<run>/scalars/eval/return_clean.csv`` (CSV
-logger). The ranking: per task, variants by final clean return, each gap to the leader
-with its exact permutation p over seeds. Table 1: clean return per task x variant (mean ±
-std over seeds), final and averaged over the run's evaluations. Table 2: the mechanism
-diagnostics (docs/recipe.md). Table 3 (paper Table III): CaDiff's final clean return per
-task, noise scale x delta.
+logger). The ranking: per task, variants by final clean return with their seeds, each gap
+to the leader with its exact permutation p over seeds, and a sentence saying who leads and
+who is within the seeds' spread of it. ``--readme`` writes the report (with ``--plots``,
+links to the curves) between the file's two ``tables.py --readme`` comment lines.
+Table 1: clean return per task x variant (mean ± std over seeds), final and averaged over
+the run's evaluations. Table 2: the mechanism diagnostics (docs/recipe.md). Table 3 (paper
+Table III): CaDiff's final clean return per task, noise scale x delta.
 A variant's label names a non-default bisimulation form, ``zeta_grad`` or ``adm.k0``
 (``cadiff[pairwise]``, ``cadiff[zeta_grad=bisim]``, ``cadiff[k0=delta]``).
 """
@@ -291,7 +293,7 @@ def ranking_tables(runs: list[dict]) -> str:
                 f"| {rank} | {variant} | {_seeds(by_variant[variant])} | {_mean_std(finals)} "
                 f"| {gap:.1f} | {p:.2f} | {verdict} |"
             )
-        plural = "s" if len(lead) > 1 else ""
+        plural = "s" if len(set(by_variant[ranked[0]][2])) > 1 else ""
         sentence = f"\n{task}: {ranked[0]} leads (seed{plural} {leader_seeds})."
         if within:
             sentence += f" Within the seeds' spread of it: {', '.join(within)}."
@@ -412,10 +414,18 @@ def plot_path(out_dir: Path, task: str, noise: float) -> Path:
     return out_dir / f"{task}_noise{noise}.png"
 
 
+def _plot_groups(runs: list[dict]) -> list[tuple[tuple, dict]]:
+    """``((task, env, pomdp, noise), {variant: [curve, ...]})`` per plot, in drawing order."""
+    groups: dict = defaultdict(lambda: defaultdict(list))
+    for run in runs:
+        key = (run["task"], run["env"], run["pomdp"], run["noise"])
+        groups[key][run["variant"]].append(dict(run["curve"]))
+    return sorted(groups.items(), key=lambda group: (group[0][0], group[0][3]))
+
+
 def plot_paths(runs: list[dict], out_dir: Path) -> list[Path]:
     """The PNGs :func:`plot_curves` draws for ``runs``, in its order (none drawn here)."""
-    tasks = sorted({(run["task"], run["noise"]) for run in runs})
-    return [plot_path(out_dir, task, noise) for task, noise in tasks]
+    return [plot_path(out_dir, key[0], key[3]) for key, _ in _plot_groups(runs)]
 
 
 def plot_curves(runs: list[dict], out_dir: Path) -> list[Path]:
@@ -429,13 +439,9 @@ def plot_curves(runs: list[dict], out_dir: Path) -> list[Path]:
         import matplotlib.pyplot as plt
     except ImportError as err:  # optional extra
         raise SystemExit('--plots needs matplotlib: pip install -e ".[plots]"') from err
-    groups: dict = defaultdict(lambda: defaultdict(list))
-    for run in runs:
-        key = (run["task"], run["env"], run["pomdp"], run["noise"])
-        groups[key][run["variant"]].append(dict(run["curve"]))
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
-    for (task, env, pomdp, noise), by_variant in sorted(groups.items()):
+    for (task, env, pomdp, noise), by_variant in _plot_groups(runs):
         fig, ax = plt.subplots(figsize=(6, 4))
         for variant, curves in sorted(by_variant.items()):
             steps = sorted(set.intersection(*(set(c) for c in curves)))
@@ -466,8 +472,9 @@ def plot_curves(runs: list[dict], out_dir: Path) -> list[Path]:
 
 
 def report(runs: list[dict], per_run: bool = False) -> str:
-    """Everything the command prints for ``runs`` (markdown): the reference tables, the
-    ranking, the return tables, the mechanisms and, where CaDiff ran, noise x delta."""
+    """The report on ``runs`` (markdown), which the command prints or writes into a README:
+    the reference tables, the ranking, the return tables, the mechanisms and, where CaDiff
+    ran, noise x delta."""
     parts = []
     references = reference_tables(runs)
     if references:
@@ -495,11 +502,9 @@ def report(runs: list[dict], per_run: bool = False) -> str:
     return "\n\n".join(parts)
 
 
-# The README's results section lies between these lines; ``--readme`` rewrites it.
-README_START = (
-    "<!-- tables.py: python recipes/tables.py benchmarks/results/campaign --readme README.md -->"
-)
-README_END = "<!-- tables.py: end -->"
+# The README's results section lies between these two lines; ``--readme`` rewrites it.
+README_START = "<!-- tables.py --readme: start -->"
+README_END = "<!-- tables.py --readme: end -->"
 
 
 def readme_section(text: str, images: list[str] | None = None) -> str:
@@ -514,16 +519,34 @@ def readme_section(text: str, images: list[str] | None = None) -> str:
 
 def with_readme_section(readme: str, body: str) -> str:
     """``readme`` with the text between its README_START and README_END lines replaced by
-    ``body``; refused unless each marker is there exactly once, start before end."""
+    ``body`` (in the file's own line endings); refused unless each marker is there exactly
+    once, start before end."""
     if (
         readme.count(README_START) != 1
         or readme.count(README_END) != 1
         or readme.index(README_START) > readme.index(README_END)
     ):
-        raise ValueError(f"readme: expected one {README_START!r} line, then one {README_END!r}")
+        raise ValueError(
+            f"readme: expected one line {README_START!r}, then one line {README_END!r}, "
+            "around the section the report goes in"
+        )
+    newline = "\r\n" if "\r\n" in readme else "\n"
     head, rest = readme.split(README_START)
     tail = rest.split(README_END)[1]
-    return f"{head}{README_START}\n\n{body}\n\n{README_END}{tail}"
+    body = body.replace("\n", newline)
+    return f"{head}{README_START}{newline * 2}{body}{newline * 2}{README_END}{tail}"
+
+
+def write_readme_section(readme: Path, body: str, *, dry_run: bool = False) -> None:
+    """Rewrite ``readme``'s section as :func:`with_readme_section` does (UTF-8, its line
+    endings kept); with ``dry_run``, only check that it can."""
+    text = ""
+    if readme.is_file():
+        with readme.open(encoding="utf-8", newline="") as f:  # "\r\n" kept as read
+            text = f.read()
+    rewritten = with_readme_section(text, body)
+    if not dry_run:
+        readme.write_text(rewritten, encoding="utf-8", newline="")
 
 
 def main() -> None:
@@ -540,13 +563,18 @@ def main() -> None:
     if not runs:
         raise SystemExit(f"no runs with config.yaml and eval/return_clean.csv under {args.log_dir}")
     text = report(runs, per_run=args.per_run)
+    if args.readme is not None:  # its markers checked before anything is drawn
+        try:
+            write_readme_section(args.readme, "", dry_run=True)
+        except ValueError as err:
+            raise SystemExit(f"--readme {args.readme}: {err}") from None
     written = plot_curves(runs, args.plots) if args.plots is not None else []
     if args.readme is None:
         print(text)
     else:
-        images = [os.path.relpath(path, args.readme.resolve().parent) for path in written]
-        body = readme_section(text, [image.replace(os.sep, "/") for image in images])
-        args.readme.write_text(with_readme_section(args.readme.read_text(), body))
+        folder = args.readme.resolve().parent
+        images = [Path(os.path.relpath(p.resolve(), folder)).as_posix() for p in written]
+        write_readme_section(args.readme, readme_section(text, images))
         print(f"wrote the report into {args.readme}")
     for path in written:
         print(f"wrote {path}")

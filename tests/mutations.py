@@ -536,8 +536,8 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "the README section loses the text after it": (
         "recipes/tables.py",
-        'return f"{head}{README_START}\\n\\n{body}\\n\\n{README_END}{tail}"',
-        'return f"{head}{README_START}\\n\\n{body}\\n\\n{README_END}"',
+        'return f"{head}{README_START}{newline * 2}{body}{newline * 2}{README_END}{tail}"',
+        'return f"{head}{README_START}{newline * 2}{body}{newline * 2}{README_END}"',
         ["tests/test_tables.py"],
     ),
     "make_config takes an unknown method": (
@@ -557,6 +557,34 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "    if images:\n",
         "    if False:\n",
         ["tests/test_tables.py::test_readme_option_rewrites_only_its_section_with_the_report"],
+    ),
+    "make_config takes an unknown preset": (
+        "recipes/sac_cadiff.py",
+        "if preset not in PRESETS:",
+        "if False:",
+        ["tests/test_settings.py::test_make_config_names_a_wrong_preset_or_method"],
+    ),
+    "the README section turns Windows line endings into Unix ones": (
+        "recipes/tables.py",
+        'newline = "\\r\\n" if "\\r\\n" in readme else "\\n"',
+        'newline = "\\n"',
+        ["tests/test_tables.py::test_readme_option_rewrites_only_its_section_with_the_report"],
+    ),
+    "--readme draws the curves before checking the README": (
+        "recipes/tables.py",
+        'write_readme_section(args.readme, "", dry_run=True)',
+        "pass",
+        [
+            "tests/test_tables.py::test_readme_option_refuses_a_file_without_its_markers_before_drawing"
+        ],
+    ),
+    "the README links the curves from the current folder": (
+        "recipes/tables.py",
+        "os.path.relpath(p.resolve(), folder)",
+        "os.path.relpath(p.resolve())",
+        [
+            "tests/test_tables.py::test_readme_links_the_curves_plot_curves_wrote_relative_to_the_readme"
+        ],
     ),
 }
 

@@ -83,8 +83,12 @@ def test_the_readme_results_section_is_the_tables_output_once_tier_1_is_complete
     readme = (ROOT / "README.md").read_text()
     names = [default_exp_name(compose(o)) for o in grid_overrides("campaign_tier1")]
     missing = [n for n in names if not (RESULTS / n / "summary.json").is_file()]
+    assert len(missing) < len(names), "no committed run has a tier-1 name: has naming changed?"
     if tables.README_START not in readme:
-        assert missing, f"tier 1 is complete: write the README's results section with {WRITE}"
+        assert missing, (
+            f"tier 1 is complete: put a line {tables.README_START!r} and a line "
+            f"{tables.README_END!r} where the README's results go, then run {WRITE}"
+        )
         return
     runs = tables.read_runs(RESULTS)
     plots = tables.plot_paths(runs, RESULTS / "plots")

@@ -195,8 +195,52 @@ def test_readme_option_rewrites_only_its_section_with_the_report(tmp_path, monke
         "![a_noise0.5](plots/a_noise0.5.png)\n\n![b](plots/b.png)"
     )
     for bad in ("no markers", f"{tables.README_END}\n{tables.README_START}", stale + stale):
-        with pytest.raises(ValueError, match="readme: expected one"):
+        with pytest.raises(ValueError, match="readme: expected one line"):
             tables.with_readme_section(bad, "x")
+    crlf = stale.replace("\n", "\r\n")  # a file with Windows line endings keeps them
+    assert tables.with_readme_section(crlf, "a\nb") == (
+        f"# Title\r\n\r\n## Results\r\n\r\n{tables.README_START}\r\n\r\na\r\nb\r\n\r\n"
+        f"{tables.README_END}\r\n\r\nkept\r\n"
+    )
+
+
+def test_readme_option_refuses_a_file_without_its_markers_before_drawing(tmp_path, monkeypatch):
+    from recipes import tables
+
+    _fake_task_run(tmp_path / "runs", "sac", 0, "HopperBulletEnv-v0", [20.0, 40.0])
+    readme = tmp_path / "README.md"
+    readme.write_text("# no section here\n")
+    argv = ["tables.py", str(tmp_path / "runs"), "--readme", str(readme)]
+    drawn = []
+    monkeypatch.setattr(tables, "plot_curves", lambda runs, out: drawn.append(out) or [])
+    monkeypatch.setattr("sys.argv", [*argv, "--plots", str(tmp_path / "plots")])
+    with pytest.raises(SystemExit, match=r"--readme .*README.md: readme: expected one line"):
+        tables.main()
+    assert not drawn and readme.read_text() == "# no section here\n"
+
+
+def test_readme_links_the_curves_plot_curves_wrote_relative_to_the_readme(tmp_path, monkeypatch):
+    """Without matplotlib: ``main`` links the paths ``plot_curves`` returns, relative to the
+    README's folder, in ``plot_paths``' order (the README test reads them from there)."""
+    from recipes import tables
+
+    runs = tmp_path / "results" / "campaign"
+    _fake_task_run(runs, "sac", 0, "HopperBulletEnv-v0", [20.0, 40.0])
+    _fake_task_run(runs, "sac", 0, "AntBulletEnv-v0", [300.0, 400.0])
+    monkeypatch.setattr(tables, "plot_curves", tables.plot_paths)  # the paths, none drawn
+    readme = tmp_path / "docs" / "README.md"
+    readme.parent.mkdir()
+    readme.write_text(f"{tables.README_START}\n{tables.README_END}\n")
+    argv = ["tables.py", str(runs), "--readme", str(readme), "--plots", str(runs / "plots")]
+    monkeypatch.setattr("sys.argv", argv)
+    tables.main()
+    assert readme.read_text().endswith(
+        "### Learning curves\n\n"
+        "![AntBulletEnv-v0-P_noise0.5](../results/campaign/plots/AntBulletEnv-v0-P_noise0.5.png)"
+        "\n\n![HopperBulletEnv-v0-P_noise0.5]"
+        "(../results/campaign/plots/HopperBulletEnv-v0-P_noise0.5.png)"
+        f"\n\n{tables.README_END}\n"
+    )
 
 
 def test_readme_with_plots_links_each_drawn_curve_relative_to_the_readme(tmp_path, monkeypatch):
