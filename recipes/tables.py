@@ -5,6 +5,7 @@
     python recipes/tables.py runs/ --until 15000    # only the evaluations up to 15k frames
     python recipes/tables.py runs/ --readme README.md  # the report into README's section
     python recipes/tables.py runs/ --readme README.md --plots runs/plots  # with the curves
+    python recipes/tables.py runs/campaign --grid campaign_tier1  # which of its runs are left
 
 Reads every ``<run>/config.yaml`` and ``<run>/scalars/eval/return_clean.csv`` (CSV
 logger). The ranking: per task, variants by final clean return with their seeds, each gap
@@ -471,6 +472,16 @@ def plot_curves(runs: list[dict], out_dir: Path) -> list[Path]:
     return written
 
 
+def grid_runs(experiment: str, log_dir: Path) -> tuple[list[str], list[str]]:
+    """The run folders of an experiment's grid, in its sweep order (named as the recipe
+    names them), and those of them without a ``summary.json`` under ``log_dir``."""
+    from recipes.builders import default_exp_name
+    from recipes.config import compose, grid_overrides
+
+    names = [default_exp_name(compose(overrides)) for overrides in grid_overrides(experiment)]
+    return names, [name for name in names if not (log_dir / name / "summary.json").is_file()]
+
+
 def report(runs: list[dict], per_run: bool = False) -> str:
     """The report on ``runs`` (markdown), which the command prints or writes into a README:
     the reference tables, the ranking, the return tables, the mechanisms and, where CaDiff
@@ -558,7 +569,14 @@ def main() -> None:
     parser.add_argument(
         "--readme", type=Path, default=None, help="write the report into this file's section"
     )
+    parser.add_argument(
+        "--grid", default=None, help="an experiment (campaign_tier1): which of its runs are left"
+    )
     args = parser.parse_args()
+    if args.grid is not None:
+        names, unfinished = grid_runs(args.grid, args.log_dir)
+        print(f"{args.grid}: {len(names) - len(unfinished)} of {len(names)} runs finished")
+        print("".join(f"  unfinished: {name}\n" for name in unfinished))
     runs = read_runs(args.log_dir, args.until)
     if not runs:
         raise SystemExit(f"no runs with config.yaml and eval/return_clean.csv under {args.log_dir}")

@@ -586,6 +586,14 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
             "tests/test_tables.py::test_readme_links_the_curves_plot_curves_wrote_relative_to_the_readme"
         ],
     ),
+    "a started run counts as finished": (
+        "recipes/tables.py",
+        'if not (log_dir / name / "summary.json").is_file()',
+        "if not (log_dir / name).is_dir()",
+        [
+            "tests/test_tables.py::test_grid_runs_names_each_run_of_the_sweep_and_the_unfinished_ones"
+        ],
+    ),
 }
 
 

@@ -10,8 +10,7 @@ import pytest
 from omegaconf import OmegaConf
 
 from recipes import tables
-from recipes.builders import default_exp_name
-from recipes.config import compose, grid_overrides, load_run_config
+from recipes.config import load_run_config
 from recipes.sac_cadiff import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -81,8 +80,7 @@ def test_the_readme_results_section_is_the_tables_output_once_tier_1_is_complete
     committed runs, to the character, with every learning curve it links committed. Before,
     a section there must match the committed runs all the same."""
     readme = (ROOT / "README.md").read_text()
-    names = [default_exp_name(compose(o)) for o in grid_overrides("campaign_tier1")]
-    missing = [n for n in names if not (RESULTS / n / "summary.json").is_file()]
+    names, missing = tables.grid_runs("campaign_tier1", RESULTS)
     assert len(missing) < len(names), "no committed run has a tier-1 name: has naming changed?"
     if tables.README_START not in readme:
         assert missing, (

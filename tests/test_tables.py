@@ -267,3 +267,20 @@ def test_readme_with_plots_links_each_drawn_curve_relative_to_the_readme(tmp_pat
         "![AntBulletEnv-v0-P_noise0.5](results/campaign/plots/AntBulletEnv-v0-P_noise0.5.png)\n\n"
         "![HopperBulletEnv-v0-P_noise0.5](results/campaign/plots/HopperBulletEnv-v0-P_noise0.5.png)"
     )
+
+
+def test_grid_runs_names_each_run_of_the_sweep_and_the_unfinished_ones(tmp_path):
+    from recipes.tables import grid_runs
+
+    done = "sac_encoder_Walker2DBulletEnv-v0_P_n0.5_r0.5_dauto_s1"
+    (tmp_path / done).mkdir()
+    (tmp_path / done / "summary.json").write_text("{}")
+    (tmp_path / "sac_HopperBulletEnv-v0_P_n0.5_r0.5_dauto_s0").mkdir()  # started, not finished
+    names, unfinished = grid_runs("campaign_tier1", tmp_path)
+    assert len(names) == len(set(names)) == 36  # 4 methods x 3 tasks x 3 seeds, no collision
+    assert names[:2] == [
+        "sac_HopperBulletEnv-v0_P_n0.5_r0.5_dauto_s0",
+        "sac_HopperBulletEnv-v0_P_n0.5_r0.5_dauto_s1",
+    ]  # the sweep's order: method outermost, then task, then seed
+    assert names[-1] == "cadiff_zbisim_AntBulletEnv-v0_P_n0.5_r0.5_d2_s2"  # method=paper
+    assert unfinished == [name for name in names if name != done]
