@@ -398,12 +398,16 @@ def _mean_std_small(values: list) -> str:
 
 
 def delta_table(runs: list[dict]) -> str:
-    """CaDiff's final clean return per (task, noise) x delta (paper Table III)."""
+    """CaDiff's final clean return per (task, noise) x delta (paper Table III); a labelled
+    form of CaDiff (``cadiff[paper]``: the paper's method) gets its own columns, named
+    ``<delta> (<label>)``, so that no column mixes two methods."""
     rows: dict = defaultdict(lambda: defaultdict(list))
     for run in runs:
-        if run["variant"].split("[")[0] == "cadiff":
+        variant = run["variant"]
+        if variant.split("[")[0] == "cadiff":
             row = f"{run['task']} noise={run['noise']}"
-            rows[row][str(run["delta"])].append(run["curve"][-1][1])
+            column = str(run["delta"]) if variant == "cadiff" else f"{run['delta']} ({variant})"
+            rows[row][column].append(run["curve"][-1][1])
     deltas = sorted(
         {d for r in rows.values() for d in r}, key=lambda d: (not d.isdigit(), d.zfill(6))
     )

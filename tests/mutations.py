@@ -594,6 +594,12 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
             "tests/test_tables.py::test_grid_runs_names_each_run_of_the_sweep_and_the_unfinished_ones"
         ],
     ),
+    "the delta table mixes the paper's method into our columns": (
+        "recipes/tables.py",
+        'column = str(run["delta"]) if variant == "cadiff" else f"{run[\'delta\']} ({variant})"',
+        'column = str(run["delta"])',
+        ["tests/test_tables.py::test_tables_average_final_returns_over_seeds"],
+    ),
 }
 
 

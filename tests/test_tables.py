@@ -10,9 +10,10 @@ from recipes.sac_cadiff import make_config
 from recipes.tables import delta_table, read_runs, variant_table
 
 
-def _fake_run(root, variant, seed, delta, returns):
-    name = f"{variant}_{seed}_{delta}"
-    cfg = make_config("pendulum", [f"variant={variant}", f"seed={seed}", f"adm.delta={delta}"])
+def _fake_run(root, variant, seed, delta, returns, overrides=()):
+    name = f"{variant}_{seed}_{delta}{''.join(overrides)}"
+    fields = [f"variant={variant}", f"seed={seed}", f"adm.delta={delta}", *overrides]
+    cfg = make_config("pendulum", fields)
     logger = CSVLogger(exp_name=name, log_dir=str(root))
     for step, value in enumerate(returns, start=1):
         logger.log_scalar("eval/return_clean", value, step=1000 * step)
@@ -34,6 +35,10 @@ def test_tables_average_final_returns_over_seeds(tmp_path):
     grid = delta_table(runs)
     assert grid.splitlines()[0] == "| task | 2 | 5 |"
     assert "-400.0 ± 141.4 (n=2)" in grid and "-200.0 (n=1)" in grid
+    _fake_run(tmp_path, "cadiff", 2, 2, [-100.0], ["bisim.form=pairwise"])  # another form
+    grid = delta_table(read_runs(tmp_path))
+    assert grid.splitlines()[0] == "| task | 2 | 5 | 2 (cadiff[pairwise]) |"
+    assert "| -400.0 ± 141.4 (n=2) | -200.0 (n=1) | -100.0 (n=1) |" in grid  # not mixed
 
 
 def test_labels_name_non_default_form_zeta_grad_and_k0():
