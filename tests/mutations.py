@@ -600,6 +600,24 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         'column = str(run["delta"])',
         ["tests/test_tables.py::test_tables_average_final_returns_over_seeds"],
     ),
+    "a tier-2 experiment changes more than its env": (
+        "recipes/conf/experiment/campaign_tier2_noise01.yaml",
+        "  reward_noise: 0.1\n",
+        "  reward_noise: 0.1\nadm:\n  delta: 3\n",
+        ["tests/test_sweep.py::test_a_campaign_composes_tier_1s_schedule_for_every_method"],
+    ),
+    "a tier-2 experiment runs on another budget": (
+        "recipes/conf/experiment/campaign_tier2_ablations.yaml",
+        "      seed: 0,1,2\n",
+        "      seed: 0,1,2\ncollector:\n  total_frames: 20_000\n",
+        ["tests/test_sweep.py::test_a_campaign_composes_tier_1s_schedule_for_every_method"],
+    ),
+    "a tier-2 experiment writes into tier 1's run folders": (
+        "recipes/conf/experiment/campaign_tier2_baselines.yaml",
+        "      +method: dmbp,dbc\n",
+        "      +method: sac,dbc\n",
+        ["tests/test_sweep.py::test_the_campaign_experiments_write_disjoint_run_folders"],
+    ),
 }
 
 

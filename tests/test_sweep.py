@@ -13,9 +13,9 @@ from recipe_helpers import TINY
 
 from recipes.builders import default_exp_name
 from recipes.checks import validate
-from recipes.config import CONF_DIR, METHOD_GROUPS, PRESETS, compose
+from recipes.config import CONF_DIR, METHOD_GROUPS, PRESETS, compose, grid_overrides
 from recipes.sac_cadiff import make_config
-from recipes.tables import variant_label
+from recipes.tables import grid_runs, variant_label
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -52,20 +52,38 @@ def test_method_paper_is_the_paper_preset_method_at_the_run_budget():
     }
 
 
-@pytest.mark.parametrize(
-    ("experiment", "pomdp"), [("campaign_tier1", "P"), ("campaign_tier2_v", "V")]
-)
-def test_a_campaign_composes_the_same_schedule_for_every_method(experiment, pomdp):
+#: tier 1 and tier 2's experiments (docs/campaign.md) -> what each changes from tier 1's env
+CAMPAIGN = {
+    "campaign_tier1": {},
+    "campaign_tier2_v": {"pomdp": "V"},
+    "campaign_tier2_baselines": {},
+    "campaign_tier2_ablations": {},
+    "campaign_tier2_noise01": {"obs_noise": 0.1, "reward_noise": 0.1},
+}
+
+
+def test_every_campaign_experiment_is_listed_here():
+    files = {p.stem for p in (CONF_DIR / "experiment").glob("campaign_*.yaml")}
+    assert files == set(CAMPAIGN)
+
+
+@pytest.mark.parametrize("experiment", CAMPAIGN)
+def test_a_campaign_composes_tier_1s_schedule_for_every_method(experiment):
+    """Every method of an experiment gets tier 1's frames, warm-up, evaluations, checkpoints
+    and buffer, and each job's config is tier 1's for the same method, task and seed but for
+    the env fields the experiment names; the paper's method, the slowest, runs last."""
     grid = OmegaConf.load(CONF_DIR / "experiment" / f"{experiment}.yaml").hydra.sweeper.params
-    tier1 = OmegaConf.load(CONF_DIR / "experiment" / "campaign_tier1.yaml").hydra.sweeper.params
-    assert grid == tier1  # tier 2's -V part: tier 1's methods, tasks and seeds
+    if experiment == "campaign_tier2_v":  # tier 1's grid on the -V tasks
+        assert (
+            grid
+            == OmegaConf.load(CONF_DIR / "experiment" / "campaign_tier1.yaml").hydra.sweeper.params
+        )
     methods = grid["+method"].split(",")
-    assert methods[-1] == "paper"  # the slowest last
+    assert "paper" not in methods[:-1]
     schedules = set()
     for method in methods:
         cfg = compose([f"+experiment={experiment}", f"+method={method}"])
         assert cfg.resume == "auto"
-        assert (cfg.env.pomdp, cfg.env.obs_noise, cfg.env.reward_noise) == (pomdp, 0.5, 0.5)
         schedules.add(
             OmegaConf.to_yaml(
                 OmegaConf.masked_copy(cfg, ["collector", "eval", "checkpoint", "buffer"])
@@ -73,10 +91,27 @@ def test_a_campaign_composes_the_same_schedule_for_every_method(experiment, pomd
         )
     assert len(schedules) == 1, schedules
     assert OmegaConf.create(schedules.pop()).collector.total_frames == 50_000
-    for method in methods:  # everything but the task's masking as tier 1's
-        base = compose(["+experiment=campaign_tier1", f"+method={method}"])
-        base.env.pomdp = pomdp
-        assert plain(compose([f"+experiment={experiment}", f"+method={method}"])) == plain(base)
+    env = {"pomdp": "P", "obs_noise": 0.5, "reward_noise": 0.5, **CAMPAIGN[experiment]}
+    jobs = grid_overrides(experiment)
+    assert len(jobs) == len(methods) * len(grid["env.name"].split(",")) * len(
+        grid["seed"].split(",")
+    )
+    for job in jobs:  # one job per method and task (the seed only changes the seed)
+        if not job[-2].endswith("=0"):
+            continue
+        cfg = compose(job)
+        assert {k: cfg.env[k] for k in env} == env
+        base = compose([*job[:-1], "+experiment=campaign_tier1"])
+        for field, value in CAMPAIGN[experiment].items():
+            base.env[field] = value
+        assert plain(cfg) == plain(base), job
+
+
+def test_the_campaign_experiments_write_disjoint_run_folders():
+    """All of them log into runs/campaign (their runs are committed side by side under
+    benchmarks/results/campaign): no two jobs may share a folder."""
+    names = [name for experiment in CAMPAIGN for name in grid_runs(experiment, ROOT)[0]]
+    assert len(names) == len(set(names)) == 36 + 36 + 18 + 9 + 24
 
 
 def test_the_control_comparison_runs_each_option_in_its_own_folder_on_one_schedule():
