@@ -393,9 +393,11 @@ def grid_overrides(experiment: str) -> list[list[str]]:
     return BasicSweeper.split_arguments(_sweep(experiment), None)[0]
 
 
+@functools.cache
 def register_configs() -> None:
     """Registers ``Config`` as hydra's primary ``config``, the ``preset`` and the ``method``
-    groups."""
+    groups, once per process (hydra's ConfigStore outlives each compose; registering again
+    would only warn of the collision at every :func:`compose`)."""
     cs = ConfigStore.instance()
     cs.store(name="config", node=_schema(Config))
     for name, overrides in PRESETS.items():
