@@ -96,8 +96,8 @@ def test_a_campaign_composes_tier_1s_schedule_for_every_method(experiment):
     assert len(jobs) == len(methods) * len(grid["env.name"].split(",")) * len(
         grid["seed"].split(",")
     )
-    for job in jobs:  # one job per method and task (the seed only changes the seed)
-        if not job[-2].endswith("=0"):
+    for job in jobs:  # seed 0's jobs: one per method and task (the seed only sets the seed)
+        if "seed=0" not in job:
             continue
         cfg = compose(job)
         assert {k: cfg.env[k] for k in env} == env
