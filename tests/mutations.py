@@ -618,6 +618,12 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "      +method: sac,dbc\n",
         ["tests/test_sweep.py::test_the_campaign_experiments_write_disjoint_run_folders"],
     ),
+    "the 150k runs take tier 1's folders": (
+        "recipes/conf/experiment/campaign_tier2_150k.yaml",
+        "logger:\n  log_dir: runs/campaign_150k\n",
+        "",
+        ["tests/test_sweep.py::test_the_campaign_experiments_write_disjoint_run_folders"],
+    ),
 }
 
 

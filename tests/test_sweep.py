@@ -52,13 +52,24 @@ def test_method_paper_is_the_paper_preset_method_at_the_run_budget():
     }
 
 
-#: tier 1 and tier 2's experiments (docs/campaign.md) -> what each changes from tier 1's env
+#: tier 1 and tier 2's experiments (docs/campaign.md) -> what each changes from tier 1's config
 CAMPAIGN = {
     "campaign_tier1": {},
-    "campaign_tier2_v": {"pomdp": "V"},
+    "campaign_tier2_v": {"env.pomdp": "V"},
     "campaign_tier2_baselines": {},
     "campaign_tier2_ablations": {},
-    "campaign_tier2_noise01": {"obs_noise": 0.1, "reward_noise": 0.1},
+    "campaign_tier2_noise01": {"env.obs_noise": 0.1, "env.reward_noise": 0.1},
+    "campaign_tier2_150k": {
+        "collector.total_frames": 150_000,
+        "logger.log_dir": "runs/campaign_150k",
+    },
+}
+TIER_1 = {
+    "env.pomdp": "P",
+    "env.obs_noise": 0.5,
+    "env.reward_noise": 0.5,
+    "collector.total_frames": 50_000,
+    "logger.log_dir": "runs/campaign",
 }
 
 
@@ -69,9 +80,9 @@ def test_every_campaign_experiment_is_listed_here():
 
 @pytest.mark.parametrize("experiment", CAMPAIGN)
 def test_a_campaign_composes_tier_1s_schedule_for_every_method(experiment):
-    """Every method of an experiment gets tier 1's frames, warm-up, evaluations, checkpoints
+    """Every method of an experiment gets the same frames, warm-up, evaluations, checkpoints
     and buffer, and each job's config is tier 1's for the same method, task and seed but for
-    the env fields the experiment names; the paper's method, the slowest, runs last."""
+    the fields the experiment names; the paper's method, the slowest, runs last."""
     grid = OmegaConf.load(CONF_DIR / "experiment" / f"{experiment}.yaml").hydra.sweeper.params
     if experiment == "campaign_tier2_v":  # tier 1's grid on the -V tasks
         assert (
@@ -90,8 +101,9 @@ def test_a_campaign_composes_tier_1s_schedule_for_every_method(experiment):
             )
         )
     assert len(schedules) == 1, schedules
-    assert OmegaConf.create(schedules.pop()).collector.total_frames == 50_000
-    env = {"pomdp": "P", "obs_noise": 0.5, "reward_noise": 0.5, **CAMPAIGN[experiment]}
+    expected = {**TIER_1, **CAMPAIGN[experiment]}
+    frames = OmegaConf.create(schedules.pop()).collector.total_frames
+    assert frames == expected["collector.total_frames"]
     jobs = grid_overrides(experiment)
     assert len(jobs) == len(methods) * len(grid["env.name"].split(",")) * len(
         grid["seed"].split(",")
@@ -100,18 +112,22 @@ def test_a_campaign_composes_tier_1s_schedule_for_every_method(experiment):
         if "seed=0" not in job:
             continue
         cfg = compose(job)
-        assert {k: cfg.env[k] for k in env} == env
+        assert {k: OmegaConf.select(cfg, k) for k in expected} == expected
         base = compose([*job[:-1], "+experiment=campaign_tier1"])
         for field, value in CAMPAIGN[experiment].items():
-            base.env[field] = value
+            OmegaConf.update(base, field, value)
         assert plain(cfg) == plain(base), job
 
 
 def test_the_campaign_experiments_write_disjoint_run_folders():
-    """All of them log into runs/campaign (their runs are committed side by side under
-    benchmarks/results/campaign): no two jobs may share a folder."""
-    names = [name for experiment in CAMPAIGN for name in grid_runs(experiment, ROOT)[0]]
-    assert len(names) == len(set(names)) == 36 + 36 + 18 + 9 + 24
+    """All but the 150k runs log into runs/campaign (their runs are committed side by side
+    under benchmarks/results/campaign), those into their own: no two jobs share a folder."""
+    folders = [
+        (compose(grid_overrides(experiment)[0]).logger.log_dir, name)
+        for experiment in CAMPAIGN
+        for name in grid_runs(experiment, ROOT)[0]
+    ]
+    assert len(folders) == len(set(folders)) == 36 + 36 + 18 + 9 + 24 + 6
 
 
 def test_the_control_comparison_runs_each_option_in_its_own_folder_on_one_schedule():
