@@ -618,6 +618,12 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "      +method: sac,dbc\n",
         ["tests/test_sweep.py::test_the_campaign_experiments_write_disjoint_run_folders"],
     ),
+    "a run's randomness depends on its budget": (
+        "recipes/sac_cadiff.py",
+        'seed = purpose_seed(cfg.seed, "segment", self.segment)',
+        'seed = purpose_seed(cfg.seed + cfg.collector.total_frames, "segment", self.segment)',
+        ["tests/test_resume_auto.py::test_auto_continues_a_stopped_run_and_skips_a_finished_one"],
+    ),
     "the 150k runs take tier 1's folders": (
         "recipes/conf/experiment/campaign_tier2_150k.yaml",
         "logger:\n  log_dir: runs/campaign_150k\n",

@@ -49,6 +49,11 @@ def test_auto_continues_a_stopped_run_and_skips_a_finished_one(tmp_path):
     # a longer budget continues the finished run
     longer = main(tiny(tmp_path / "b", "sac", "resume=auto", "collector.total_frames=600"))
     assert longer["frames"] == 600
+    # ... into the run a 600-frame budget gives from the start: nothing before a run's end
+    # depends on its budget (a 150k campaign run's first 50k frames are the 50k run's)
+    main(tiny(tmp_path / "c", "sac", "collector.total_frames=600"))
+    (from_start,) = (tmp_path / "c").iterdir()
+    assert scalars(folder) == scalars(from_start)
 
 
 def test_auto_starts_afresh_without_a_checkpoint_and_drops_stale_rows(tmp_path):
