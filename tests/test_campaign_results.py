@@ -97,3 +97,37 @@ def test_the_readme_results_section_is_the_tables_output_once_tier_1_is_complete
     assert readme == tables.with_readme_section(readme, body), (
         f"the README's results section is not the committed runs' tables: rerun {WRITE}"
     )
+
+
+def prefix_mismatches(longer: Path, shorter: Path) -> list[str]:
+    """The runs under ``longer`` whose evaluations do not begin with those of the run of the
+    same name under ``shorter`` (runs without a namesake there are not compared)."""
+    mismatched = []
+    for run in sorted(p.parent for p in longer.glob("*/config.yaml")):
+        namesake = shorter / run.name
+        if not (namesake / "summary.json").is_file():
+            continue
+        for name in ("return_clean", "return_perturbed"):
+            rows = (run / "scalars" / "eval" / f"{name}.csv").read_text().splitlines()
+            first = (namesake / "scalars" / "eval" / f"{name}.csv").read_text().splitlines()
+            if rows[: len(first)] != first:
+                mismatched.append(f"{run.name}: {name}")
+    return mismatched
+
+
+def test_a_150k_run_begins_as_the_committed_50k_run_with_its_seed(tmp_path):
+    """Nothing in a run depends on its budget but where it stops, so each committed run of
+    ``campaign_tier2_150k`` repeats the committed tier-1 run of its name for 50k frames."""
+    for root, rows in ((tmp_path / "short", ["5000,1.0"]), (tmp_path / "long", ["5000,1.5"])):
+        for name in ("return_clean", "return_perturbed"):
+            path = root / "run_s0" / "scalars" / "eval" / f"{name}.csv"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text("\n".join([*rows, "10000,2.0"]) + "\n")
+        (root / "run_s0" / "config.yaml").write_text("seed: 0\n")
+        (root / "run_s0" / "summary.json").write_text("{}")
+    assert prefix_mismatches(tmp_path / "long", tmp_path / "short") == [
+        "run_s0: return_clean",
+        "run_s0: return_perturbed",
+    ]
+    assert prefix_mismatches(tmp_path / "short", tmp_path / "short") == []
+    assert prefix_mismatches(RESULTS.parent / "campaign_150k", RESULTS) == []
