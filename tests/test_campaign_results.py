@@ -1,6 +1,7 @@
 """The committed campaign (benchmarks/results/campaign): a run's first two evaluations
 reproduce bit-identically from its committed config (slow: reruns the first two evaluations
-of one run of the fastest variant)."""
+of one run of the fastest variant); every config loads into today's schema; the README's
+results section is the tables' output; a 150k run begins as the 50k run of its name."""
 
 from __future__ import annotations
 
