@@ -130,5 +130,14 @@ def test_a_150k_run_begins_as_the_committed_50k_run_with_its_seed(tmp_path):
         "run_s0: return_clean",
         "run_s0: return_perturbed",
     ]
-    assert prefix_mismatches(tmp_path / "short", tmp_path / "short") == []
-    assert prefix_mismatches(RESULTS.parent / "campaign_150k", RESULTS) == []
+    (tmp_path / "long" / "run_s0" / "scalars" / "eval" / "return_clean.csv").write_text(
+        "5000,1.0\n10000,2.0\n15000,3.0\n"
+    )
+    assert prefix_mismatches(tmp_path / "long", tmp_path / "short") == ["run_s0: return_perturbed"]
+    longer = RESULTS.parent / "campaign_150k"
+    committed = sorted(p.parent.name for p in longer.glob("*/config.yaml"))
+    grid = tables.grid_runs("campaign_tier2_150k", longer)[0]
+    assert set(committed) <= set(grid), "a 150k run outside its experiment's grid"
+    unmatched = [name for name in committed if not (RESULTS / name / "summary.json").is_file()]
+    assert not unmatched, f"150k runs without a committed 50k namesake: {unmatched}"
+    assert prefix_mismatches(longer, RESULTS) == []

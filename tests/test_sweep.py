@@ -102,8 +102,11 @@ def test_a_campaign_composes_tier_1s_schedule_for_every_method(experiment):
         )
     assert len(schedules) == 1, schedules
     expected = {**TIER_1, **CAMPAIGN[experiment]}
-    frames = OmegaConf.create(schedules.pop()).collector.total_frames
-    assert frames == expected["collector.total_frames"]
+    schedule = OmegaConf.create(schedules.pop())
+    assert schedule.collector.total_frames == expected["collector.total_frames"]
+    # a run evaluates at its end too: on a multiple of the period, a longer run's first
+    # evaluations are a shorter run's (test_campaign_results holds the 150k runs to it)
+    assert schedule.collector.total_frames % schedule.eval.every_frames == 0
     jobs = grid_overrides(experiment)
     assert len(jobs) == len(methods) * len(grid["env.name"].split(",")) * len(
         grid["seed"].split(",")

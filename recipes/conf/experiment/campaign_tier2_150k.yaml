@@ -4,7 +4,9 @@
 # campaign_tier1), into their own log folder: a run's folder does not name its frames, and
 # a 150k run must not take a finished 50k run's place. tests/test_sweep.py checks that only
 # the frames and the folder differ. Nothing in a run depends on its total frames but where
-# it stops, so a 150k run's first 50k frames are those of the 50k run with its seed.
+# it stops (and 50k is a multiple of the evaluation period, so the 50k run's final
+# evaluation is one the 150k run makes too): a 150k run's first 50k frames are those of the
+# 50k run with its seed.
 #
 #   python recipes/sac_cadiff.py -m +experiment=campaign_tier2_150k hydra/launcher=joblib hydra.launcher.n_jobs=2
 #   python recipes/tables.py benchmarks/results/campaign_150k
