@@ -624,6 +624,12 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         'seed = purpose_seed(cfg.seed + cfg.collector.total_frames, "segment", self.segment)',
         ["tests/test_resume_auto.py::test_auto_continues_a_stopped_run_and_skips_a_finished_one"],
     ),
+    "the campaign's evaluation period does not divide its budgets": (
+        "recipes/conf/experiment/campaign_tier1.yaml",
+        "  every_frames: 5_000\n  episodes: 5\n",
+        "  every_frames: 7_000\n  episodes: 5\n",
+        ["tests/test_sweep.py::test_a_campaign_composes_tier_1s_schedule_for_every_method"],
+    ),
     "the 150k runs take tier 1's folders": (
         "recipes/conf/experiment/campaign_tier2_150k.yaml",
         "logger:\n  log_dir: runs/campaign_150k\n",
