@@ -125,11 +125,10 @@ def test_a_campaign_composes_tier_1s_schedule_for_every_method(experiment):
 def test_the_campaign_experiments_write_disjoint_run_folders():
     """All but the 150k runs log into runs/campaign (their runs are committed side by side
     under benchmarks/results/campaign), those into their own: no two jobs share a folder."""
-    folders = [
-        (compose(grid_overrides(experiment)[0]).logger.log_dir, name)
-        for experiment in CAMPAIGN
-        for name in grid_runs(experiment, ROOT)[0]
-    ]
+    folders = []
+    for experiment in CAMPAIGN:
+        log_dir = compose(grid_overrides(experiment)[0]).logger.log_dir
+        folders += [(log_dir, name) for name in grid_runs(experiment, ROOT)[0]]
     assert len(folders) == len(set(folders)) == 36 + 36 + 18 + 9 + 24 + 6
 
 
