@@ -125,8 +125,9 @@ def test_a_campaign_composes_tier_1s_schedule_for_every_method(experiment):
 
 
 def test_the_campaign_experiments_write_disjoint_run_folders():
-    """All but the 150k runs (the headroom runs included) log into runs/campaign (their runs are committed side by side
-    under benchmarks/results/campaign), those into their own: no two jobs share a folder."""
+    """All but the 150k runs (the headroom runs included) log into runs/campaign (their runs
+    are committed side by side under benchmarks/results/campaign), those into their own: no
+    two jobs share a folder."""
     folders = []
     for experiment in CAMPAIGN:
         log_dir = compose(grid_overrides(experiment)[0]).logger.log_dir
