@@ -46,7 +46,13 @@ def parse_case(case: str) -> tuple[str, str, list[str]]:
 
 
 def fingerprint(variant: str, algo: str, frames: int, overrides: list[str]) -> tuple[str, str]:
+    from recipes.config import CollectorConfig
     from recipes.sac_cadiff import main, make_config
+
+    # segments of half the run, as before the reseed period was its own setting (the
+    # checkpoint period then set them), so that every version fingerprints the same run
+    if "reseed_every_frames" in CollectorConfig.__dataclass_fields__:
+        overrides = [f"collector.reseed_every_frames={frames // 2}", *overrides]
 
     with tempfile.TemporaryDirectory() as log_dir:
         cfg = make_config(

@@ -47,6 +47,7 @@ def config_fps(cfg, *, warmup: int, frames: int) -> float:
                     f"collector.total_frames={warmup + frames}",
                     f"eval.every_frames={10 * (warmup + frames)}",
                     "checkpoint.every_frames=0",
+                    "collector.reseed_every_frames=0",
                     "logger.progress_bar=false",
                     f"logger.log_dir={log_dir}",
                     "logger.exp_name=fps",

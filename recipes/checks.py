@@ -29,6 +29,7 @@ _MIN_INT = {
     "collector.frames_per_batch": 1,
     "collector.num_workers": 1,
     "collector.init_random_frames": 0,
+    "collector.reseed_every_frames": 0,
     "buffer.batch_size": 1,
     "buffer.size": 1,
     "buffer.burn_in": 0,
@@ -131,17 +132,23 @@ def validate(cfg: Any) -> None:
         f"{buf.batch_size} exceeds the frames available at the first update "
         f"(max(init_random_frames, frames_per_batch)={first})",
     )
-    every, fpb = cfg.checkpoint.every_frames, col.frames_per_batch
+    reseed, every, fpb = col.reseed_every_frames, cfg.checkpoint.every_frames, col.frames_per_batch
     _require(
-        every % fpb == 0,
+        reseed % fpb == 0,
+        "collector.reseed_every_frames",
+        f"must be 0 or a multiple of collector.frames_per_batch={fpb}, got {reseed}",
+    )
+    _require(  # a checkpoint only where a segment ends: the period never changes the randomness
+        every == 0 or (reseed > 0 and every % reseed == 0),
         "checkpoint.every_frames",
-        f"must be 0 or a multiple of collector.frames_per_batch={fpb}, got {every}",
+        f"must be 0 or a multiple of collector.reseed_every_frames={reseed} (checkpoints fall "
+        f"on segment boundaries, where a run resumes exactly), got {every}",
     )
     stop = cfg.stop_after_frames
     _require(
-        stop is None or (stop > 0 and stop % (every or col.frames_per_batch) == 0),
+        stop is None or (stop > 0 and stop % (reseed or fpb) == 0),
         "stop_after_frames",
-        f"must be a positive multiple of checkpoint.every_frames "
+        f"must be a positive multiple of collector.reseed_every_frames "
         f"(or of frames_per_batch when it is 0), got {stop}",
     )
     steps = cfg.adm.num_steps

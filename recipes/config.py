@@ -52,6 +52,11 @@ class CollectorConfig:
     total_frames: int = 30_000  # env frames of the whole run
     init_random_frames: int = 5_000  # warm-up frames with uniform random actions
     frames_per_batch: int = 250  # frames collected between two rounds of updates
+    # segment length: every this many frames a fresh collector starts on an env seeded by
+    # (seed, segment), the only points where a run can resume exactly; checkpoints fall on
+    # multiples of it, so the checkpoint period never changes a run's randomness (0: one
+    # segment, no periodic checkpoints; docs/recipe.md)
+    reseed_every_frames: int = 10_000
     num_workers: int = 1  # > 1: MultiSyncCollector over that many processes
     distributed: bool = False  # collect with torchrl's DistributedCollector (see README)
     distributed_launcher: Literal["mp", "submitit"] = "mp"  # one machine, or SLURM
@@ -220,14 +225,23 @@ PRESETS: dict[str, dict[str, Any]] = {
             "target_entropy": 0.2,  # as printed (docs/method.md §6)
             "max_grad_norm": None,
         },
-        "collector": {"total_frames": 600_000, "init_random_frames": 10_000},
+        "collector": {
+            "total_frames": 600_000,
+            "init_random_frames": 10_000,
+            "reseed_every_frames": 50_000,  # its segments before the option existed
+        },
         "buffer": {"size": 1_000_000, "batch_size": 64, "memmap": True},
         "eval": {"every_frames": 20_000, "episodes": 10},
         "checkpoint": {"every_frames": 50_000},
     },
     "pendulum": {
         "env": {"name": "Pendulum-v1", "pomdp": "P", "obs_noise": 0.1, "reward_noise": 0.1},
-        "collector": {"total_frames": 15_000, "init_random_frames": 1_000, "frames_per_batch": 200},
+        "collector": {
+            "total_frames": 15_000,
+            "init_random_frames": 1_000,
+            "frames_per_batch": 200,
+            "reseed_every_frames": 5_000,  # its segments before the option existed
+        },
         "buffer": {"size": 100_000, "batch_size": 256},
         "network": {"history": 8},  # velocity R² 0.99 at noise 0.1 (docs/encoder.md)
         "eval": {"every_frames": 3_000, "episodes": 5, "max_steps": 200},
@@ -330,6 +344,11 @@ def load_run_config(path: str | Path):
             f"{path}: code_commit: expected the commit the run was written by; a config without "
             "one predates the options added since, whose defaults may not be its behaviour: "
             "run it at its own version of the code"
+        )
+    if OmegaConf.select(saved, "collector.reseed_every_frames", default=None) is None:
+        # written before the option: its segments were its checkpoint period (0: one segment)
+        OmegaConf.update(
+            saved, "collector.reseed_every_frames", saved.checkpoint.every_frames, merge=True
         )
     return OmegaConf.merge(structured(), saved)
 

@@ -5,9 +5,10 @@
     python recipes/sac_cadiff.py env.name=AntBulletEnv-v0 env.pomdp=V variant=dbc
     python recipes/sac_cadiff.py -m variant=cadiff,sac seed=0,1,2  # a sweep
 
-Training runs in *segments* of ``checkpoint.every_frames`` frames. Each segment starts
-a fresh collector on an env seeded by ``(seed, segment)``, so a run resumed from a
-periodic checkpoint replays exactly what an uninterrupted run does (docs/recipe.md).
+Training runs in *segments* of ``collector.reseed_every_frames`` frames. Each segment starts
+a fresh collector on an env seeded by ``(seed, segment)``; checkpoints fall on segment
+boundaries, so a run resumed from one replays exactly what an uninterrupted run does, and
+the checkpoint period never changes what a run draws (docs/recipe.md).
 """
 
 from __future__ import annotations
@@ -53,6 +54,7 @@ from recipes.builders import (
 from recipes.checks import validate
 from recipes.config import PRESETS, methods, register_configs, structured
 from recipes.diagnostics import denoising_quality, zeta_gradients
+from recipes.machine import machine
 from recipes.settings import nothing_to_denoise
 
 
@@ -250,10 +252,16 @@ class Trainer:
 
     # ------------------------------------------------------------------ loop
     def segment_frames(self) -> int:
-        """Frames to the next segment boundary (a multiple of checkpoint.every_frames)."""
+        """Frames to the next segment boundary (a multiple of collector.reseed_every_frames)."""
         total = self.cfg.collector.total_frames
-        every = self.cfg.checkpoint.every_frames or total
+        every = self.cfg.collector.reseed_every_frames or total
         return min(every - self.frames % every, total - self.frames)
+
+    def checkpoint_due(self) -> bool:
+        """Whether the segment that just ended is followed by a periodic checkpoint."""
+        every = self.cfg.checkpoint.every_frames
+        done = self.frames >= self.cfg.collector.total_frames
+        return every > 0 and (self.frames % every == 0 or done)
 
     def run(self) -> dict[str, float]:
         cfg = self.cfg
@@ -269,7 +277,7 @@ class Trainer:
         try:
             while self.frames < cfg.collector.total_frames:
                 stopped = self._run_segment(pbar, metrics)
-                if cfg.checkpoint.every_frames or stopped:
+                if stopped or self.checkpoint_due():
                     self.save_checkpoint()
                 if stopped:
                     break
@@ -287,13 +295,16 @@ class Trainer:
             "updates": self.updates,
             "fps": (self.frames - start_frames) / max(elapsed, 1e-9),
             **metrics,
+            "machine": machine(),  # of the process that ended the run
         }
         if self.frames >= cfg.collector.total_frames:
             rundir.write_summary(self.exp_dir, summary)  # resume=auto skips the run from now on
         print(
             "summary: "
             + ", ".join(
-                f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items()
+                f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                for k, v in summary.items()
+                if k != "machine"
             )
         )
         return summary

@@ -6,6 +6,7 @@
     python recipes/tables.py runs/ --readme README.md  # the report into README's section
     python recipes/tables.py runs/ --readme README.md --plots runs/plots  # with the curves
     python recipes/tables.py runs/campaign --grid campaign_tier1  # which of its runs are left
+    python recipes/tables.py runs/campaign --machines  # the machine and versions of each run
 
 Reads every ``<run>/config.yaml`` and ``<run>/scalars/eval/return_clean.csv`` (CSV
 logger). The ranking: per task, variants by final clean return with their seeds, each gap
@@ -58,6 +59,7 @@ def read_runs(root: Path, until: int | None = None) -> list[dict]:
                     "env": env,
                     "pomdp": pomdp,
                     "noise": float(cfg.env.obs_noise),
+                    "reward_noise": float(cfg.env.reward_noise),
                     "variant": variant_label(cfg),
                     "delta": cfg.adm.delta,
                     "seed": cfg.seed,
@@ -89,7 +91,8 @@ def variant_label(cfg) -> str:
     """``variant`` (``@algo`` behind TD3 or CrossQ), plus ``paper`` for the paper's method
     (``preset=paper``), else the bisimulation form / zeta_grad / k0 / separate encoders /
     replayed blocks where they are not the defaults and ``on-path`` for denoisers the RL loss
-    reads (runs of versions before the field existed had them there)."""
+    reads (runs of versions before the field existed had them there), and the reward noise
+    where it is not the observations' (the headroom runs)."""
     if _is_paper_method(cfg):
         return f"{cfg.variant}[paper]"
     extra = []
@@ -112,6 +115,8 @@ def variant_label(cfg) -> str:
               OmegaConf.select(cfg, "buffer.block_targets", default=8))  # fmt: skip
     if blocks != (16, 8) and cfg.variant != "sac":
         extra.append(f"blocks={blocks[0]}+{blocks[1]}")
+    if float(cfg.env.reward_noise) != float(cfg.env.obs_noise):
+        extra.append(f"reward_noise={float(cfg.env.reward_noise):g}")
     algo = OmegaConf.select(cfg, "algo", default="sac")
     label = cfg.variant if algo == "sac" else f"{cfg.variant}@{algo}"
     return label + (f"[{','.join(extra)}]" if extra else "")
@@ -489,7 +494,11 @@ def grid_runs(experiment: str, log_dir: Path) -> tuple[list[str], list[str]]:
 def report(runs: list[dict], per_run: bool = False) -> str:
     """The report on ``runs`` (markdown), which the command prints or writes into a README:
     the reference tables, the ranking, the return tables, the mechanisms and, where CaDiff
-    ran, noise x delta."""
+    ran, noise x delta; the headroom runs (one input clean) in a table of their own."""
+    from recipes.headroom import headroom_tables, is_headroom
+
+    headroom = headroom_tables(runs)
+    runs = [run for run in runs if not is_headroom(run)]
     parts = []
     references = reference_tables(runs)
     if references:
@@ -510,6 +519,13 @@ def report(runs: list[dict], per_run: bool = False) -> str:
         "## Mechanisms (docs/recipe.md)",
         mechanism_table(runs),
     ]
+    if headroom:
+        parts += [
+            "## Headroom: recurrent SAC with one input clean, against both noisy",
+            "The gap is the most a perfect denoiser of that input could win back at this "
+            f"budget; with p above {SEPARATED_P} the seeds' spread hides it.",
+            headroom,
+        ]
     if per_run:
         parts += ["## Mechanisms per run", mechanism_table(runs, per_run=True)]
     if any(run["variant"].split("[")[0] == "cadiff" for run in runs):
@@ -576,7 +592,15 @@ def main() -> None:
     parser.add_argument(
         "--grid", default=None, help="an experiment (campaign_tier1): which of its runs are left"
     )
+    parser.add_argument(
+        "--machines", action="store_true", help="only the machine each run recorded, per run"
+    )
     args = parser.parse_args()
+    if args.machines:
+        from recipes.machine import machine_table
+
+        print(machine_table(args.log_dir))
+        return
     if args.grid is not None:
         names, unfinished = grid_runs(args.grid, args.log_dir)
         print(f"{args.grid}: {len(names) - len(unfinished)} of {len(names)} runs finished")

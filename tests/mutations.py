@@ -630,6 +630,55 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "  every_frames: 7_000\n  episodes: 5\n",
         ["tests/test_sweep.py::test_a_campaign_composes_tier_1s_schedule_for_every_method"],
     ),
+    "a checkpoint consumes a random stream": (
+        "recipes/sac_cadiff.py",
+        "checkpoint.save(path or self.ckpt_path, self.state(), buffer)",
+        "torch.rand(1)\n        checkpoint.save(path or self.ckpt_path, self.state(), buffer)",
+        ["tests/test_reproduction.py::test_the_checkpoint_period_does_not_change_a_run"],
+    ),
+    "a checkpoint resets a random stream": (
+        "recipes/sac_cadiff.py",
+        "checkpoint.save(path or self.ckpt_path, self.state(), buffer)",
+        "torch.manual_seed(self.frames)\n"
+        "        checkpoint.save(path or self.ckpt_path, self.state(), buffer)",
+        ["tests/test_reproduction.py::test_the_checkpoint_period_does_not_change_a_run"],
+    ),
+    "a checkpoint starts a segment": (
+        "recipes/sac_cadiff.py",
+        "every = self.cfg.collector.reseed_every_frames or total",
+        "every = self.cfg.checkpoint.every_frames or total",
+        ["tests/test_reproduction.py::test_the_checkpoint_period_does_not_change_a_run"],
+    ),
+    "an old config loses its segments": (
+        "recipes/config.py",
+        'saved, "collector.reseed_every_frames", saved.checkpoint.every_frames, merge=True',
+        'saved, "collector.reseed_every_frames", 10_000, merge=True',
+        [
+            "tests/test_reproduction.py::test_a_config_from_before_the_reseed_period_keeps_its_segments"
+        ],
+    ),
+    "a summary forgets the machine": (
+        "recipes/sac_cadiff.py",
+        '"machine": machine(),  # of the process that ended the run',
+        "",
+        ["tests/test_reproduction.py::test_a_summary_records_the_machine_and_tables_list_it"],
+    ),
+    "the headroom runs join the ranking": (
+        "recipes/tables.py",
+        "runs = [run for run in runs if not is_headroom(run)]",
+        "runs = list(runs)",
+        [
+            "tests/test_tables.py::test_headroom_runs_get_their_own_table_and_stay_out_of_the_ranking"
+        ],
+    ),
+    "the headroom runs share the control's label": (
+        "recipes/tables.py",
+        'extra.append(f"reward_noise={float(cfg.env.reward_noise):g}")',
+        "pass",
+        [
+            "tests/test_tables.py::test_headroom_runs_get_their_own_table_and_stay_out_of_the_ranking"
+        ],
+    ),
     "the 150k runs take tier 1's folders": (
         "recipes/conf/experiment/campaign_tier2_150k.yaml",
         "logger:\n  log_dir: runs/campaign_150k\n",

@@ -41,6 +41,7 @@ TINY = [
     "eval.every_frames=200",
     "eval.episodes=1",
     "eval.max_steps=30",
+    "collector.reseed_every_frames=200",
     "checkpoint.every_frames=200",
     "env.norm_frames=100",
     "logger.progress_bar=false",

@@ -32,6 +32,7 @@ def run(tmp_path, frames: int, overrides: list[str]) -> tuple[float, float]:
             f"collector.total_frames={frames}",
             f"eval.every_frames={frames}",
             "checkpoint.every_frames=0",
+            "collector.reseed_every_frames=0",
             "logger.progress_bar=false",
             f"logger.log_dir={tmp_path}",
         ],

@@ -1,7 +1,8 @@
 """The committed campaign (benchmarks/results/campaign): a run's first two evaluations
 reproduce bit-identically from its committed config (slow: reruns the first two evaluations
-of one run of the fastest variant); every config loads into today's schema; the README's
-results section is the tables' output; a 150k run begins as the 50k run of its name."""
+of the fastest variant's seed-0 run on each tier-1 task); every config loads into today's
+schema; the README's results section is the tables' output; a 150k run begins as the 50k
+run of its name."""
 
 from __future__ import annotations
 
@@ -25,9 +26,12 @@ def committed(variant: str) -> list[Path]:
 
 
 @pytest.mark.slow
-def test_a_committed_run_reproduces_its_first_two_evaluations(tmp_path):
-    runs = committed("sac")
-    assert runs, f"no committed sac run under {RESULTS}"
+@pytest.mark.parametrize("task", ["HopperBulletEnv-v0", "Walker2DBulletEnv-v0", "AntBulletEnv-v0"])
+def test_a_committed_run_reproduces_its_first_two_evaluations(tmp_path, task):
+    """Tier 1's sac run of seed 0 on each task, from its config (written before the reseed
+    period was its own setting: it loads with its checkpoint period as its segments)."""
+    runs = [p for p in committed("sac") if p.name == f"sac_{task}_P_n0.5_r0.5_dauto_s0"]
+    assert runs, f"no committed sac run of {task} under {RESULTS}"
     folder = runs[0]
     cfg = load_run_config(folder / "config.yaml")  # options added since take their defaults
     frames = 2 * cfg.eval.every_frames

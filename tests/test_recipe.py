@@ -40,6 +40,9 @@ from recipes.variants import components
         ("adm.sampler=euler", "adm.sampler"),
         ("adm.term_a_weight=-1", "adm.term_a_weight"),
         ("checkpoint.every_frames=150", "checkpoint.every_frames"),
+        ("checkpoint.every_frames=300", "checkpoint.every_frames"),  # off the 200-frame segments
+        ("collector.reseed_every_frames=0", "checkpoint.every_frames"),  # one segment
+        ("collector.reseed_every_frames=150", "collector.reseed_every_frames"),
         ("stop_after_frames=300", "stop_after_frames"),
         ("env.norm_frames=1", "env.norm_frames"),
         ("optim.gamma=1.0", "optim.gamma"),

@@ -70,6 +70,7 @@ def test_the_recipe_runs_1k_frames_on_a_popgym_task(tmp_path: Path):
     _needs_popgym()
     overrides = [f"env.name={POPGYM}", "env.pomdp=null", "env.obs_noise=0.1"]
     frames = ["collector.total_frames=1000", "eval.every_frames=500", "checkpoint.every_frames=500"]
+    frames.append("collector.reseed_every_frames=500")
     summary = main(tiny(tmp_path, "sac_encoder", *overrides, *frames))  # the recurrent control
     assert summary["frames"] == 1000
     assert math.isfinite(summary["eval/return_clean"])

@@ -289,3 +289,29 @@ def test_grid_runs_names_each_run_of_the_sweep_and_the_unfinished_ones(tmp_path)
     ]  # the sweep's order: method outermost, then task, then seed
     assert names[-1] == "cadiff_zbisim_AntBulletEnv-v0_P_n0.5_r0.5_d2_s2"  # method=paper
     assert unfinished == [name for name in names if name != done]
+
+
+def test_headroom_runs_get_their_own_table_and_stay_out_of_the_ranking(tmp_path):
+    """sac_encoder with one input clean: labelled by its reward noise, compared with the
+    control (both noisy) at equal frames, and left out of the variants' ranking."""
+    from recipes.tables import report
+
+    for seed, (noisy, clean_obs, clean_reward) in enumerate(
+        [(-900, -300, -880), (-800, -250, -760)]
+    ):
+        _fake_run(tmp_path, "sac_encoder", seed, 2, [-1000.0, noisy])
+        _fake_run(tmp_path, "sac_encoder", seed, 2, [-900.0, clean_obs], ["env.obs_noise=0"])
+        _fake_run(tmp_path, "sac_encoder", seed, 2, [-950.0, clean_reward], ["env.reward_noise=0"])
+    runs = read_runs(tmp_path)
+    labels = {(r["noise"], r["reward_noise"]): r["variant"] for r in runs}
+    assert labels[(0.0, 0.1)] == "sac_encoder[reward_noise=0.1]"
+    assert labels[(0.1, 0.0)] == "sac_encoder[reward_noise=0]"
+    text = report(runs)
+    headroom = text.split("## Headroom")[1]
+    assert "| both noisy (0.1) | 0, 1 | -850.0 ± 70.7 (n=2) |" in headroom
+    # clean observations: finals -300, -250 against -900, -800: +575.0, p = 1/6 (2 vs 2 seeds)
+    assert "| clean observations (rewards 0.1) | 0, 1 | -275.0 ± 35.4 (n=2) |" in headroom
+    assert "| 575.0 | 0.17 | within the seeds' spread |" in headroom
+    assert "| clean rewards (observations 0.1) | 0, 1 | -820.0 ± 84.9 (n=2) |" in headroom
+    ranking = text.split("## Which variant leads")[1].split("## Final clean return")[0]
+    assert "reward_noise" not in ranking and "sac_encoder" in ranking

@@ -26,6 +26,7 @@ collector:
   total_frames: 50_000
   init_random_frames: 5_000
   frames_per_batch: 250
+  reseed_every_frames: 5_000  # a fresh env every 5k frames: its runs' segments
 eval:
   every_frames: 5_000
   episodes: 5

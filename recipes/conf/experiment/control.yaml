@@ -19,6 +19,7 @@ hydra:
 collector:
   total_frames: 15_000
   init_random_frames: 5_000
+  reseed_every_frames: 3_000  # its runs' segments (checkpoints fall on their boundaries)
 checkpoint:
   every_frames: 3_000  # a killed run continues from here (resume=auto)
 resume: auto
