@@ -12,18 +12,14 @@ batch 64. Times: median ms of ``repeats`` calls (``kit.time_ms``).
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 from collections.abc import Callable
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import torch
-from kit import count_flops, header_line, losses_backward, recipe_trainer, time_ms
 from tensordict import TensorDict
 from torch import nn
 
+from benchmarks.kit import count_flops, header_line, losses_backward, recipe_trainer, time_ms
 from cadiff_torchrl.diffusion.schedule import NoiseSchedule
 from cadiff_torchrl.modules.denoiser import AsyncDiffusionDenoiser
 from cadiff_torchrl.modules.score_networks import ResidualMLPScoreNet, UNet1DScoreNet

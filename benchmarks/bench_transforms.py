@@ -13,16 +13,12 @@ Usage: python benchmarks/bench_transforms.py [--steps 5000] [--repeats 3] [--num
 from __future__ import annotations
 
 import argparse
-import sys
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import pybullet_envs_gymnasium  # noqa: F401
 import torch
-from kit import header_line, interleaved
 from torchrl.envs import Compose, GymEnv, ParallelEnv, TransformedEnv
 
+from benchmarks.kit import header_line, interleaved
 from cadiff_torchrl import (
     CleanCopy,
     GaussianNoise,

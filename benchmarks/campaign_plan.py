@@ -15,15 +15,11 @@ as many processes busy as the campaign keeps: the rates are what the campaign ge
 from __future__ import annotations
 
 import argparse
-import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import kit
 import torch
 from throughput import config_fps
 
+from benchmarks import kit
 from recipes.config import compose, grid
 
 

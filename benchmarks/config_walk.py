@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import argparse
 import ast
+import os
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -36,6 +38,13 @@ def _imports(root: Path, rel: str) -> set[str]:
             if (root / candidate).is_file():
                 out.add(candidate)
     return out
+
+
+def _imports_from(root: Path) -> bool:
+    """Whether this process imports ``recipes`` from ``root``."""
+    import recipes
+
+    return Path(recipes.__file__).resolve().parent == root / "recipes"
 
 
 def walk(root: Path, variant: str) -> list[tuple[str, str, str]]:
@@ -81,7 +90,10 @@ def main() -> None:
     parser.add_argument("--variant", default="cadiff")
     args = parser.parse_args()
     root = args.code.resolve()
-    sys.path.insert(0, str(root))
+    if not _imports_from(root):  # another tree: rerun there, its packages first on the path
+        env = {**os.environ, "PYTHONPATH": str(root)}
+        argv = [sys.executable, __file__, "--code", str(root), "--variant", args.variant]
+        raise SystemExit(subprocess.run(argv, env=env, cwd=root).returncode)
     steps = walk(root, args.variant)
     stays: list[tuple[str, list[str]]] = []
     climbs = 0

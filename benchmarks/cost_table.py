@@ -28,19 +28,15 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import kit
 import torch
-from kit import ModuleFlops, losses_backward, median_ms
 from tensordict import TensorDict
 from torch.profiler import profile
 
+from benchmarks import kit
+from benchmarks.kit import ModuleFlops, losses_backward, median_ms
 from cadiff_torchrl import RecurrentGRUEncoder, keys
 from recipes.builders import sample
 from recipes.sac_cadiff import Trainer

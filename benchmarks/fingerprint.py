@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import os
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -85,7 +87,15 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=1600)
     parser.add_argument("--cases", default=None, help="comma-separated variant[@algo][/override]")
     args = parser.parse_args()
-    sys.path.insert(0, str(args.code.resolve()))
+    code = args.code.resolve()
+    import recipes
+
+    if Path(recipes.__file__).resolve().parent != code / "recipes":
+        # another tree: rerun this script there, its packages first on the path
+        argv = [sys.executable, __file__, "--code", str(code), "--frames", str(args.frames)]
+        argv += ["--cases", args.cases] if args.cases else []
+        env = {**os.environ, "PYTHONPATH": str(code)}
+        raise SystemExit(subprocess.run(argv, env=env, cwd=code).returncode)
     for case in args.cases.split(",") if args.cases else cases():
         variant, algo, overrides = parse_case(case)
         digest, final = fingerprint(variant, algo, args.frames, overrides)

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import platform
 import statistics
-import sys
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
@@ -238,8 +237,6 @@ def recipe_trainer(
 
     ``recipe_trainer("sac", ...)`` is the SAC every benchmark compares with.
     """
-    if str(ROOT) not in sys.path:
-        sys.path.insert(0, str(ROOT))
     from recipes.builders import build_env
     from recipes.config import methods
     from recipes.sac_cadiff import Trainer, make_config

@@ -13,18 +13,13 @@ Prints frames/s per variant and the ratio to the first variant.
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import kit
 import torch
 from omegaconf import OmegaConf
 
+from benchmarks import kit
 from recipes.sac_cadiff import Trainer, make_config
 
 

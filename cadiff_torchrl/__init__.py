@@ -9,6 +9,9 @@ from __future__ import annotations
 
 from cadiff_torchrl import keys
 
+# --- an agent's description (AgentSpec, in .spec) -> its front-end and losses, built ---
+from cadiff_torchrl.build import build_cadiff, build_encoder
+
 # --- diffusion maths: the noise schedule (samplers: cadiff_torchrl.diffusion.samplers) ---
 from cadiff_torchrl.diffusion.schedule import NoiseSchedule
 
@@ -47,10 +50,12 @@ from cadiff_torchrl.objectives.diffusion_bisimulation import (
     conditional_samples,
 )
 from cadiff_torchrl.replay import BlockSampler
+from cadiff_torchrl.spec import AgentSpec, DenoiserSpec, gradient_table
 
 __all__ = [
     "POMDP_PRESETS",
     "ADMLoss",
+    "AgentSpec",
     "AsyncDiffusionDenoiser",
     "BisimulationLoss",
     "BlockSampler",
@@ -59,6 +64,7 @@ __all__ = [
     "CarryForward",
     "CleanCopy",
     "DBCBisimulationLoss",
+    "DenoiserSpec",
     "DiffusionBisimulation",
     "Encoder",
     "GaussianNoise",
@@ -77,8 +83,11 @@ __all__ = [
     "UniformNoise",
     "WindowGRUEncoder",
     "backward",
+    "build_cadiff",
+    "build_encoder",
     "conditional_samples",
     "encoder_transforms",
+    "gradient_table",
     "history_from_trajectory",
     "keys",
     "make_encoder",

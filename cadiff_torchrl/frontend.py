@@ -46,12 +46,9 @@ from cadiff_torchrl.modules.denoiser import AsyncDiffusionDenoiser
 from cadiff_torchrl.modules.encoder import Encoder
 from cadiff_torchrl.modules.latent_noise import LatentNoiseEstimator
 from cadiff_torchrl.objectives.adm import ADMLoss
+from cadiff_torchrl.spec import ZETA_GRAD
 
-__all__ = ["ZETA_GRAD", "CaDiffFrontEnd", "state_key"]
-
-#: Which losses train the encoder: all its table rows, the critic only, or the bisimulation
-#: only (the paper's Alg. 1).
-ZETA_GRAD = ("both", "critic", "bisim")
+__all__ = ["CaDiffFrontEnd", "state_key"]
 
 
 def state_key(*, encoder: bool, theta: bool) -> str:

@@ -23,6 +23,7 @@ from torchrl.record.loggers import Logger, get_logger
 
 from cadiff_torchrl import keys, make_env
 from cadiff_torchrl.envs.seeding import derive_seed
+from cadiff_torchrl.envs.suites import default_mask
 from cadiff_torchrl.replay import BlockSampler
 from recipes.config import BufferConfig
 from recipes.variants import Components
@@ -128,6 +129,7 @@ def default_exp_name(cfg) -> str:
     control's options are in the name so that sweeps over them don't collide.
     """
     env, buf = cfg.env, cfg.buffer
+    pomdp = default_mask(env.name) if env.pomdp == "auto" else env.pomdp  # as validate fills it
     blocks = (buf.burn_in, buf.block_targets)
     tags = "".join(
         [
@@ -139,7 +141,7 @@ def default_exp_name(cfg) -> str:
         ]
     )
     return (
-        f"{cfg.variant}{tags}_{env.name}_{env.pomdp}_n{env.obs_noise}_r{env.reward_noise}"
+        f"{cfg.variant}{tags}_{env.name}_{pomdp}_n{env.obs_noise}_r{env.reward_noise}"
         f"_d{cfg.adm.delta}_s{cfg.seed}"
     )
 

@@ -83,9 +83,14 @@ def _in_range(check, name: str, value, *, unless: str | None = None, **bounds) -
 
 
 def validate(cfg: Any) -> None:
-    """Fails before training starts, naming the offending field."""
+    """Fails before training starts, naming the offending field; first fills
+    ``env.pomdp=auto`` with the task's own mask (``default_mask``), so that the run's folder
+    and its saved config name the mask it ran with."""
     from cadiff_torchrl import POMDP_PRESETS
-    from cadiff_torchrl.envs.suites import resolve_task
+    from cadiff_torchrl.envs.suites import default_mask, resolve_task
+
+    if cfg.env.pomdp == "auto":
+        cfg.env.pomdp = default_mask(cfg.env.name)
     from cadiff_torchrl.objectives.bisimulation import check_bisimulation_weights
     from recipes.variants import components_of
 

@@ -37,7 +37,9 @@ Variant = Literal[
 @dataclass
 class EnvConfig:
     name: str = "HopperBulletEnv-v0"  # Gymnasium id (PyBullet ids included)
-    pomdp: Literal["P", "V"] | None = "P"  # None (full obs), "P" (positions), "V" (velocities)
+    # None (full obs), "P" (positions), "V" (velocities); "auto": the task's own (a
+    # pomdp-baselines id's mask, none for POPGym's, else "P"), filled in before a run starts
+    pomdp: Literal["P", "V", "auto"] | None = "auto"
     obs_noise: float = 0.5  # std of the Gaussian observation noise (raw units)
     reward_noise: float = 0.5  # std of the Gaussian reward noise (raw units)
     # noise the env brings itself (raw units, not added by the library), declared so that

@@ -9,6 +9,8 @@ from __future__ import annotations
 import statistics
 from collections import defaultdict
 
+from recipes.ranking import SEPARATED_P, _mean_std, permutation_p
+
 #: The agent whose inputs the headroom runs clean: the denoisers sit in front of it.
 CONTROL = "sac_encoder"
 
@@ -37,8 +39,6 @@ def headroom_tables(runs: list[dict]) -> str:
     """Per (task, noise level) with headroom runs: the control with both inputs noisy, then
     each headroom condition with its gap above the control and the gap's p; a sentence per
     task saying which gaps the seeds' spread hides."""
-    from recipes.tables import SEPARATED_P, _mean_std, permutation_p
-
     groups: dict = defaultdict(lambda: defaultdict(list))
     for run in runs:
         if run["variant"].split("[")[0] != CONTROL:

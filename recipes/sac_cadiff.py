@@ -16,15 +16,11 @@ from __future__ import annotations
 import functools
 import math
 import subprocess
-import sys
 import time
 import warnings
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
-
-if __package__ in (None, ""):  # run as a script: make `recipes` importable
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import hydra
 import torch

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from cadiff_torchrl.spec import AgentSpec, DenoiserSpec
 from recipes.algos import algo_setting
 from recipes.variants import Components, components_of, gradient_table
 
@@ -159,3 +160,75 @@ def nothing_to_denoise(settings: dict[str, Any]) -> list[str]:
             "with its own reward noise, declare its std with env.own_reward_noise"
         )
     return messages
+
+
+def agent_spec(cfg, parts: Components | None = None) -> AgentSpec:
+    """The library's description of the front-end of ``cfg``: what
+    :func:`~cadiff_torchrl.build.build_cadiff` builds (the variant's parts, each denoiser's
+    delta rule and place on the path, the bisimulation, what trains zeta)."""
+    parts = components_of(cfg) if parts is None else parts
+    settings = resolve(cfg, parts)
+    adm, bisim = cfg.adm, cfg.bisim
+
+    def denoiser(delta, on_path: bool, **extra) -> DenoiserSpec:
+        return DenoiserSpec(
+            delta=delta,
+            on_path=on_path,
+            network=adm.network,
+            hidden=int(adm.hidden),
+            num_steps=int(adm.num_steps),
+            sampler=adm.sampler,
+            sampling_steps=int(adm.sampling_steps),
+            guidance_weight=float(adm.guidance_weight),
+            k0=adm.k0,
+            low_step_fraction=float(adm.low_step_fraction),
+            term_a_weight=float(adm.term_a_weight),
+            **extra,
+        )
+
+    theta = None
+    if parts.theta is not None:
+        delta = settings["theta.delta"]
+        theta = denoiser(
+            {ESTIMATED: "estimated", FROM_NOISE: "auto"}.get(delta, delta),
+            settings["theta.on_path"],
+            denoises=parts.denoise_state,
+            asynchronous=parts.asynchronous,
+            whiten=settings["theta.whiten"],
+        )
+    phi = None
+    if parts.phi:
+        delta = settings["phi.delta"]
+        phi = denoiser("auto" if delta == FROM_NOISE else delta, settings["phi.on_path"])
+    net, buf = cfg.network, cfg.buffer
+    return AgentSpec(
+        encoder=parts.encoder,
+        latent_dim=int(net.latent_dim),
+        encoder_hidden=int(net.encoder_hidden),
+        history=int(net.history),
+        burn_in=int(buf.burn_in),
+        block_targets=int(buf.block_targets),
+        separate_actor_encoder=bool(net.separate_encoders),
+        theta_space={"latent": "latent", "raw": "observation", None: None}[parts.theta],
+        theta=theta,
+        phi=phi,
+        bisim=parts.bisim,  # type: ignore[arg-type]
+        # "auto": 1, or latent_dim for the pairwise form (RMS-unit squared error times d)
+        bisim_weight=float(
+            (net.latent_dim if parts.bisim == "pairwise" else 1.0)
+            if bisim.weight == "auto"
+            else bisim.weight
+        ),
+        bisim_state_weight=float(bisim.state_weight),
+        bisim_reward_weight=float(bisim.reward_weight),
+        bisim_c_r=float(bisim.c_r),
+        bisim_c_s=float(bisim.c_s),
+        bisim_num_samples=int(bisim.num_samples),
+        bisim_generation_steps=int(bisim.generation_steps),
+        bisim_target_tau=float(bisim.target_tau),
+        gamma=float(cfg.optim.gamma),
+        zeta_grad=cfg.zeta_grad,
+        noise_every=int(adm.noise_every),
+        noise_momentum=float(adm.noise_momentum),
+        whiten_reg=float(adm.whiten_reg),
+    )

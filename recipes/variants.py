@@ -1,7 +1,8 @@
 """What each ``variant=`` switches on (docs/method.md §4) and which parameters each loss trains.
 
 The one place a variant is given meaning: builders, the agent and the gradient-flow test
-read :func:`components` and :func:`gradient_table`.
+read :func:`components`; which parameters each loss trains is the library's gradient table
+(``cadiff_torchrl.spec``), re-exported here for the recipe's readers.
 """
 
 from __future__ import annotations
@@ -9,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from cadiff_torchrl.frontend import ZETA_GRAD
+from cadiff_torchrl.spec import GRADIENT_TABLE, gradient_table
 
 
 @dataclass(frozen=True)
@@ -107,31 +108,5 @@ def components(variant: str, form: str, encoder: str = "recurrent") -> Component
     )
 
 
-#: The gradient table (docs/method.md §4) for ``zeta_grad=both``: loss -> the groups it reaches.
-GRADIENT_TABLE: dict[str, frozenset[str]] = {
-    "loss_qvalue": frozenset({"qvalue", "encoder"}),
-    "loss_actor": frozenset({"actor", "actor_encoder"}),  # its own encoder, when separate
-    "loss_alpha": frozenset({"alpha"}),
-    "loss_adm_state": frozenset({"theta"}),
-    "loss_adm_reward": frozenset({"phi"}),
-    "loss_bisim_state": frozenset({"encoder"}),
-    "loss_bisim_reward": frozenset({"encoder"}),
-    "loss_bisim_pairwise": frozenset({"encoder"}),
-    # DBC (Zhang et al. 2021): the metric and the model losses shape the encoder too.
-    "loss_bisim": frozenset({"encoder"}),
-    "loss_transition": frozenset({"encoder", "dbc_transition"}),
-    "loss_reward": frozenset({"encoder", "dbc_transition", "dbc_reward"}),
-}
-
-
-def gradient_table(zeta_grad: str = "both") -> dict[str, frozenset[str]]:
-    """The table for ``zeta_grad``: ``critic`` keeps the encoder out of every non-critic loss,
-    ``bisim`` keeps it out of the critic (the paper's Alg. 1: zeta trained by L_BS + L_BR)."""
-    if zeta_grad not in ZETA_GRAD:
-        raise ValueError(f"zeta_grad must be one of {ZETA_GRAD}, got {zeta_grad!r}")
-    table = dict(GRADIENT_TABLE)
-    for name, groups in table.items():
-        critic = name == "loss_qvalue"
-        if (zeta_grad == "critic" and not critic) or (zeta_grad == "bisim" and critic):
-            table[name] = groups - {"encoder"}
-    return table
+__all__ = ["GRADIENT_TABLE", "VARIANT_SPECS", "Components", "components", "components_of",
+           "gradient_table"]  # fmt: skip

@@ -1,14 +1,11 @@
-"""Shared test setup: seeded global RNG, and the repository root importable (for ``recipes``)."""
+"""Shared test setup: a seeded global RNG. The packages (``cadiff_torchrl``, ``recipes``,
+``benchmarks``) are the installed ones; ``python -m pytest`` from a checkout's root imports
+that checkout's (the mutations' copies rely on it)."""
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import pytest
 import torch
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 @pytest.fixture(autouse=True)

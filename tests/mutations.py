@@ -179,7 +179,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         ["tests/test_suites.py -k popgym"],
     ),
     "the tables merge the control's options into one row": (
-        "recipes/tables.py",
+        "recipes/runs.py",
         '        extra.append("separate")',
         "        pass",
         ["tests/test_tables.py"],
@@ -487,7 +487,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         ["tests/test_sweep.py"],
     ),
     "the reference tables compare at each run's own last frame": (
-        "recipes/tables.py",
+        "recipes/ranking.py",
         'curve = [v for step, v in run["curve"] if step <= frames]',
         'curve = [v for step, v in run["curve"]]',
         ["tests/test_tables.py"],
@@ -511,13 +511,13 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         ["tests/test_cost_table.py::test_recipe_trainer_builds_any_method_and_names_a_wrong_one"],
     ),
     "permutation p drops the observed split": (
-        "recipes/tables.py",
+        "recipes/ranking.py",
         "at_least += statistics.mean(first) - statistics.mean(rest) >= observed - 1e-9",
         "at_least += statistics.mean(first) - statistics.mean(rest) > observed + 1e-9",
         ["tests/test_tables.py"],
     ),
     "ranking never separates": (
-        "recipes/tables.py",
+        "recipes/ranking.py",
         "separated = p <= SEPARATED_P",
         "separated = p < SEPARATED_P",
         ["tests/test_tables.py"],
@@ -547,7 +547,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         ["tests/test_settings.py::test_make_config_names_a_wrong_preset_or_method"],
     ),
     "the ranking's sentence swaps within and below the spread": (
-        "recipes/tables.py",
+        "recipes/ranking.py",
         "(below if separated else within).append",
         "(within if separated else below).append",
         ["tests/test_tables.py"],
@@ -587,7 +587,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         ],
     ),
     "a started run counts as finished": (
-        "recipes/tables.py",
+        "recipes/runs.py",
         'if not (log_dir / name / "summary.json").is_file()',
         "if not (log_dir / name).is_dir()",
         [
@@ -595,7 +595,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         ],
     ),
     "the delta table mixes the paper's method into our columns": (
-        "recipes/tables.py",
+        "recipes/ranking.py",
         'column = str(run["delta"]) if variant == "cadiff" else f"{run[\'delta\']} ({variant})"',
         'column = str(run["delta"])',
         ["tests/test_tables.py::test_tables_average_final_returns_over_seeds"],
@@ -672,12 +672,36 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         ],
     ),
     "the headroom runs share the control's label": (
-        "recipes/tables.py",
+        "recipes/runs.py",
         'extra.append(f"reward_noise={float(cfg.env.reward_noise):g}")',
         "pass",
         [
             "tests/test_tables.py::test_headroom_runs_get_their_own_table_and_stay_out_of_the_ranking"
         ],
+    ),
+    "the gradient table forgets that the critic trains zeta": (
+        "cadiff_torchrl/spec.py",
+        '"loss_qvalue": frozenset({"qvalue", "encoder"}),',
+        '"loss_qvalue": frozenset({"qvalue"}),',
+        ["tests/test_gradient_table.py::test_each_loss_reaches_exactly_its_table_parameters"],
+    ),
+    "the spec puts theta on the path whatever it says": (
+        "cadiff_torchrl/spec.py",
+        "return self.theta is not None and self.theta.denoises and self.theta.on_path",
+        "return self.theta is not None and self.theta.denoises",
+        ["tests/test_spec.py::test_each_variant_s_rl_loss_reads_the_state_it_should"],
+    ),
+    "the builder ignores the actor's own encoder": (
+        "cadiff_torchrl/build.py",
+        "    if spec.separate_actor_encoder:\n",
+        "    if False:\n",
+        ["tests/test_gradient_table.py -k separate"],
+    ),
+    "the default spec is not the recipe's default": (
+        "cadiff_torchrl/spec.py",
+        "    noise_momentum: float = 0.05\n",
+        "    noise_momentum: float = 0.1\n",
+        ["tests/test_spec.py::test_the_default_spec_is_the_recipes_default_cadiff"],
     ),
     "the 150k runs take tier 1's folders": (
         "recipes/conf/experiment/campaign_tier2_150k.yaml",
@@ -710,7 +734,7 @@ def run(name: str, path: str, old: str, new: str, tests: list[str]) -> bool:
         # a selector may carry its own pytest options ("tests/x.py -k name")
         selectors = [arg for selector in tests for arg in selector.split()]
         cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-m", "not slow", *selectors]
-        # the copy's packages come first (the tests' conftest puts the copy on sys.path)
+        # the copy's packages come first (python -m puts the copy, its cwd, first on sys.path)
         result = subprocess.run(cmd, cwd=copy, capture_output=True, text=True)
     if result.returncode == 5:  # the selectors name slow tests only: no default test guards it
         return False

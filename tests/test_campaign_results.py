@@ -1,11 +1,13 @@
 """The committed campaign (benchmarks/results/campaign): a run's first two evaluations
 reproduce bit-identically from its committed config (slow: reruns the first two evaluations
 of the fastest variant's seed-0 run on each tier-1 task); every config loads into today's
-schema; the README's results section is the tables' output; a 150k run begins as the 50k
+schema; docs/results.md's results section is the tables' output, and the README's headline
+numbers are its; a 150k run begins as the 50k
 run of its name."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -18,7 +20,10 @@ from recipes.sac_cadiff import main
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "campaign"
 PLOTS = "benchmarks/results/campaign/plots"
-WRITE = f"python recipes/tables.py benchmarks/results/campaign --readme README.md --plots {PLOTS}"
+RESULTS_DOC = "docs/results.md"
+WRITE = (
+    f"python recipes/tables.py benchmarks/results/campaign --readme {RESULTS_DOC} --plots {PLOTS}"
+)
 
 
 def committed(variant: str) -> list[Path]:
@@ -79,29 +84,57 @@ def test_a_committed_config_loads_into_todays_schema(tmp_path):
         load_run_config(tmp_path / "unknown.yaml")
 
 
-def test_the_readme_results_section_is_the_tables_output_once_tier_1_is_complete():
-    """When every run of tier 1's grid has its summary committed, the README has its results
-    section, and that section is ``tables.py --readme README.md --plots <PLOTS>`` on the
-    committed runs, to the character, with every learning curve it links committed. Before,
-    a section there must match the committed runs all the same."""
-    readme = (ROOT / "README.md").read_text()
+def test_the_results_section_is_the_tables_output_once_tier_1_is_complete():
+    """When every run of tier 1's grid has its summary committed, docs/results.md has its
+    results section, and that section is ``tables.py --readme docs/results.md --plots
+    <PLOTS>`` on the committed runs, to the character, with every learning curve it links
+    committed (linked relative to docs/). Before, a section there must match the committed
+    runs all the same."""
+    doc = (ROOT / RESULTS_DOC).read_text()
     names, missing = tables.grid_runs("campaign_tier1", RESULTS)
     assert len(missing) < len(names), "no committed run has a tier-1 name: has naming changed?"
-    if tables.README_START not in readme:
+    if tables.README_START not in doc:
         assert missing, (
             f"tier 1 is complete: put a line {tables.README_START!r} and a line "
-            f"{tables.README_END!r} where the README's results go, then run {WRITE}"
+            f"{tables.README_END!r} where {RESULTS_DOC}'s results go, then run {WRITE}"
         )
         return
     runs = tables.read_runs(RESULTS)
     plots = tables.plot_paths(runs, RESULTS / "plots")
     missing_plots = [str(p.relative_to(ROOT)) for p in plots if not p.is_file()]
     assert not missing_plots, f"learning curves not committed: {missing_plots}"
-    images = [p.relative_to(ROOT).as_posix() for p in plots]
+    folder = (ROOT / RESULTS_DOC).parent
+    images = [Path(os.path.relpath(p, folder)).as_posix() for p in plots]
     body = tables.readme_section(tables.report(runs), images)
-    assert readme == tables.with_readme_section(readme, body), (
-        f"the README's results section is not the committed runs' tables: rerun {WRITE}"
+    assert doc == tables.with_readme_section(doc, body), (
+        f"{RESULTS_DOC}'s results section is not the committed runs' tables: rerun {WRITE}"
     )
+
+
+def test_the_readmes_headline_numbers_are_the_results_tables():
+    """Every ``mean ± std`` of the README's headline table is in docs/results.md's generated
+    tables (its row's task, its column's variant)."""
+    readme = (ROOT / "README.md").read_text()
+    doc = (ROOT / RESULTS_DOC).read_text()
+    generated = doc.split(tables.README_START)[1].split(tables.README_END)[0]
+    final = generated.split("### Final clean return per variant")[1].split("###")[0]
+    table = {}
+    for line in final.splitlines():
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if line.startswith("| task"):
+            header = cells
+        elif line.startswith("| ") and "noise=" in line:
+            table[cells[0]] = dict(zip(header, cells, strict=True))
+    headline = readme.split("<!-- headline: start -->")[1].split("<!-- headline: end -->")[0]
+    rows = [line for line in headline.splitlines() if line.startswith("| ") and "Bullet" in line]
+    assert len(rows) >= 3
+    for line in rows:
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        task = cells[0].strip("`")
+        for variant, cell in zip(
+            ["sac", "sac_encoder", "cadiff", "cadiff[paper]"], cells[1:5], strict=True
+        ):
+            assert table[f"{task} noise=0.5"][variant].startswith(cell), (task, variant, cell)
 
 
 def prefix_mismatches(longer: Path, shorter: Path) -> list[str]:

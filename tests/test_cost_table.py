@@ -9,9 +9,7 @@ from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-
-import cost_table
+from benchmarks import cost_table
 
 
 def _qvalue_flops(in_dim: int, hidden: int, rows: int) -> int:
@@ -65,9 +63,10 @@ def test_module_flops_match_hand_counts(result):
 def test_module_flops_count_forward_and_backward_per_named_module():
     """One linear layer named, one not: forward 2*rows*in*out per layer; backward adds the
     input and weight gradients (2x forward) of each layer that needs them."""
-    import kit
     import torch
     from torch import nn
+
+    from benchmarks import kit
 
     net = nn.Sequential(nn.Linear(4, 8), nn.ReLU(), nn.Linear(8, 2))
     x = torch.ones(3, 4)  # no input grad: the first layer's backward is its weight grad only
@@ -82,9 +81,8 @@ def test_module_flops_count_forward_and_backward_per_named_module():
 def test_recipe_trainer_builds_any_method_and_names_a_wrong_one(tmp_path):
     """``paper`` (a ``+method=`` name, not a variant) gets the paper's method fields; an
     unknown name is refused naming the parameter."""
-    import kit
-
-    from recipes.tables import _is_paper_method
+    from benchmarks import kit
+    from recipes.runs import _is_paper_method
 
     with pytest.raises(ValueError, match=r"variant: expected one of .*'paper'.*got 'bogus'"):
         kit.recipe_trainer("bogus", log_dir=str(tmp_path))

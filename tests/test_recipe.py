@@ -277,7 +277,7 @@ def test_zeta_grad_settings_train_end_to_end(tmp_path, extra):
 def test_pairwise_form_alone_keeps_the_encoder_spread(tmp_path):
     """zeta_grad=bisim, bisim.form=pairwise: the metric alone trains zeta and it does not
     collapse (docs/method.md §4: a constant zeta would make the paper's terms trivially zero)."""
-    from recipes.tables import _read_scalar
+    from recipes.runs import _read_scalar
 
     extra = ["zeta_grad=bisim", "bisim.form=pairwise", "collector.total_frames=1600"]
     summary = main(tiny(tmp_path, "cadiff", *extra, "checkpoint.every_frames=400"))
@@ -310,7 +310,7 @@ def test_cadiff_itself_learns_pendulum_p_well_above_random(tmp_path):
     """Our CaDiff on ``preset=pendulum`` (15k frames, seed 0): the committed default run
     (benchmarks/results/paper_and_ours/default, seed 0) reads -580, -466, -313 at 9k, 12k, 15k
     frames; a random policy about -1,200."""
-    from recipes.tables import _read_scalar
+    from recipes.runs import _read_scalar
 
     overrides = [f"logger.log_dir={tmp_path}", "logger.progress_bar=false"]
     main(make_config("pendulum", ["variant=cadiff", *overrides]))
@@ -326,14 +326,14 @@ def test_config_literals_name_every_variant_and_validate_choices(tmp_path):
     keys, and a value outside a Literal is refused naming the field."""
     from typing import get_args
 
-    from cadiff_torchrl.frontend import ZETA_GRAD
+    from cadiff_torchrl.spec import ZETA_GRAD
     from recipes.algos import ALGOS
     from recipes.config import Variant, choices
 
     assert set(get_args(Variant)) == set(VARIANTS)
     assert choices()["algo"] == ALGOS == ("sac", "td3", "crossq")
     assert choices()["zeta_grad"] == ZETA_GRAD
-    assert choices()["env.pomdp"] == ("P", "V", None)
+    assert choices()["env.pomdp"] == ("P", "V", "auto", None)
     with pytest.raises(ConfigError, match=r"algo: expected one of \('sac', 'td3', 'crossq'\)"):
         main(tiny(tmp_path, "cadiff", "algo=ppo"))
 

@@ -74,3 +74,22 @@ def test_the_recipe_runs_1k_frames_on_a_popgym_task(tmp_path: Path):
     summary = main(tiny(tmp_path, "sac_encoder", *overrides, *frames))  # the recurrent control
     assert summary["frames"] == 1000
     assert math.isfinite(summary["eval/return_clean"])
+
+
+def test_the_default_config_runs_a_task_with_its_own_mask(tmp_path: Path):
+    """``env.pomdp=auto`` (the default): a pomdp-baselines id's own mask, none for POPGym's
+    ids, "P" for any other; an id with another mask asked for is still refused by name."""
+    from recipes.builders import default_exp_name
+    from recipes.checks import ConfigError, validate
+    from recipes.sac_cadiff import make_config
+
+    expected = {"WalkerBLT-V-v0": "V", "HopperBLT-P-v0": "P", POPGYM: None, "AntBulletEnv-v0": "P"}
+    for name, mask in expected.items():
+        cfg = make_config("default", [f"env.name={name}"])
+        assert cfg.env.pomdp == "auto"
+        folder = default_exp_name(cfg)
+        validate(cfg)
+        assert cfg.env.pomdp == mask, name
+        assert folder == default_exp_name(cfg)  # the folder names the mask it runs with
+    with pytest.raises(ConfigError, match=r"env\.pomdp"):
+        validate(make_config("default", ["env.name=WalkerBLT-V-v0", "env.pomdp=P"]))

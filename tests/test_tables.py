@@ -82,7 +82,7 @@ def _fake_task_run(root, variant, seed, env, returns, every=5000):
 
 
 def test_reference_tables_compare_at_equal_frames_beside_the_published_lines(tmp_path):
-    from recipes.tables import normalised, reference_tables
+    from recipes.ranking import normalised, reference_tables
 
     hopper = "HopperBulletEnv-v0"
     _fake_task_run(tmp_path, "sac", 0, hopper, [20.0, 40.0, 60.0])

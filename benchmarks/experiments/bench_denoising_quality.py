@@ -17,17 +17,13 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 import time
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch
-from kit import count_flops
 from tensordict import TensorDict
 from torch import Tensor, nn
 
+from benchmarks.kit import count_flops
 from cadiff_torchrl.diffusion.schedule import NoiseSchedule
 from cadiff_torchrl.modules.denoiser import AsyncDiffusionDenoiser
 from cadiff_torchrl.modules.score_networks import ResidualMLPScoreNet, UNet1DScoreNet

@@ -17,15 +17,10 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import time
 from collections.abc import Callable
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import torch
-from kit import interleaved, time_ms
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
@@ -34,6 +29,7 @@ from torchrl.envs import CatTensors, GymEnv, InitTracker
 from torchrl.envs.transforms import LastAction
 from torchrl.modules import GRUModule, set_recurrent_mode
 
+from benchmarks.kit import interleaved, time_ms
 from cadiff_torchrl import BlockSampler, keys, make_env
 from cadiff_torchrl.envs.history import encoder_transforms, history_from_trajectory
 from cadiff_torchrl.modules.encoder import WindowEncoder, make_encoder

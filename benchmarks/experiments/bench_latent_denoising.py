@@ -17,16 +17,13 @@ copies give the true latent ``zeta(clean window)``, and prints:
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
-
-if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import torch
 from tensordict import TensorDict
 from torch import nn
 
+from benchmarks.experiments.latent_data import held_out, load, report_noise, report_oracles
 from cadiff_torchrl import (
     ADMLoss,
     AsyncDiffusionDenoiser,
@@ -38,9 +35,6 @@ from cadiff_torchrl import (
 )
 from cadiff_torchrl.modules.latent_noise import latent_noise_response
 from recipes.sac_cadiff import Trainer
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from latent_data import held_out, load, report_noise, report_oracles
 
 #: variant -> ADM settings (whiten: ridge or None; delta_scale multiplies the auto delta's std)
 VARIANTS: dict[str, dict] = {

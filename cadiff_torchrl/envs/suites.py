@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import importlib
 
-__all__ = ["NAMED_TASKS", "import_suite", "resolve_task"]
+__all__ = ["NAMED_TASKS", "default_mask", "import_suite", "resolve_task"]
 
 _BULLET = {
     "Hopper": "HopperBulletEnv-v0",
@@ -51,6 +51,17 @@ def resolve_task(env_id: str, pomdp: str | None) -> tuple[str, str | None]:
             f"{kind!r}, got {pomdp!r}"
         )
     return gym_id, kind
+
+
+def default_mask(env_id: str) -> str | None:
+    """The mask a task is run with when none is asked for: a pomdp-baselines id's own
+    (``HopperBLT-V-v0``: ``"V"``), none for a suite's task that is already partially observed
+    (POPGym's), else ``"P"`` (positions only: the paper's main setting)."""
+    if env_id in NAMED_TASKS:
+        return NAMED_TASKS[env_id][1]
+    if any(env_id.startswith(prefix) for prefix in _SUITES):
+        return None
+    return "P"
 
 
 def import_suite(env_id: str) -> None:

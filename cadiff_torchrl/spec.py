@@ -1,0 +1,181 @@
+"""One description of an agent's front-end: which parts exist, how each is set, where each
+loss's gradient goes and what its replay holds (:class:`AgentSpec`). The builder
+(:func:`~cadiff_torchrl.build.build_cadiff`) makes the modules and losses from it; the
+recipe maps its config onto it field by field (``recipes/settings.py::agent_spec``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from cadiff_torchrl import keys
+
+__all__ = ["GRADIENT_TABLE", "ZETA_GRAD", "AgentSpec", "DenoiserSpec", "gradient_table"]
+
+#: Which losses train the encoder: all its table rows, the critic only, or the bisimulation
+#: only (the paper's Alg. 1).
+ZETA_GRAD = ("both", "critic", "bisim")
+
+#: The gradient table (docs/method.md §4) for ``zeta_grad="both"``: loss -> the groups it reaches.
+GRADIENT_TABLE: dict[str, frozenset[str]] = {
+    "loss_qvalue": frozenset({"qvalue", "encoder"}),
+    "loss_actor": frozenset({"actor", "actor_encoder"}),  # its own encoder, when separate
+    "loss_alpha": frozenset({"alpha"}),
+    "loss_adm_state": frozenset({"theta"}),
+    "loss_adm_reward": frozenset({"phi"}),
+    "loss_bisim_state": frozenset({"encoder"}),
+    "loss_bisim_reward": frozenset({"encoder"}),
+    "loss_bisim_pairwise": frozenset({"encoder"}),
+    # DBC (Zhang et al. 2021): the metric and the model losses shape the encoder too.
+    "loss_bisim": frozenset({"encoder"}),
+    "loss_transition": frozenset({"encoder", "dbc_transition"}),
+    "loss_reward": frozenset({"encoder", "dbc_transition", "dbc_reward"}),
+}
+
+
+def gradient_table(zeta_grad: str = "both") -> dict[str, frozenset[str]]:
+    """The table for ``zeta_grad``: ``critic`` keeps the encoder out of every non-critic loss,
+    ``bisim`` keeps it out of the critic (the paper's Alg. 1: zeta trained by L_BS + L_BR)."""
+    if zeta_grad not in ZETA_GRAD:
+        raise ValueError(f"zeta_grad must be one of {ZETA_GRAD}, got {zeta_grad!r}")
+    table = dict(GRADIENT_TABLE)
+    for name, groups in table.items():
+        critic = name == "loss_qvalue"
+        if (zeta_grad == "critic" and not critic) or (zeta_grad == "bisim" and critic):
+            table[name] = groups - {"encoder"}
+    return table
+
+
+@dataclass(frozen=True)
+class DenoiserSpec:
+    """One diffusion denoiser (theta or phi) and its ADM objective.
+
+    ``delta``: an int, ``"auto"`` (from the known noise std the builder is given, the
+    denoiser's own rule) or ``"estimated"`` (theta on the latent: from the latent-noise
+    estimate, re-estimated during training). ``denoises=False`` keeps theta as the
+    bisimulation's generator only (delta 0, the ``no_obs_denoise`` ablation).
+    ``on_path``: the RL loss reads its output (theta's ``s_hat``, phi's ``r_hat``).
+    """
+
+    delta: int | Literal["auto", "estimated"] = "auto"
+    on_path: bool = False
+    denoises: bool = True
+    asynchronous: bool = True  # the ADM objective; False: plain diffusion from delta (DMBP)
+    whiten: bool = False  # whiten theta's latent by the noise estimate
+    network: Literal["mlp", "unet"] = "mlp"
+    hidden: int = 64
+    num_steps: int = 500
+    sampler: Literal["tweedie", "ddim", "ddpm"] = "tweedie"
+    sampling_steps: int = 2
+    guidance_weight: float = 0.0
+    k0: int | Literal["delta"] = 1
+    low_step_fraction: float = 0.0
+    term_a_weight: float = 1.0
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    """What a CaDiff front-end is made of; the defaults are our CaDiff (the recipe's
+    ``variant=cadiff``, docs/method.md §6: theta and phi trained, off the RL path).
+
+    Attributes:
+        encoder: zeta's kind, ``"recurrent"`` (carried over the episode; its replay is blocks
+            of consecutive steps) or ``"window"`` (a stored history window), or None (the
+            policy reads the observation).
+        theta_space: what theta denoises, ``"latent"`` (zeta's output) or ``"observation"``
+            (the normalised observation, DMBP-style), or None (no theta).
+        theta, phi: the state and reward denoisers (None: not built).
+        bisim: the bisimulation form, ``"paper"`` (1/2 E[W2] on theta's and phi's samples),
+            ``"pairwise"``, ``"dbc"`` or None.
+        zeta_grad: what trains zeta (:data:`ZETA_GRAD`).
+        separate_actor_encoder: the actor gets its own recurrent encoder (a recurrent
+            baseline: no theta, no bisimulation).
+    """
+
+    encoder: Literal["recurrent", "window"] | None = "recurrent"
+    latent_dim: int = 16
+    encoder_hidden: int = 64
+    history: int = 16  # the window encoder's window
+    burn_in: int = 16  # the recurrent encoder's warm-up rows before its targets
+    block_targets: int = 8  # the recurrent encoder's transitions per replayed block
+    separate_actor_encoder: bool = False
+    theta_space: Literal["latent", "observation"] | None = "latent"
+    theta: DenoiserSpec | None = field(
+        default_factory=lambda: DenoiserSpec(delta="estimated", whiten=True)
+    )
+    phi: DenoiserSpec | None = field(default_factory=DenoiserSpec)
+    bisim: Literal["paper", "pairwise", "dbc"] | None = "paper"
+    bisim_weight: float = 1.0
+    bisim_state_weight: float = 0.5
+    bisim_reward_weight: float = 0.5
+    bisim_c_r: float = 0.005
+    bisim_c_s: float = 0.99
+    bisim_num_samples: int = 2
+    bisim_generation_steps: int = 2
+    bisim_target_tau: float = 0.005
+    gamma: float = 0.99
+    zeta_grad: str = "both"
+    noise_every: int = 10
+    noise_momentum: float = 0.05
+    whiten_reg: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.zeta_grad not in ZETA_GRAD:
+            raise ValueError(f"zeta_grad must be one of {ZETA_GRAD}, got {self.zeta_grad!r}")
+        if (self.theta is None) != (self.theta_space is None):
+            raise ValueError(
+                f"theta_space: {self.theta_space!r} with theta={self.theta!r}: a theta needs "
+                "the space it denoises ('latent' or 'observation'), and no theta needs None"
+            )
+        if self.theta_space == "latent" and self.encoder is None:
+            raise ValueError("theta_space: 'latent' needs an encoder, got encoder=None")
+        if self.bisim is not None and self.encoder is None:
+            raise ValueError(f"bisim: {self.bisim!r} shapes the encoder, got encoder=None")
+        if self.bisim in ("paper", "pairwise") and self.theta is None:
+            raise ValueError(f"bisim: {self.bisim!r} reads theta's samples, got theta=None")
+
+    @property
+    def bisim_terms(self) -> tuple[str, ...]:
+        """The loss entries the bisimulation adds."""
+        if self.bisim == "paper":
+            if self.phi is not None:
+                return ("loss_bisim_state", "loss_bisim_reward")
+            return ("loss_bisim_state",)
+        if self.bisim == "pairwise":
+            return ("loss_bisim_pairwise",)
+        if self.bisim == "dbc":
+            return ("loss_bisim", "loss_transition", "loss_reward")
+        return ()
+
+    @property
+    def gradient_table(self) -> dict[str, frozenset[str]]:
+        """Loss -> the parameter groups it trains (:func:`gradient_table` of ``zeta_grad``)."""
+        return gradient_table(self.zeta_grad)
+
+    @property
+    def state_on_path(self) -> bool:
+        """The RL loss reads theta's ``s_hat`` (theta exists, denoises and sits on the path)."""
+        return self.theta is not None and self.theta.denoises and self.theta.on_path
+
+    @property
+    def reward_on_path(self) -> bool:
+        return self.phi is not None and self.phi.on_path
+
+    @property
+    def state_key(self) -> str:
+        """The entry the actor and the critic read: ``s_hat`` with theta on the path, else
+        ``s_tilde`` with an encoder, else the observation."""
+        if self.state_on_path:
+            return keys.STATE_DENOISED
+        return keys.LATENT if self.encoder is not None else keys.OBSERVATION
+
+    def state_dim(self, obs_dim: int) -> int:
+        """The size of what the actor and the critic read."""
+        return self.latent_dim if self.encoder is not None else obs_dim
+
+    @property
+    def replay(self) -> Literal["blocks", "transitions"]:
+        """What a replay batch is: blocks of ``burn_in + block_targets`` consecutive steps of
+        one stream (the recurrent encoder), else i.i.d. transitions."""
+        return "blocks" if self.encoder == "recurrent" else "transitions"
