@@ -17,6 +17,7 @@ from cadiff_torchrl.diffusion.schedule import NoiseSchedule
 
 # --- env -> transforms: perturbation, masking, clean copies, history window, carry ---
 from cadiff_torchrl.envs.carry import CarryForward
+from cadiff_torchrl.envs.dropout import ObservationDropout
 from cadiff_torchrl.envs.factory import make_env
 from cadiff_torchrl.envs.history import HistoryWindow, encoder_transforms, history_from_trajectory
 from cadiff_torchrl.envs.perturbation import Perturbation
@@ -25,7 +26,6 @@ from cadiff_torchrl.envs.seeding import PerturbedEnv, seed_transforms
 from cadiff_torchrl.envs.transforms import (
     CleanCopy,
     GaussianNoise,
-    ObservationDropout,
     ObservationMask,
     UniformNoise,
 )

@@ -110,3 +110,17 @@ def frozen_parameters(module: nn.Module) -> Iterator[None]:
     finally:
         for p in params:
             p.requires_grad_(True)
+
+
+class LinearMap(nn.Module):
+    """``x -> x @ matrix.T`` with a fixed (buffer) ``(d, d)`` matrix, identity at start
+    (the denoiser's whitening and its inverse)."""
+
+    matrix: Tensor
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.register_buffer("matrix", torch.eye(dim))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x @ self.matrix.T

@@ -47,6 +47,9 @@ class Agent(nn.Module):
         obs_std = settings.get("theta.known_obs_noise", 0.0)  # raw units: normalised here
         reward_std = settings.get("phi.known_reward_noise", 0.0)
         obs_noise = torch.as_tensor(obs_std) / torch.tensor(stats.obs_scale)
+        # the denoisers' known input noise in normalised units (what SURE reads)
+        self.obs_noise_std: list[float] = obs_noise.expand(self.obs_dim).tolist()
+        self.reward_noise_std = reward_std / stats.reward_scale
 
         def rl_loss(state_key, state_dim: int, actor_key) -> LossModule:
             rl = make_rl_parts(
@@ -66,7 +69,7 @@ class Agent(nn.Module):
             self.action_dim,
             rl_loss,
             obs_noise_std=obs_noise.tolist(),
-            reward_noise_std=reward_std / stats.reward_scale,
+            reward_noise_std=self.reward_noise_std,
         )
 
     # ------------------------------------------------------------------ parts by name

@@ -11,7 +11,13 @@ episodes we can measure what training cannot see:
   (``eps_mse_at_read_step``; 1 = predicts nothing);
 * reward denoising (M2): ``MSE(r_hat, r_clean) / MSE(r, r_clean)`` in normalised units;
 * both ratios again with the 2-step DDIM chain from delta in place of the configured sampler
-  (``*_mse_ratio_ddim``, on the same episodes and guidance; absent when DDIM is configured).
+  (``*_mse_ratio_ddim``, on the same episodes and guidance; absent when DDIM is configured);
+* the same ratios *estimated without the clean copies* (``*_sure_ratio``: Stein's unbiased
+  risk estimate, ``cadiff_torchrl.metrics.sure``) wherever the noise model holds: phi on the
+  reward and theta on the raw observation, whose input noise is Gaussian with a known std.
+  On the latent it does not (zeta's output carries noise that is neither Gaussian, isotropic
+  nor fixed): no SURE there. :func:`sure_sums` gives the same sums on a training batch the
+  denoisers have not trained on yet, which is how a denoiser can certify itself in training.
 
 The ratios measure what theta and phi do, whether or not the RL loss reads their outputs
 (``adm.latent_on_path``, ``adm.reward_on_path``): off the path they say what putting them on
@@ -26,6 +32,72 @@ import torch
 from tensordict import TensorDictBase
 
 from cadiff_torchrl import keys
+from cadiff_torchrl.metrics.sure import sure
+
+#: One draw for every call of a SURE: a denoiser whose sampler draws noise is then a function.
+SURE_SEED = 0
+
+
+def withheld(cfg) -> dict[str, str]:
+    """The clean-copy diagnostics a run withholds, by input, with the reason: an env that
+    brings its own noise (declared ``env.own_obs_noise`` / ``own_reward_noise``) passes it
+    into the clean copies too, so a ratio against them divides by the library's noise only
+    (or by nothing). SURE, which reads the declared std, still reports."""
+    out = {}
+    for name, field in (("obs", "own_obs_noise"), ("reward", "own_reward_noise")):
+        if cfg.env[field] > 0:
+            out[name] = (
+                f"the clean copies of the {name} carry the env's own noise (env.{field}="
+                f"{cfg.env[field]}): the clean-copy {name} diagnostics are withheld, SURE "
+                "reports where its noise model holds"
+            )
+    return out
+
+
+def _acting_state(agent, td: TensorDictBase) -> torch.Tensor:
+    """The state acting read (theta's s_hat, else the policy's input): phi's guidance."""
+    return td.get(keys.STATE_DENOISED if agent.theta is not None else agent.policy_key)
+
+
+@torch.no_grad()
+def sure_sums(agent, td: TensorDictBase) -> dict[str, float]:
+    """SURE of phi (``reward_sure``) and of a raw-observation theta (``obs_sure``) on the
+    transitions ``td`` (acting-time entries present), with their noise sums
+    (``*_sure_noise``: the input's own expected squared error); nothing for a denoiser
+    without a known noise std."""
+    out: dict[str, float] = {}
+
+    def fixed(denoiser, guidance):
+        return lambda x: denoiser.denoise(
+            x, guidance, generator=torch.Generator(device=x.device).manual_seed(SURE_SEED)
+        )
+
+    probe = torch.Generator().manual_seed(SURE_SEED + 1)
+    if agent.phi is not None and agent.reward_noise_std > 0:
+        s_hat = _acting_state(agent, td)
+        guidance = torch.cat([s_hat, td.get(keys.ACTION).to(s_hat.dtype)], dim=-1)
+        reward = td.get((keys.NEXT, keys.REWARD))
+        risk, noise = sure(
+            fixed(agent.phi, guidance), reward, agent.reward_noise_std, generator=probe
+        )
+        out["reward_sure"], out["reward_sure_noise"] = float(risk), float(noise)
+    if agent.theta is not None and agent.encoder is None and min(agent.obs_noise_std) > 0:
+        obs = td.get(keys.OBSERVATION)
+        guidance = _stored_guidance(td, obs)
+        risk, noise = sure(
+            fixed(agent.theta, guidance), obs, torch.tensor(agent.obs_noise_std), generator=probe
+        )
+        out["obs_sure"], out["obs_sure_noise"] = float(risk), float(noise)
+    return out
+
+
+def sure_ratios(sums: dict[str, float]) -> dict[str, float]:
+    """``reward_sure_ratio`` / ``obs_sure_ratio`` of :func:`sure_sums`' (pooled) sums."""
+    return {
+        f"{name}_sure_ratio": sums[f"{name}_sure"] / sums[f"{name}_sure_noise"]
+        for name in ("reward", "obs")
+        if f"{name}_sure" in sums
+    }
 
 
 @torch.no_grad()
@@ -36,16 +108,23 @@ def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: fl
         dict of floats: ``latent_mse_ratio``, ``latent_noise_true`` (with an encoder and
         theta), ``encoder_burn_in_gap`` (recurrent encoder: RMS of an update's latent minus
         acting's over the RMS latent), ``obs_mse_ratio`` (theta on raw observations),
-        ``reward_mse_ratio`` (with phi); absent entries do not apply.
+        ``reward_mse_ratio`` (with phi), ``reward_sure_ratio`` / ``obs_sure_ratio`` (the
+        clean-free estimates of those two ratios, :func:`sure_sums`); absent entries do not
+        apply.
     """
     sums: dict[str, float] = {}
+    held = withheld(agent.cfg)
 
     def add(name: str, value: torch.Tensor) -> None:
         sums[name] = sums.get(name, 0.0) + float(value)
 
     for td in episodes:
-        s_hat = td.get(keys.STATE_DENOISED if agent.theta is not None else agent.policy_key)
-        if agent.encoder is not None:
+        for name, value in sure_sums(agent, td).items():
+            sums[name] = sums.get(name, 0.0) + value
+        s_hat = _acting_state(agent, td)
+        if "obs" in held:
+            pass
+        elif agent.encoder is not None:
             clean = td.get(keys.OBSERVATION_CLEAN)
             z_clean = agent.encoder.episode_latents(clean, td.get(keys.ACTION))
             gap = _burn_in_gap(agent.encoder, td)
@@ -66,7 +145,7 @@ def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: fl
             obs, clean = td.get(keys.OBSERVATION), td.get(keys.OBSERVATION_CLEAN)
             add("obs", (obs - clean).pow(2).sum())
             add("obs_hat", (s_hat - clean).pow(2).sum())
-        if agent.phi is not None:
+        if agent.phi is not None and "reward" not in held:
             reward = td.get((keys.NEXT, keys.REWARD))
             clean = td.get((keys.NEXT, keys.REWARD_CLEAN)) / reward_scale
             guidance = torch.cat([s_hat, td.get(keys.ACTION).to(s_hat.dtype)], dim=-1)
@@ -93,7 +172,7 @@ def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: fl
         out["reward_mse_ratio"] = sums["r_hat"] / max(sums["r"], 1e-12)
     if "r_hat_ddim" in sums:
         out["reward_mse_ratio_ddim"] = sums["r_hat_ddim"] / max(sums["r"], 1e-12)
-    return out
+    return {**out, **sure_ratios(sums)}
 
 
 def _stored_guidance(td: TensorDictBase, like: torch.Tensor) -> torch.Tensor:

@@ -26,6 +26,16 @@ def _largest(name: str):
     return reduce
 
 
+def _mean(name: str):
+    """The mean of an evaluation scalar over the run's evaluations."""
+
+    def reduce(scalars: Path, until: int | None = None) -> float | None:
+        curve = _read_scalar(scalars / f"{name}.csv", until)
+        return statistics.mean(v for _, v in curve) if curve else None
+
+    return reduce
+
+
 def _last(curve: list[tuple[int, float]]) -> float | None:
     return curve[-1][1] if curve else None
 
@@ -55,6 +65,17 @@ MECHANISMS = {
     "latent / reward MSE ratio with DDIM (max)": lambda s, until=None: _pair(
         _largest("eval/latent_mse_ratio_ddim")(s, until),
         _largest("eval/reward_mse_ratio_ddim")(s, until),
+    ),
+    # SURE (no clean copies) against the clean copies' ratio, where the noise model holds
+    "reward MSE ratio: SURE / clean copies (eval mean)": lambda s, until=None: (
+        _pair(_mean("eval/reward_sure_ratio")(s, until), _mean("eval/reward_mse_ratio")(s, until))
+        if _mean("eval/reward_sure_ratio")(s, until) is not None
+        else None
+    ),
+    "obs MSE ratio: SURE / clean copies (eval mean)": lambda s, until=None: (
+        _pair(_mean("eval/obs_sure_ratio")(s, until), _mean("eval/obs_mse_ratio")(s, until))
+        if _mean("eval/obs_sure_ratio")(s, until) is not None
+        else None
     ),
     "bisim / critic grad into zeta (run mean)": _bisim_share,
     "min encoded_std / first": _spread_kept,

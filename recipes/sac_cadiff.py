@@ -31,7 +31,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
 from cadiff_torchrl import keys
-from recipes import checkpoint, rundir
+from recipes import checkpoint, diagnostics, rundir
 from recipes.agent import Agent
 from recipes.builders import (
     EnvStats,
@@ -49,7 +49,6 @@ from recipes.builders import (
 )
 from recipes.checks import validate
 from recipes.config import PRESETS, methods, register_configs, structured
-from recipes.diagnostics import denoising_quality, zeta_gradients
 from recipes.machine import machine
 from recipes.settings import nothing_to_denoise
 
@@ -112,7 +111,7 @@ class Trainer:
         self.agent = Agent(cfg, self.stats)
         self.agent.to(cfg.device)
         settings = self.agent.settings  # the config resolved once
-        for message in nothing_to_denoise(settings):
+        for message in [*nothing_to_denoise(settings), *diagnostics.withheld(cfg).values()]:
             warnings.warn(message, UserWarning, stacklevel=2)
         self.optimizer = build_optimizer(
             self.agent, settings["optim.lr"], settings["optim.adam_beta1"]
@@ -205,7 +204,7 @@ class Trainer:
         if not update_actor:  # the actor (and its temperature) wait for their turn
             names = [n for n in names if n not in ("loss_actor", "loss_alpha")]
         weights = agent.loss.weights(names)
-        grads = zeta_gradients(agent, losses, weights) if diagnose else {}
+        grads = diagnostics.zeta_gradients(agent, losses, weights) if diagnose else {}
         self.optimizer.zero_grad(set_to_none=True)
         agent.loss.backward(losses, weights=weights)
         clip = self.cfg.optim.max_grad_norm
@@ -239,7 +238,9 @@ class Trainer:
                 perturbed.append(float(td[keys.NEXT, "episode_reward"][-1].sum()))
                 episodes.append(td)
         env.close()
-        quality = denoising_quality(self.agent, episodes, reward_scale=self.stats.reward_scale)
+        quality = diagnostics.denoising_quality(
+            self.agent, episodes, reward_scale=self.stats.reward_scale
+        )
         return {
             "eval/return_clean": sum(clean) / len(clean),
             "eval/return_perturbed": sum(perturbed) / len(perturbed),
@@ -295,14 +296,8 @@ class Trainer:
         }
         if self.frames >= cfg.collector.total_frames:
             rundir.write_summary(self.exp_dir, summary)  # resume=auto skips the run from now on
-        print(
-            "summary: "
-            + ", ".join(
-                f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
-                for k, v in summary.items()
-                if k != "machine"
-            )
-        )
+        shown = [f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items()]
+        print("summary: " + ", ".join(s for s in shown if not s.startswith("machine=")))
         return summary
 
     def _run_segment(self, pbar, metrics: dict[str, float]) -> bool:
@@ -344,6 +339,9 @@ class Trainer:
         self.frames += data.numel()
         logged: dict[str, float] = {}
         if self.frames >= cfg.collector.init_random_frames:
+            # SURE on the newest batch, before an update trains on it (recipes/diagnostics.py)
+            sure = diagnostics.sure_ratios(diagnostics.sure_sums(self.agent, data.reshape(-1)))
+            logged.update({f"train/{k}": v for k, v in sure.items()})
             self.update_credit += data.numel() * cfg.optim.utd_ratio
             n = math.floor(self.update_credit)
             self.update_credit -= n

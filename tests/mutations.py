@@ -307,7 +307,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         ["tests/test_transform_checklist.py -k state_dict"],
     ),
     "dropout keeps a box that excludes 0": (
-        "cadiff_torchrl/envs/transforms.py",
+        "cadiff_torchrl/envs/dropout.py",
         "observation_spec[key] = _with_zero(observation_spec[key])",
         "pass",
         ["tests/test_transform_checklist.py -k zero"],
@@ -397,12 +397,12 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "a run with nothing to denoise starts silently": (
         "recipes/sac_cadiff.py",
-        "        for message in nothing_to_denoise(settings):\n",
-        "        for message in nothing_to_denoise(settings)[:0]:\n",
+        "for message in [*nothing_to_denoise(settings), *diagnostics.withheld(cfg).values()]:",
+        "for message in [*diagnostics.withheld(cfg).values()]:",
         ["tests/test_settings.py::test_a_run_with_nothing_to_denoise_says_so_at_start"],
     ),
     "the paper preset trains zeta with the critic": (
-        "recipes/config.py",
+        "recipes/presets.py",
         '"zeta_grad": "bisim",  # Alg. 1',
         '"zeta_grad": "both",  # Alg. 1',
         ["tests/test_settings.py::test_paper_preset_is_table_ii_and_algorithm_1_field_by_field"],
@@ -481,7 +481,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         ],
     ),
     "method=paper is our method": (
-        "recipes/config.py",
+        "recipes/presets.py",
         '"paper": {"variant": "cadiff", **paper_method()}',
         '"paper": {"variant": "cadiff"}',
         ["tests/test_sweep.py"],
@@ -702,6 +702,36 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "    noise_momentum: float = 0.05\n",
         "    noise_momentum: float = 0.1\n",
         ["tests/test_spec.py::test_the_default_spec_is_the_recipes_default_cadiff"],
+    ),
+    "SURE drops its divergence term": (
+        "cadiff_torchrl/metrics/sure.py",
+        "risk = (fy - y).pow(2).sum() - var.sum() + 2.0 * divergence",
+        "risk = (fy - y).pow(2).sum() - var.sum()",
+        ["tests/test_sure.py"],
+    ),
+    "SURE's probe ignores the per-dimension noise": (
+        "cadiff_torchrl/metrics/sure.py",
+        "divergence = (var * probe * (denoise(y + step * probe) - fy)).sum() / step",
+        "divergence = (var.mean() * probe * (denoise(y + step * probe) - fy)).sum() / step",
+        ["tests/test_sure.py"],
+    ),
+    "training logs no SURE": (
+        "recipes/sac_cadiff.py",
+        'logged.update({f"train/{k}": v for k, v in sure.items()})',
+        "pass",
+        ["tests/test_sure.py::test_a_run_logs_sure_where_the_noise_model_holds"],
+    ),
+    "SURE reads the latent theta as if its noise were known": (
+        "recipes/diagnostics.py",
+        "if agent.theta is not None and agent.encoder is None and min(agent.obs_noise_std) > 0:",
+        "if agent.theta is not None and min(agent.obs_noise_std) > 0:",
+        ["tests/test_sure.py::test_a_run_logs_sure_where_the_noise_model_holds"],
+    ),
+    "the env's own noise divides by the clean copies": (
+        "recipes/diagnostics.py",
+        "        if cfg.env[field] > 0:\n",
+        "        if cfg.env[field] > 1e9:\n",
+        ["tests/test_sure.py::test_an_env_s_own_noise_withholds_the_clean_copy_ratios"],
     ),
     "the 150k runs take tier 1's folders": (
         "recipes/conf/experiment/campaign_tier2_150k.yaml",

@@ -13,7 +13,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 
 from cadiff_torchrl import keys
-from cadiff_torchrl._utils import check_finite, check_int, check_number
+from cadiff_torchrl._utils import LinearMap, check_finite, check_int, check_number
 from cadiff_torchrl.diffusion.samplers import (
     ddim_sample,
     ddpm_sample,
@@ -30,19 +30,6 @@ SamplerName = Literal["ddim", "ddpm", "tweedie"]
 def _check_sampler(sampler: object) -> None:
     if sampler not in ("ddim", "ddpm", "tweedie"):
         raise ValueError(f"sampler must be 'ddim', 'ddpm' or 'tweedie', got {sampler!r}.")
-
-
-class LinearMap(nn.Module):
-    """``x -> x @ matrix.T`` with a fixed (buffer) ``(d, d)`` matrix, identity at start."""
-
-    matrix: Tensor
-
-    def __init__(self, dim: int) -> None:
-        super().__init__()
-        self.register_buffer("matrix", torch.eye(dim))
-
-    def forward(self, x: Tensor) -> Tensor:
-        return x @ self.matrix.T
 
 
 class AsyncDiffusionDenoiser(TensorDictModuleBase):
