@@ -733,6 +733,22 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "        if cfg.env[field] > 1e9:\n",
         ["tests/test_sure.py::test_an_env_s_own_noise_withholds_the_clean_copy_ratios"],
     ),
+    "the README's headroom summary drifts from the tables": (
+        "README.md",
+        "clean observations 485.4 ± 374.5",
+        "clean observations 485.5 ± 374.5",
+        [
+            "tests/test_campaign_results.py::test_the_readmes_headroom_numbers_are_the_results_tables"
+        ],
+    ),
+    "the README's headline drifts from the tables": (
+        "README.md",
+        "| `HopperBulletEnv-v0-P` | 21.7 ± 1.5 |",
+        "| `HopperBulletEnv-v0-P` | 21.8 ± 1.5 |",
+        [
+            "tests/test_campaign_results.py::test_the_readmes_headline_numbers_are_the_results_tables"
+        ],
+    ),
     "the 150k runs take tier 1's folders": (
         "recipes/conf/experiment/campaign_tier2_150k.yaml",
         "logger:\n  log_dir: runs/campaign_150k\n",

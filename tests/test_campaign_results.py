@@ -111,6 +111,26 @@ def test_the_results_section_is_the_tables_output_once_tier_1_is_complete():
     )
 
 
+def test_the_readmes_headroom_numbers_are_the_results_tables():
+    """Every ``mean ± std`` and every gap of the README's headroom summary is in the headroom
+    tables of docs/results.md's generated section."""
+    import re
+
+    readme = (ROOT / "README.md").read_text()
+    doc = (ROOT / RESULTS_DOC).read_text()
+    generated = doc.split(tables.README_START)[1].split(tables.README_END)[0]
+    headroom = generated.split("### Headroom")[1].split("\n### ")[0]
+    tables_part = generated.split("### Headroom")[1]
+    summary = readme.split("<!-- headroom: start -->")[1].split("<!-- headroom: end -->")[0]
+    pairs = re.findall(r"\d+\.\d ± \d+\.\d", summary)
+    gaps = re.findall(r"\+\d+\.\d", summary)
+    assert pairs and gaps and headroom
+    for number in pairs:
+        assert number in tables_part, number
+    for gap in gaps:
+        assert f"| {gap[1:]} |" in tables_part, gap
+
+
 def test_the_readmes_headline_numbers_are_the_results_tables():
     """Every ``mean ± std`` of the README's headline table is in docs/results.md's generated
     tables (its row's task, its column's variant)."""
