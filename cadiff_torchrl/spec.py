@@ -59,7 +59,7 @@ class DenoiserSpec:
     """
 
     delta: int | Literal["auto", "estimated"] = "auto"
-    on_path: bool = False
+    on_path: bool | Literal["auto"] = False  # "auto": gated by the caller (phi: its SURE)
     denoises: bool = True
     asynchronous: bool = True  # the ADM objective; False: plain diffusion from delta (DMBP)
     whiten: bool = False  # whiten theta's latent by the noise estimate
@@ -156,11 +156,13 @@ class AgentSpec:
     @property
     def state_on_path(self) -> bool:
         """The RL loss reads theta's ``s_hat`` (theta exists, denoises and sits on the path)."""
-        return self.theta is not None and self.theta.denoises and self.theta.on_path
+        return self.theta is not None and self.theta.denoises and self.theta.on_path is True
 
     @property
     def reward_on_path(self) -> bool:
-        return self.phi is not None and self.phi.on_path
+        """The critic reads phi's ``r_hat`` from the start (``"auto"``: off until its gate
+        opens it)."""
+        return self.phi is not None and self.phi.on_path is True
 
     @property
     def state_key(self) -> str:

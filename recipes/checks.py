@@ -124,6 +124,12 @@ def validate(cfg: Any) -> None:
             f"pomdp-baselines' ids such as 'HopperBLT-P-v0'); env.pomdp=null runs a task "
             "as the suite gives it (e.g. POPGym's, already partially observed)",
         )
+    _require(
+        cfg.adm.reward_on_path in (True, False, "auto"),
+        "adm.reward_on_path",
+        f"expected true, false or 'auto' (phi gated by its SURE ratio), got "
+        f"{cfg.adm.reward_on_path!r}",
+    )
     col, buf = cfg.collector, cfg.buffer
     _require(
         buf.batch_size <= buf.size,

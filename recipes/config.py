@@ -108,7 +108,8 @@ class ADMConfig:
     # (docs/method.md §6); they still train and serve the bisimulation. DMBP's raw-observation
     # denoiser is always on the path (the variant is that denoising).
     latent_on_path: bool = False
-    reward_on_path: bool = False
+    # "auto": phi on the path while its running SURE ratio is below 1 (recipes/diagnostics.py)
+    reward_on_path: bool | Literal["auto"] = False
     network: Literal["mlp", "unet"] = "mlp"  # the score network
     hidden: int = 64  # score network width (docs/diffusion.md: best quality per FLOP)
     k0: int | Literal["delta"] = 1  # term A's lowest step (paper: 1; "delta": delta + 1)

@@ -28,6 +28,8 @@ Only this module and evaluation read clean keys; no loss does.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from tensordict import TensorDictBase
 
@@ -36,6 +38,38 @@ from cadiff_torchrl.metrics.sure import sure
 
 #: One draw for every call of a SURE: a denoiser whose sampler draws noise is then a function.
 SURE_SEED = 0
+
+
+@dataclass
+class SureGate:
+    """``adm.reward_on_path=auto``: phi sits on the critic's path while its running SURE
+    ratio (an exponential mean of each new batch's, before the batch is trained on) is below
+    1, that is while SURE says phi moves the reward toward the clean one; off otherwise."""
+
+    momentum: float = 0.1
+    ratio: float | None = None
+
+    def update(self, ratio: float) -> bool:
+        """Fold in one batch's ratio; whether phi is on the path for the next updates."""
+        m = self.momentum
+        self.ratio = ratio if self.ratio is None else (1 - m) * self.ratio + m * ratio
+        return self.ratio < 1.0
+
+    def step(self, frontend, ratios: dict[str, float]) -> dict[str, float]:
+        """Gate ``frontend``'s reward by one batch's :func:`sure_ratios`; what to log."""
+        if "reward_sure_ratio" not in ratios:
+            return {}
+        frontend.reward_on_path = on = self.update(ratios["reward_sure_ratio"])
+        return {"reward_on_path": float(on), "reward_sure_running": float(self.ratio)}
+
+    def state(self) -> float:
+        """The running ratio for a checkpoint (-1: none yet)."""
+        return -1.0 if self.ratio is None else float(self.ratio)
+
+    def restore(self, frontend, ratio: float) -> None:
+        """A checkpoint's running ratio, and phi's place on the path with it."""
+        self.ratio = None if ratio < 0 else ratio
+        frontend.reward_on_path = self.ratio is not None and self.ratio < 1.0
 
 
 def withheld(cfg) -> dict[str, str]:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -108,3 +109,23 @@ def _step(line: str, frames: int) -> bool:
         return int(float(step)) <= frames
     except ValueError:
         return False
+
+
+def code_commit() -> str:
+    """The git commit the recipe runs from (``+dirty`` with uncommitted changes), or
+    ``"unknown"`` outside a git checkout."""
+    root = Path(__file__).resolve().parents[1]
+
+    def git(*args: str) -> str:
+        return subprocess.run(
+            ["git", "-C", str(root), *args], capture_output=True, text=True, check=True
+        ).stdout.strip()
+
+    try:
+        commit = git("rev-parse", "HEAD")
+        dirty = git(
+            "status", "--porcelain", "--untracked-files=no", "--", "cadiff_torchrl", "recipes"
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return f"{commit}+dirty" if dirty else commit

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import functools
 import math
-import subprocess
 import time
 import warnings
 from dataclasses import asdict
@@ -67,33 +66,13 @@ def make_config(
     return OmegaConf.merge(structured(), PRESETS[preset], chosen, dotlist)
 
 
-def code_commit() -> str:
-    """The git commit the recipe runs from (``+dirty`` with uncommitted changes), or
-    ``"unknown"`` outside a git checkout."""
-    root = Path(__file__).resolve().parents[1]
-
-    def git(*args: str) -> str:
-        return subprocess.run(
-            ["git", "-C", str(root), *args], capture_output=True, text=True, check=True
-        ).stdout.strip()
-
-    try:
-        commit = git("rev-parse", "HEAD")
-        dirty = git(
-            "status", "--porcelain", "--untracked-files=no", "--", "cadiff_torchrl", "recipes"
-        )
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return f"{commit}+dirty" if dirty else commit
-
-
 class Trainer:
     """One run: the agent, its optimiser, replay buffer, logger and counters."""
 
     def __init__(self, cfg: DictConfig) -> None:
         validate(cfg)
         if cfg.code_commit is None:
-            cfg.code_commit = code_commit()
+            cfg.code_commit = rundir.code_commit()
         self.cfg = cfg
         seed_everything(cfg.seed)
         torch.set_num_threads(cfg.threads)
@@ -134,6 +113,7 @@ class Trainer:
         }
         # TD3 updates the actor and the targets every 2nd update, CrossQ its actor every 3rd
         self.policy_delay = settings["optim.policy_delay"]
+        self.sure_gate = diagnostics.SureGate() if settings.get("phi.on_path") == "auto" else None
         self.frames = self.updates = self.segment = 0
         self.update_credit = 0.0
         self.last_eval_frame = 0
@@ -160,6 +140,7 @@ class Trainer:
                 "last_eval_frame": self.last_eval_frame,
             },
             "update_credit": self.update_credit,
+            "sure_gate": self.sure_gate.state() if self.sure_gate is not None else -1.0,
             "rng_torch": torch.get_rng_state(),
             "rng_cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
             "env_stats": asdict(self.stats),
@@ -178,6 +159,8 @@ class Trainer:
         self.frames, self.updates = counters["frames"], counters["updates"]
         self.segment, self.last_eval_frame = counters["segment"], counters["last_eval_frame"]
         self.update_credit = float(state["update_credit"])
+        if self.sure_gate is not None:
+            self.sure_gate.restore(self.agent.frontend, float(state.get("sure_gate", -1.0)))
         torch.set_rng_state(state["rng_torch"])
         if state["rng_cuda"]:
             torch.cuda.set_rng_state_all(state["rng_cuda"])
@@ -329,9 +312,9 @@ class Trainer:
         return stopped
 
     def store(self, data: TensorDictBase) -> None:
-        """Extend the replay buffer with a collector batch (or rollout)."""
-        streams = self.agent.parts.encoder == "recurrent"  # blocks of consecutive steps
-        self.buffer.extend(storable(data, streams=streams))
+        """Extend the replay buffer with a collector batch (or rollout), as the spec's replay
+        layout keeps it (blocks of consecutive steps for the recurrent encoder)."""
+        self.buffer.extend(storable(data, streams=self.agent.spec.replay == "blocks"))
 
     def _after_batch(self, data: TensorDict, metrics: dict[str, float]) -> None:
         cfg = self.cfg
@@ -341,6 +324,8 @@ class Trainer:
         if self.frames >= cfg.collector.init_random_frames:
             # SURE on the newest batch, before an update trains on it (recipes/diagnostics.py)
             sure = diagnostics.sure_ratios(diagnostics.sure_sums(self.agent, data.reshape(-1)))
+            if self.sure_gate is not None:  # adm.reward_on_path=auto
+                sure.update(self.sure_gate.step(self.agent.frontend, sure))
             logged.update({f"train/{k}": v for k, v in sure.items()})
             self.update_credit += data.numel() * cfg.optim.utd_ratio
             n = math.floor(self.update_credit)
@@ -373,7 +358,7 @@ def main(cfg: DictConfig) -> dict[str, float]:
     if cfg.resume == "auto":
         validate(cfg)
         if cfg.code_commit is None:
-            cfg.code_commit = code_commit()
+            cfg.code_commit = rundir.code_commit()
         folder = rundir.path(cfg)
         done = rundir.finished_summary(folder, cfg.collector.total_frames)
         if done is not None:

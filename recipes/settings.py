@@ -100,7 +100,7 @@ def resolve(cfg, parts: Components | None = None) -> dict[str, Any]:
                 "phi.known_reward_noise": reward_std,
                 "phi.sampler": adm.sampler,
                 "phi.sampling_steps": int(adm.sampling_steps),
-                "phi.on_path": bool(adm.reward_on_path),
+                "phi.on_path": "auto" if adm.reward_on_path == "auto" else bool(adm.reward_on_path),
             }
         )
     if parts.theta is not None or parts.phi:

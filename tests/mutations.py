@@ -749,6 +749,18 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
             "tests/test_campaign_results.py::test_the_readmes_headline_numbers_are_the_results_tables"
         ],
     ),
+    "the SURE gate opens when phi makes the reward worse": (
+        "recipes/diagnostics.py",
+        "        return self.ratio < 1.0\n",
+        "        return self.ratio > 1.0\n",
+        ["tests/test_sure.py -k gate"],
+    ),
+    "the SURE gate never reaches the front-end": (
+        "recipes/diagnostics.py",
+        'frontend.reward_on_path = on = self.update(ratios["reward_sure_ratio"])',
+        'on = self.update(ratios["reward_sure_ratio"])',
+        ["tests/test_sure.py -k gate"],
+    ),
     "the 150k runs take tier 1's folders": (
         "recipes/conf/experiment/campaign_tier2_150k.yaml",
         "logger:\n  log_dir: runs/campaign_150k\n",

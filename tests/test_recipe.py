@@ -41,6 +41,7 @@ from recipes.variants import components
         ("adm.term_a_weight=-1", "adm.term_a_weight"),
         ("checkpoint.every_frames=150", "checkpoint.every_frames"),
         ("checkpoint.every_frames=300", "checkpoint.every_frames"),  # off the 200-frame segments
+        ("adm.reward_on_path=maybe", "adm.reward_on_path"),
         ("collector.reseed_every_frames=0", "checkpoint.every_frames"),  # one segment
         ("collector.reseed_every_frames=150", "collector.reseed_every_frames"),
         ("stop_after_frames=300", "stop_after_frames"),

@@ -93,3 +93,44 @@ def test_an_env_s_own_noise_withholds_the_clean_copy_ratios(tmp_path):
     assert "eval/reward_mse_ratio" not in summary
     assert "eval/reward_sure_ratio" in summary
     assert "eval/latent_mse_ratio" in summary  # the observations bring none
+
+
+def test_the_sure_gate_puts_phi_on_the_path_while_its_running_ratio_is_below_one():
+    from types import SimpleNamespace
+
+    from recipes.diagnostics import SureGate
+
+    frontend = SimpleNamespace(reward_on_path=False)
+    gate = SureGate(momentum=0.5)
+    seen = [
+        gate.step(frontend, {"reward_sure_ratio": r})["reward_on_path"]
+        for r in (1.4, 0.8, 0.4, 0.4)
+    ]
+    # running ratio 1.4, 1.1, 0.75, 0.575: off, off, on, on
+    assert seen == [0.0, 0.0, 1.0, 1.0] and frontend.reward_on_path is True
+    assert gate.step(frontend, {}) == {}  # a batch without phi's SURE leaves the gate alone
+    restored, path = SureGate(momentum=0.5), SimpleNamespace(reward_on_path=False)
+    restored.restore(path, gate.state())
+    assert restored.ratio == gate.ratio and path.reward_on_path is True
+    restored.restore(path, SureGate().state())  # a checkpoint from before the first ratio
+    assert restored.ratio is None and path.reward_on_path is False
+
+
+def test_reward_on_path_auto_follows_the_logged_running_sure_ratio(tmp_path):
+    from recipe_helpers import tiny
+
+    from recipes.sac_cadiff import Trainer
+
+    trainer = Trainer(tiny(tmp_path, "cadiff", "adm.reward_on_path=auto", "logger.exp_name=run"))
+    assert trainer.agent.frontend.reward_on_path is False  # off until SURE says phi helps
+    trainer.run()
+    folder = tmp_path / "run" / "scalars" / "train"
+
+    def rows(name: str) -> list[float]:
+        return [float(line.split(",")[1]) for line in (folder / name).read_text().splitlines()]
+
+    on, running = rows("reward_on_path.csv"), rows("reward_sure_running.csv")
+    assert on and on == [float(r < 1.0) for r in running]
+    assert trainer.agent.frontend.reward_on_path is bool(on[-1])
+    plain = Trainer(tiny(tmp_path / "plain", "cadiff"))
+    assert plain.sure_gate is None and plain.agent.frontend.reward_on_path is False
