@@ -33,6 +33,8 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_flatten
 from torch.utils.flop_counter import flop_registry
 
+from recipes.machine import cpu_model
+
 __all__ = [
     "ModuleFlops",
     "Timing",
@@ -189,13 +191,6 @@ def interleaved(
 
 
 # ----------------------------------------------------------------------------- header
-def _cpu_name() -> str:
-    cpuinfo = Path("/proc/cpuinfo")
-    if cpuinfo.exists():
-        for line in cpuinfo.read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    return platform.processor() or platform.machine()
 
 
 def header(device: str = "cpu", **fields) -> dict[str, object]:
@@ -203,7 +198,7 @@ def header(device: str = "cpu", **fields) -> dict[str, object]:
     if str(device).startswith("cuda"):
         name = torch.cuda.get_device_name()
     else:
-        name = f"{_cpu_name()} ({platform.machine()}), {torch.get_num_threads()} thread(s)"
+        name = f"{cpu_model()} ({platform.machine()}), {torch.get_num_threads()} thread(s)"
     return {
         "device": name,
         "torch": torch.__version__,

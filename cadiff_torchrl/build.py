@@ -214,7 +214,7 @@ def build_cadiff(
     estimator = None  # theta's delta follows the latent noise zeta passes (docs/diffusion.md)
     t = spec.theta
     latent_theta = t is not None and spec.theta_space == "latent" and t.denoises
-    if latent_theta and t is not None and (t.delta == "estimated" or t.whiten):
+    if t is not None and latent_theta and (t.delta == "estimated" or t.whiten):
         estimator = LatentNoiseEstimator(
             latent_dim=state_dim,
             obs_noise_std=obs_noise.tolist(),

@@ -39,7 +39,7 @@ class Agent(nn.Module):
         self.parts: Components = components_of(cfg)  # the one resolution of the variant
         # theta's and phi's delta, whitening, what RL reads
         self.settings = settings = resolve(cfg, self.parts)
-        self.spec = spec = agent_spec(cfg, self.parts)  # what the library builds
+        self.spec = spec = agent_spec(cfg, self.parts, settings)  # what the library builds
         self.table = spec.gradient_table
         self.obs_dim, self.action_dim = stats.obs_dim, stats.action_dim
         # the state the policy reads: the latent with an encoder, else the observation

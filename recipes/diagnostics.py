@@ -89,8 +89,14 @@ def withheld(cfg) -> dict[str, str]:
 
 
 def _acting_state(agent, td: TensorDictBase) -> torch.Tensor:
-    """The state acting read (theta's s_hat, else the policy's input): phi's guidance."""
+    """The state acting read (theta's s_hat, else the policy's input)."""
     return td.get(keys.STATE_DENOISED if agent.theta is not None else agent.policy_key)
+
+
+def _reward_guidance(agent, td: TensorDictBase) -> torch.Tensor:
+    """phi's guidance for the steps of ``td``: the acting state and the action."""
+    s_hat = _acting_state(agent, td)
+    return torch.cat([s_hat, td.get(keys.ACTION).to(s_hat.dtype)], dim=-1)
 
 
 @torch.no_grad()
@@ -108,8 +114,7 @@ def sure_sums(agent, td: TensorDictBase) -> dict[str, float]:
 
     probe = torch.Generator().manual_seed(SURE_SEED + 1)
     if agent.phi is not None and agent.reward_noise_std > 0:
-        s_hat = _acting_state(agent, td)
-        guidance = torch.cat([s_hat, td.get(keys.ACTION).to(s_hat.dtype)], dim=-1)
+        guidance = _reward_guidance(agent, td)
         reward = td.get((keys.NEXT, keys.REWARD))
         risk, noise = sure(
             fixed(agent.phi, guidance), reward, agent.reward_noise_std, generator=probe
@@ -182,7 +187,7 @@ def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: fl
         if agent.phi is not None and "reward" not in held:
             reward = td.get((keys.NEXT, keys.REWARD))
             clean = td.get((keys.NEXT, keys.REWARD_CLEAN)) / reward_scale
-            guidance = torch.cat([s_hat, td.get(keys.ACTION).to(s_hat.dtype)], dim=-1)
+            guidance = _reward_guidance(agent, td)
             r_hat = agent.phi.denoise(reward, guidance)
             add("r", (reward - clean).pow(2).sum())
             add("r_hat", (r_hat - clean).pow(2).sum())

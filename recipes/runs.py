@@ -8,7 +8,7 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from cadiff_torchrl.envs.suites import default_mask, resolve_task
+from cadiff_torchrl.envs.suites import resolve_task
 
 
 def read_runs(root: Path, until: int | None = None) -> list[dict]:
@@ -24,8 +24,7 @@ def read_runs(root: Path, until: int | None = None) -> list[dict]:
         cfg = OmegaConf.load(cfg_path)
         curve = _read_scalar(curve_path, until)
         if curve:
-            mask = default_mask(cfg.env.name) if cfg.env.pomdp == "auto" else cfg.env.pomdp
-            env, pomdp = resolve_task(cfg.env.name, mask)  # HopperBLT-P-v0 -> Bullet
+            env, pomdp = resolve_task(cfg.env.name, cfg.env.pomdp)  # HopperBLT-P-v0 -> Bullet
             runs.append(
                 {
                     "task": f"{env}-{pomdp or 'full'}",

@@ -123,13 +123,19 @@ def resolve(cfg, parts: Components | None = None) -> dict[str, Any]:
     if parts.bisim == "pairwise":
         out["bisim.c_r"], out["bisim.c_s"] = float(bisim.c_r), float(bisim.c_s)
     if parts.bisim in ("paper", "pairwise"):
-        weight = bisim.weight
-        if weight == "auto":
-            weight = cfg.network.latent_dim if parts.bisim == "pairwise" else 1.0
-        out["bisim.weight"] = float(weight)
+        out["bisim.weight"] = bisim_weight(cfg, parts.bisim)
         out["bisim.num_samples"] = int(bisim.num_samples)
         out["bisim.generation_steps"] = int(bisim.generation_steps)
     return out
+
+
+def bisim_weight(cfg, form: str | None) -> float:
+    """``bisim.weight``, its ``"auto"`` resolved: 1, or ``network.latent_dim`` for the pairwise
+    form (its RMS-unit squared error times d is in Euclidean units)."""
+    weight = cfg.bisim.weight
+    if weight == "auto":
+        weight = cfg.network.latent_dim if form == "pairwise" else 1.0
+    return float(weight)
 
 
 def nothing_to_denoise(settings: dict[str, Any]) -> list[str]:
@@ -162,12 +168,15 @@ def nothing_to_denoise(settings: dict[str, Any]) -> list[str]:
     return messages
 
 
-def agent_spec(cfg, parts: Components | None = None) -> AgentSpec:
+def agent_spec(
+    cfg, parts: Components | None = None, settings: dict[str, Any] | None = None
+) -> AgentSpec:
     """The library's description of the front-end of ``cfg``: what
     :func:`~cadiff_torchrl.build.build_cadiff` builds (the variant's parts, each denoiser's
-    delta rule and place on the path, the bisimulation, what trains zeta)."""
+    delta rule and place on the path, the bisimulation, what trains zeta). ``parts`` and
+    ``settings``: the variant's resolution and :func:`resolve`'s, when the caller holds them."""
     parts = components_of(cfg) if parts is None else parts
-    settings = resolve(cfg, parts)
+    settings = resolve(cfg, parts) if settings is None else settings
     adm, bisim = cfg.adm, cfg.bisim
 
     def denoiser(delta, on_path: bool, **extra) -> DenoiserSpec:
@@ -213,12 +222,7 @@ def agent_spec(cfg, parts: Components | None = None) -> AgentSpec:
         theta=theta,
         phi=phi,
         bisim=parts.bisim,  # type: ignore[arg-type]
-        # "auto": 1, or latent_dim for the pairwise form (RMS-unit squared error times d)
-        bisim_weight=float(
-            (net.latent_dim if parts.bisim == "pairwise" else 1.0)
-            if bisim.weight == "auto"
-            else bisim.weight
-        ),
+        bisim_weight=bisim_weight(cfg, parts.bisim),  # DBC's too (resolve lists two forms')
         bisim_state_weight=float(bisim.state_weight),
         bisim_reward_weight=float(bisim.reward_weight),
         bisim_c_r=float(bisim.c_r),

@@ -37,11 +37,14 @@ _SUITES = {"popgym-": ("popgym", "popgym")}
 
 def resolve_task(env_id: str, pomdp: str | None) -> tuple[str, str | None]:
     """``(Gymnasium id, mask kind)`` of ``env_id``: a pomdp-baselines id gives its PyBullet
-    task and mask (``pomdp`` must then be None or that mask); any other id is returned as is.
+    task and mask (``pomdp`` must then be None or that mask); any other id is returned as is;
+    ``pomdp="auto"`` is :func:`default_mask`'s.
 
     Raises:
         ValueError: a named task with another ``pomdp``, naming both.
     """
+    if pomdp == "auto":  # the task's own mask
+        pomdp = default_mask(env_id)
     if env_id not in NAMED_TASKS:
         return env_id, pomdp
     gym_id, kind = NAMED_TASKS[env_id]
