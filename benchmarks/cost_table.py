@@ -38,7 +38,6 @@ from torch.profiler import profile
 from benchmarks import kit
 from benchmarks.kit import ModuleFlops, losses_backward, median_ms
 from cadiff_torchrl import RecurrentGRUEncoder, keys
-from recipes.builders import sample
 from recipes.sac_cadiff import Trainer
 
 PAPER_BATCH = 64
@@ -115,7 +114,7 @@ def update_flops(trainer: Trainer, batch_size: int) -> tuple[float, dict[str, fl
 def module_call_ms(trainer: Trainer, name: str, n: int, device: str) -> float:
     """Forward + backward of one call of a module on a batch of ``--batch`` rows."""
     agent, cfg = trainer.agent, trainer.cfg
-    batch = sample(trainer.buffer).to(cfg.device)  # transitions, or the encoder's blocks
+    batch = trainer.buffer.sample_batch().to(cfg.device)  # transitions, or the encoder's blocks
     rows, d_s, d_a = cfg.buffer.batch_size, agent.state_dim, agent.action_dim
     dev = cfg.device
 
@@ -148,7 +147,7 @@ def module_call_ms(trainer: Trainer, name: str, n: int, device: str) -> float:
 
 def replay_bytes(trainer: Trainer) -> int:
     """Bytes the replay buffer stores per transition (one stored step is one transition)."""
-    rows = sample(trainer.buffer).reshape(-1).exclude("index")  # the sampler's, not stored
+    rows = trainer.buffer.sample_batch().reshape(-1).exclude("index")  # the sampler's, not stored
     return sum(t[0].numel() * t.element_size() for t in rows.values(True, True))
 
 

@@ -267,9 +267,7 @@ def recipe_trainer(
 def losses_backward(trainer, batch_size: int | None = None) -> None:
     """The update's forward and backward on one sampled batch (``CaDiffLoss.backward``, as
     the update runs it); gradients discarded."""
-    from recipes.builders import sample
-
-    batch = sample(trainer.buffer, batch_size).to(trainer.cfg.device)
+    batch = trainer.buffer.sample_batch(batch_size).to(trainer.cfg.device)
     losses = trainer.agent.loss(batch)
     trainer.agent.loss.backward(losses)
     trainer.optimizer.zero_grad(set_to_none=True)

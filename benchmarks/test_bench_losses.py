@@ -30,6 +30,7 @@ from cadiff_torchrl import (
 from recipes.agent import Agent
 from recipes.builders import EnvStats
 from recipes.sac_cadiff import make_config
+from recipes.settings import resolve_run
 
 OBS, ACT, LATENT, H = 9, 3, 16, 16
 BATCHES = [64, 256]
@@ -91,7 +92,7 @@ def _sac() -> SACLoss:
         action_low=(-1.0,) * ACT,
         action_high=(1.0,) * ACT,
     )
-    return Agent(cfg, stats).rl_loss
+    return Agent(cfg, stats, resolve_run(cfg)).rl_loss
 
 
 def _losses():

@@ -10,7 +10,7 @@ from __future__ import annotations
 from cadiff_torchrl import keys
 
 # --- an agent's description (AgentSpec, in .spec) -> its front-end and losses, built ---
-from cadiff_torchrl.build import build_cadiff, build_encoder
+from cadiff_torchrl.build import build_cadiff, build_encoder, build_replay_buffer
 
 # --- diffusion maths: the noise schedule (samplers: cadiff_torchrl.diffusion.samplers) ---
 from cadiff_torchrl.diffusion.schedule import NoiseSchedule
@@ -22,7 +22,8 @@ from cadiff_torchrl.envs.factory import make_env
 from cadiff_torchrl.envs.history import HistoryWindow, encoder_transforms, history_from_trajectory
 from cadiff_torchrl.envs.perturbation import Perturbation
 from cadiff_torchrl.envs.pomdp import POMDP_PRESETS
-from cadiff_torchrl.envs.seeding import PerturbedEnv, seed_transforms
+from cadiff_torchrl.envs.seeding import PerturbedEnv, derive_seed, seed_transforms
+from cadiff_torchrl.envs.suites import default_mask, resolve_task
 from cadiff_torchrl.envs.transforms import (
     CleanCopy,
     GaussianNoise,
@@ -42,14 +43,18 @@ from cadiff_torchrl.modules.score_networks import ResidualMLPScoreNet, UNet1DSco
 
 # --- objectives: the ADM loss, the bisimulation losses, the front-end and a TorchRL loss as one ---
 from cadiff_torchrl.objectives.adm import ADMLoss
-from cadiff_torchrl.objectives.bisimulation import BisimulationLoss, PairwiseBisimulationLoss
+from cadiff_torchrl.objectives.bisimulation import (
+    BisimulationLoss,
+    PairwiseBisimulationLoss,
+    check_bisimulation_weights,
+)
 from cadiff_torchrl.objectives.cadiff import CaDiffLoss, backward
 from cadiff_torchrl.objectives.dbc import DBCBisimulationLoss, GaussianTransitionModel
 from cadiff_torchrl.objectives.diffusion_bisimulation import (
     DiffusionBisimulation,
     conditional_samples,
 )
-from cadiff_torchrl.replay import BlockSampler
+from cadiff_torchrl.replay import BlockSampler, FrontEndReplayBuffer
 from cadiff_torchrl.spec import AgentSpec, DenoiserSpec, gradient_table
 
 __all__ = [
@@ -67,6 +72,7 @@ __all__ = [
     "DenoiserSpec",
     "DiffusionBisimulation",
     "Encoder",
+    "FrontEndReplayBuffer",
     "GaussianNoise",
     "GaussianTransitionModel",
     "HistoryWindow",
@@ -85,7 +91,11 @@ __all__ = [
     "backward",
     "build_cadiff",
     "build_encoder",
+    "build_replay_buffer",
+    "check_bisimulation_weights",
     "conditional_samples",
+    "default_mask",
+    "derive_seed",
     "encoder_transforms",
     "gradient_table",
     "history_from_trajectory",
@@ -93,5 +103,6 @@ __all__ = [
     "make_encoder",
     "make_env",
     "make_recurrent_encoder",
+    "resolve_task",
     "seed_transforms",
 ]

@@ -34,9 +34,10 @@ from cadiff_torchrl.objectives.bisimulation import BisimulationLoss, PairwiseBis
 from cadiff_torchrl.objectives.cadiff import CaDiffLoss
 from cadiff_torchrl.objectives.dbc import DBCBisimulationLoss, GaussianTransitionModel
 from cadiff_torchrl.objectives.diffusion_bisimulation import DiffusionBisimulation
+from cadiff_torchrl.replay import FrontEndReplayBuffer
 from cadiff_torchrl.spec import AgentSpec, DenoiserSpec
 
-__all__ = ["build_cadiff", "build_encoder"]
+__all__ = ["build_cadiff", "build_encoder", "build_replay_buffer"]
 
 #: ``rl_loss(state_key, state_dim, actor_key)`` -> the TorchRL loss behind the front-end.
 RLLossFactory = Callable[[NestedKey, int, "NestedKey | None"], LossModule]
@@ -240,3 +241,19 @@ def build_cadiff(
         actor_encoder=actor_encoder,
     )
     return CaDiffLoss(frontend, rl, bisim_weight=spec.bisim_weight)
+
+
+def build_replay_buffer(
+    spec: AgentSpec,
+    size: int,
+    batch_size: int,
+    *,
+    memmap: bool = False,
+    scratch_dir: str | None = None,
+) -> FrontEndReplayBuffer:
+    """The replay ``spec``'s encoder reads (``spec.replay``): transitions, or the recurrent
+    encoder's blocks of ``burn_in + block_targets`` steps; ``batch_size`` trained transitions."""
+    blocks = (spec.burn_in, spec.block_targets) if spec.replay == "blocks" else None
+    return FrontEndReplayBuffer(
+        size, batch_size, blocks=blocks, memmap=memmap, scratch_dir=scratch_dir
+    )

@@ -46,7 +46,7 @@ from cadiff_torchrl.modules.denoiser import AsyncDiffusionDenoiser
 from cadiff_torchrl.modules.encoder import Encoder
 from cadiff_torchrl.modules.latent_noise import LatentNoiseEstimator
 from cadiff_torchrl.objectives.adm import ADMLoss
-from cadiff_torchrl.spec import ZETA_GRAD
+from cadiff_torchrl.spec import BISIM_LOSSES, gradient_table
 
 __all__ = ["CaDiffFrontEnd", "state_key"]
 
@@ -79,7 +79,8 @@ class CaDiffFrontEnd(nn.Module):
             paper's form or the pairwise one, on theta's samples) or
             :class:`~cadiff_torchrl.objectives.dbc.DBCBisimulationLoss`; None for none.
         noise_estimator: re-estimates theta's ``delta`` from the latent noise (None: fixed).
-        zeta_grad: one of :data:`ZETA_GRAD`.
+        zeta_grad: what trains zeta (:data:`~cadiff_torchrl.spec.ZETA_GRAD`): its
+            :func:`~cadiff_torchrl.spec.gradient_table` sets the detaches.
         noise_every: updates between two latent-noise estimates.
         whiten_reg: ridge of the whitening from the noise estimate.
         target_tau: soft-update rate of the pairwise form's target encoder.
@@ -122,8 +123,13 @@ class CaDiffFrontEnd(nn.Module):
         actor_encoder: Encoder | None = None,
     ) -> None:
         super().__init__()
-        if zeta_grad not in ZETA_GRAD:
-            raise ValueError(f"zeta_grad must be one of {ZETA_GRAD}, got {zeta_grad!r}")
+        #: loss -> the groups it trains; the detaches below are read from it
+        self.table = gradient_table(zeta_grad)
+        bisim_rows = {"encoder" in self.table[n] for n in BISIM_LOSSES}
+        if len(bisim_rows) != 1:  # they share one zeta_t: all reach zeta or none does
+            raise ValueError(f"gradient table: the bisimulation rows disagree on zeta {self.table}")
+        self.critic_trains_zeta = "encoder" in self.table["loss_qvalue"]
+        self.bisim_trains_zeta = bisim_rows.pop()
         check_int("noise_every", noise_every)
         check_number("target_tau", target_tau, gt=0, le=1)
         check_number("whiten_reg", whiten_reg, gt=0)
@@ -139,7 +145,6 @@ class CaDiffFrontEnd(nn.Module):
         self.actor_encoder = actor_encoder
         self.adm_state_loss, self.adm_reward_loss = adm_state_loss, adm_reward_loss
         self.bisim_loss, self.noise_estimator = bisim_loss, noise_estimator
-        self.zeta_grad = zeta_grad
         self.noise_every, self.whiten_reg, self.target_tau = noise_every, whiten_reg, target_tau
         self.state_on_path, self.reward_on_path = bool(state_on_path), bool(reward_on_path)
         self.estimate_delta = bool(estimate_delta)
@@ -280,7 +285,7 @@ class CaDiffFrontEnd(nn.Module):
         # 4. bisimulation
         if self.bisim_loss is not None:
             assert s_tilde_t is not None
-            zeta_t = s_tilde_t if self.zeta_grad != "critic" else s_tilde_t.detach()
+            zeta_t = s_tilde_t if self.bisim_trains_zeta else s_tilde_t.detach()
             s_bar = None  # the pairwise form's target encoding of o_t
             if self.encoder_target is not None:
                 with torch.no_grad():
@@ -294,15 +299,14 @@ class CaDiffFrontEnd(nn.Module):
             }
             if s_bar is not None:
                 states[keys.LATENT_TARGET] = s_bar
-            # zeta_grad=critic: the bisimulation reaches no encoder parameter (DBC runs its
-            # own models on zeta's outputs; CaDiff's forms read the detached zeta_t)
-            critic_only = self.zeta_grad == "critic"
+            # a table without zeta in the bisimulation rows: it reaches no encoder parameter
+            # (DBC runs its own models on zeta's outputs; CaDiff's forms read the detached zeta_t)
             encoder = cast(nn.Module, self.encoder)
-            frozen = frozen_parameters(encoder) if critic_only else nullcontext()
+            frozen = nullcontext() if self.bisim_trains_zeta else frozen_parameters(encoder)
             with frozen:
                 out.update(self.bisim_loss(_td(states, batch)).to_dict())
-        # 5. what the RL loss reads (the critic's graph to zeta unless zeta_grad=bisim)
-        if self.zeta_grad == "bisim":
+        # 5. what the RL loss reads (the critic's graph to zeta where its table row says so)
+        if not self.critic_trains_zeta:
             rl_state = rl_state.detach()
         next_entries = {
             self.out_key: td_next.get(self.out_key),

@@ -1,4 +1,5 @@
-"""Replay of consecutive steps for the recurrent encoder (docs/encoder.md).
+"""Replay as the front-end's encoder needs it (:class:`FrontEndReplayBuffer`), and replay of
+consecutive steps for the recurrent encoder (docs/encoder.md).
 
 The buffer stores each step once (no history windows): a 2-D TorchRL storage
 ``[time, stream]`` (``LazyTensorStorage(size, ndim=2)`` or ``LazyMemmapStorage``, extended
@@ -10,16 +11,107 @@ the encoder runs over each block once and the losses train on its last ``targets
 from __future__ import annotations
 
 import json
+import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.data.replay_buffers.storages import Storage
 
+from cadiff_torchrl import keys
 from cadiff_torchrl._utils import check_int
 
-__all__ = ["BlockSampler"]
+__all__ = ["EPHEMERAL_KEYS", "BlockSampler", "FrontEndReplayBuffer", "storable"]
+
+#: Entries written by the acting policy that the update recomputes: not stored.
+EPHEMERAL_KEYS = (keys.STATE_DENOISED, keys.LATENT, keys.ACTOR_LATENT, "loc", "scale", "collector")
+#: The recurrent encoders' carried states (the critic's, the actor's own)...
+_STATES = (keys.RECURRENT_STATE, keys.RECURRENT_STATE_OUT, keys.ACTOR_STATE, keys.ACTOR_STATE_OUT)
+#: ...at the root and under "next", and the guidance an update recomputes for "next".
+_RECURRENT_EPHEMERAL: tuple[NestedKey, ...] = (
+    *_STATES,
+    *[(keys.NEXT, state) for state in _STATES],
+    (keys.NEXT, keys.IS_INIT),
+    (keys.NEXT, keys.PREV_STATE_DENOISED),
+    (keys.NEXT, keys.PREV_ACTION),
+)
+
+
+def storable(data: TensorDictBase, *, streams: bool = False) -> TensorDictBase:
+    """A collector batch as the replay buffer stores it: flattened to transitions, or with
+    ``streams`` as ``[stream, time]`` (the recurrent encoder's blocks, theta's stored guidance
+    in float16: docs/encoder.md); without what the update recomputes and the clean copies
+    (evaluation only: no training code may read them, docs/method.md §1)."""
+    clean = [k for k in data.keys(True, True) if keys.is_clean_key(k)]
+    drop: list[NestedKey] = [*EPHEMERAL_KEYS, *[(keys.NEXT, k) for k in EPHEMERAL_KEYS], *clean]
+    if not streams:
+        return data.reshape(-1).exclude(*drop)
+    data = data if data.ndim == 2 else data.reshape(1, -1)
+    data = data.exclude(*drop, *_RECURRENT_EPHEMERAL)
+    if keys.PREV_STATE_DENOISED in data:  # theta's guidance, O(1) values: half precision
+        data.set(keys.PREV_STATE_DENOISED, data.get(keys.PREV_STATE_DENOISED).half())
+    return data
+
+
+class FrontEndReplayBuffer(TensorDictReplayBuffer):
+    """The replay a front-end's encoder needs (``AgentSpec.replay``): uniform transitions, or
+    with ``blocks=(burn_in, targets)`` the recurrent encoder's blocks of consecutive steps
+    (:class:`BlockSampler` on a ``[time, stream]`` storage). :meth:`store` keeps a collector
+    batch as it must be kept, :meth:`sample_batch` returns what the front-end reads.
+
+    Args:
+        size: steps the storage holds.
+        batch_size: trained transitions per batch (with ``blocks``: a multiple of targets).
+        blocks: ``(burn_in, targets)``, or None for transitions.
+        memmap: a memory-mapped storage (in ``scratch_dir``, default a fresh temp folder).
+    """
+
+    def __init__(
+        self,
+        size: int,
+        batch_size: int,
+        *,
+        blocks: tuple[int, int] | None = None,
+        memmap: bool = False,
+        scratch_dir: str | None = None,
+    ) -> None:
+        ndim = 1 if blocks is None else 2
+        if memmap:
+            scratch = scratch_dir or tempfile.mkdtemp(prefix="cadiff_rb_")
+            storage: Storage = LazyMemmapStorage(size, scratch_dir=scratch, ndim=ndim)
+        else:
+            storage = LazyTensorStorage(size, ndim=ndim)
+        if blocks is None:
+            super().__init__(storage=storage, batch_size=batch_size)
+            return
+        sampler = BlockSampler(burn_in=blocks[0], targets=blocks[1])
+        if batch_size % sampler.targets:
+            raise ValueError(f"batch_size must be a multiple of targets={blocks[1]}: {batch_size}")
+        rows = batch_size // sampler.targets * sampler.block_len
+        super().__init__(storage=storage, sampler=sampler, batch_size=rows)
+
+    @property
+    def blocks(self) -> bool:
+        return isinstance(self.sampler, BlockSampler)
+
+    def store(self, data: TensorDictBase) -> None:
+        """Extend with a collector batch (or rollout), without what an update recomputes
+        (:func:`storable`)."""
+        self.extend(storable(data, streams=self.blocks))
+
+    def sample_batch(self, batch_size: int | None = None) -> TensorDictBase:
+        """One batch of ``batch_size`` trained transitions (default: the buffer's):
+        ``[batch_size]`` transitions, or ``[blocks, block_len]`` blocks whose last ``targets``
+        rows are trained on."""
+        sampler = self.sampler
+        if not isinstance(sampler, BlockSampler):
+            return self.sample(batch_size)
+        rows = None if batch_size is None else batch_size // sampler.targets * sampler.block_len
+        return self.sample(rows).reshape(-1, sampler.block_len)
 
 
 class BlockSampler(Sampler):

@@ -11,7 +11,14 @@ from typing import Literal
 
 from cadiff_torchrl import keys
 
-__all__ = ["GRADIENT_TABLE", "ZETA_GRAD", "AgentSpec", "DenoiserSpec", "gradient_table"]
+__all__ = [
+    "BISIM_LOSSES",
+    "GRADIENT_TABLE",
+    "ZETA_GRAD",
+    "AgentSpec",
+    "DenoiserSpec",
+    "gradient_table",
+]
 
 #: Which losses train the encoder: all its table rows, the critic only, or the bisimulation
 #: only (the paper's Alg. 1).
@@ -32,6 +39,11 @@ GRADIENT_TABLE: dict[str, frozenset[str]] = {
     "loss_transition": frozenset({"encoder", "dbc_transition"}),
     "loss_reward": frozenset({"encoder", "dbc_transition", "dbc_reward"}),
 }
+
+#: The bisimulation's loss entries (both CaDiff forms and DBC's): they read one zeta_t, so
+#: their rows agree on the encoder.
+BISIM_LOSSES = ("loss_bisim_state", "loss_bisim_reward", "loss_bisim_pairwise", "loss_bisim",
+                "loss_transition", "loss_reward")  # fmt: skip
 
 
 def gradient_table(zeta_grad: str = "both") -> dict[str, frozenset[str]]:

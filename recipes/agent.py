@@ -13,15 +13,16 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torch import nn
+from torchrl.data import Bounded
 from torchrl.envs.transforms import Transform
 from torchrl.objectives import LossModule
 
 from cadiff_torchrl import AsyncDiffusionDenoiser, build_cadiff
 from cadiff_torchrl.frontend import CaDiffFrontEnd
-from recipes.algos import make_rl_parts, rl_groups
+from recipes.algos import make_rl_parts
 from recipes.builders import EnvStats
-from recipes.settings import agent_spec, resolve
-from recipes.variants import Components, components_of
+from recipes.settings import RunSettings
+from recipes.variants import Components
 
 
 class Agent(nn.Module):
@@ -31,15 +32,15 @@ class Agent(nn.Module):
         cfg: the recipe config.
         stats: the run's :class:`~recipes.builders.EnvStats` (sizes, action bounds, and the
             normalisation that ``delta="auto"`` reads the noise std in).
+        run: ``cfg`` resolved (``recipes/settings.py::resolve_run``): what is built.
     """
 
-    def __init__(self, cfg, stats: EnvStats) -> None:
+    def __init__(self, cfg, stats: EnvStats, run: RunSettings) -> None:
         super().__init__()
         self.cfg = cfg
-        self.parts: Components = components_of(cfg)  # the one resolution of the variant
-        # theta's and phi's delta, whitening, what RL reads
-        self.settings = settings = resolve(cfg, self.parts)
-        self.spec = spec = agent_spec(cfg, self.parts, settings)  # what the library builds
+        self.parts: Components = run.parts
+        self.settings = settings = run.settings  # theta's and phi's delta, what RL reads...
+        self.spec = spec = run.spec  # what the library builds
         self.table = spec.gradient_table
         self.obs_dim, self.action_dim = stats.obs_dim, stats.action_dim
         # the state the policy reads: the latent with an encoder, else the observation
@@ -51,12 +52,15 @@ class Agent(nn.Module):
         self.obs_noise_std: list[float] = obs_noise.expand(self.obs_dim).tolist()
         self.reward_noise_std = reward_std / stats.reward_scale
 
+        low, high = torch.tensor(stats.action_low), torch.tensor(stats.action_high)
+        action_spec = Bounded(low=low, high=high, shape=(self.action_dim,), device=cfg.device)
+
         def rl_loss(state_key, state_dim: int, actor_key) -> LossModule:
             rl = make_rl_parts(
                 cfg,
                 in_key=state_key,
                 state_dim=state_dim,
-                action_spec=stats.action_spec(cfg.device),
+                action_spec=action_spec,
                 actor_key=actor_key,
             )
             self.actor, self.acting_actor = rl.actor, rl.acting_actor
@@ -71,6 +75,11 @@ class Agent(nn.Module):
             obs_noise_std=obs_noise.tolist(),
             reward_noise_std=self.reward_noise_std,
         )
+        # one Adam over the groups of the gradient table (all learning rates are 3e-4 in the
+        # paper; CrossQ's preset: 1e-3 with beta1 0.5, recipes/algos.py)
+        lr, beta1 = settings["optim.lr"], settings["optim.adam_beta1"]
+        groups = self.loss.param_groups(lr)
+        self.optimizer = torch.optim.Adam(groups, foreach=True, betas=(beta1, 0.999))
 
     # ------------------------------------------------------------------ parts by name
     @property
@@ -107,7 +116,7 @@ class Agent(nn.Module):
 
     def module_groups(self) -> dict[str, list[nn.Parameter]]:
         """Trainable parameters by the names used in the gradient table."""
-        return {**rl_groups(self.rl_loss), **self.frontend.module_groups()}
+        return self.loss.module_groups()
 
     def before_update(self, batch: TensorDictBase, updates: int) -> None:
         self.frontend.before_update(batch, updates)

@@ -42,6 +42,11 @@ ALGO_DEFAULTS: dict[str, dict] = {
 }
 
 
+def algo_settings(cfg) -> dict:
+    """Every ``"auto"`` of :data:`ALGO_DEFAULTS` resolved for ``cfg.algo``."""
+    return {name: algo_setting(cfg, name) for name in ALGO_DEFAULTS[cfg.algo]}
+
+
 def algo_setting(cfg, name: str):
     """``optim.<name>`` / ``network.<name>`` of ``cfg``, with ``"auto"`` resolved for its algo."""
     value = cfg.network.critic_hidden if name == "critic_hidden" else cfg.optim[name]
@@ -141,17 +146,6 @@ def make_rl_parts(
     loss.make_value_estimator(gamma=gamma)
     updater = SoftUpdate(loss, tau=cfg.optim.tau) if cfg.algo != "crossq" else None
     return RLParts(loss=loss, actor=actor, acting_actor=acting, target_updater=updater)
-
-
-def rl_groups(loss: LossModule) -> dict[str, list[nn.Parameter]]:
-    """The RL loss's trainable parameters by gradient-table group."""
-    groups = {
-        "actor": list(loss.actor_network_params.values(True, True)),
-        "qvalue": list(loss.qvalue_network_params.values(True, True)),
-    }
-    if hasattr(loss, "log_alpha"):  # SAC and CrossQ tune the entropy temperature
-        groups["alpha"] = [loss.log_alpha]
-    return groups
 
 
 class _BatchRenormCritic(nn.Module):

@@ -77,6 +77,26 @@ def read(path: str | os.PathLike) -> dict[str, Any]:
     return state
 
 
+def identity(cfg, stats, state_dim: int) -> dict[str, Any]:
+    """What a checkpoint must share with the run that resumes it (:data:`IDENTITY_FIELDS`):
+    the variant, the task and its sizes (``stats``: the run's ``EnvStats``), the noise,
+    delta and the encoder's layout."""
+    return {
+        "variant": cfg.variant,
+        "algo": cfg.algo,
+        "env": cfg.env.name,
+        "pomdp": cfg.env.pomdp,
+        "obs_dim": stats.obs_dim,
+        "action_dim": stats.action_dim,
+        "state_dim": state_dim,
+        "obs_noise": float(cfg.env.obs_noise),
+        "reward_noise": float(cfg.env.reward_noise),
+        "delta": str(cfg.adm.delta),
+        "history": int(cfg.network.history),
+        "encoder": str(cfg.network.encoder),
+    }
+
+
 def verify(path: str | os.PathLike, state: dict[str, Any], identity: dict[str, Any]) -> None:
     """Refuse a checkpoint whose identity differs from the run's ``identity``."""
     saved = state.get("identity", {})
@@ -89,6 +109,27 @@ def verify(path: str | os.PathLike, state: dict[str, Any], identity: dict[str, A
         raise CheckpointMismatch(
             f"resume: checkpoint {str(path)!r} is from another run ({'; '.join(diffs)})"
         )
+
+
+def restore(path: str | os.PathLike, state: dict[str, Any], trainer) -> dict[str, int]:
+    """Load a checkpoint ``state`` (read from ``path``) into ``trainer``: its agent, optimiser,
+    replay buffer, SURE gate and RNG; returns the counters (frames, updates, segment,
+    last_eval_frame) for the trainer to continue from."""
+    try:
+        trainer.agent.load_state_dict(state["agent"])
+    except RuntimeError as err:  # another layout of the agent's modules
+        raise CheckpointMismatch(
+            f"resume: the checkpoint's agent was written by another version of the recipe "
+            f"({str(err).splitlines()[0]})"
+        ) from None
+    trainer.optimizer.load_state_dict(state["optimizer"])
+    load_buffer(path, state, trainer.buffer)
+    if trainer.sure_gate is not None:
+        trainer.sure_gate.restore(trainer.agent.frontend, float(state.get("sure_gate", -1.0)))
+    torch.set_rng_state(state["rng_torch"])
+    if state["rng_cuda"]:
+        torch.cuda.set_rng_state_all(state["rng_cuda"])
+    return dict(state["counters"])
 
 
 def load_buffer(path: str | os.PathLike, state: dict[str, Any], buffer) -> None:

@@ -1,7 +1,8 @@
 """Checks of a recipe config, before anything is built (``validate``; the message names the
-field): each field's range, as a table read with the library's one range check
-(``check_int`` / ``check_number``, which the constructors use too), then the rules between
-fields."""
+field, :class:`~recipes.errors.ConfigError`): each field's range, as a table read with the
+library's one range check (``check_int`` / ``check_number``, which the constructors use
+too), then the rules between fields; the rules of the variant's parts last
+(``recipes/variants.py::checked_components``)."""
 
 from __future__ import annotations
 
@@ -12,16 +13,9 @@ from omegaconf import OmegaConf
 
 from cadiff_torchrl._utils import check_int, check_number
 from recipes.config import choices
-
-
-class ConfigError(ValueError):
-    """A config field is invalid; the message names the field."""
-
-
-def _require(ok: bool, field_name: str, message: str) -> None:
-    if not ok:
-        raise ConfigError(f"{field_name}: {message}")
-
+from recipes.errors import ConfigError
+from recipes.errors import require as _require
+from recipes.variants import Components, checked_components
 
 #: Integer fields that must be >= the given minimum.
 _MIN_INT = {
@@ -82,18 +76,15 @@ def _in_range(check, name: str, value, *, unless: str | None = None, **bounds) -
         raise ConfigError(str(error) + (f" (or {unless!r})" if unless else "")) from None
 
 
-def validate(cfg: Any) -> None:
+def validate(cfg: Any) -> Components:
     """Fails before training starts, naming the offending field; first fills
     ``env.pomdp=auto`` with the task's own mask (``default_mask``), so that the run's folder
-    and its saved config name the mask it ran with."""
-    from cadiff_torchrl import POMDP_PRESETS
-    from cadiff_torchrl.envs.suites import default_mask, resolve_task
+    and its saved config name the mask it ran with. Returns the variant's parts, checked
+    against the fields they read (``recipes/variants.py::checked_components``)."""
+    from cadiff_torchrl import POMDP_PRESETS, default_mask, resolve_task
 
     if cfg.env.pomdp == "auto":
         cfg.env.pomdp = default_mask(cfg.env.name)
-    from cadiff_torchrl.objectives.bisimulation import check_bisimulation_weights
-    from recipes.variants import components_of
-
     get = lambda name: OmegaConf.select(cfg, name)  # noqa: E731
     for name, allowed in choices().items():
         _require(get(name) in allowed, name, f"expected one of {allowed}, got {get(name)!r}")
@@ -167,45 +158,6 @@ def validate(cfg: Any) -> None:
         _in_range(check_int, name, get(name), unless="auto", low=0, high=steps)
     _in_range(check_number, "bisim.weight", cfg.bisim.weight, unless="auto", gt=0)
     _in_range(check_int, "adm.k0", cfg.adm.k0, unless="delta", low=1, high=steps)
-    parts = components_of(cfg)
-    if parts.encoder == "recurrent":
-        _require(
-            buf.batch_size % buf.block_targets == 0,
-            "buffer.batch_size",
-            f"must be a multiple of buffer.block_targets={buf.block_targets} (the recurrent "
-            f"encoder trains on blocks), got {buf.batch_size}",
-        )
-        per_stream = first // col.num_workers
-        _require(
-            per_stream >= buf.burn_in + buf.block_targets,
-            "buffer.burn_in",
-            f"burn_in + block_targets = {buf.burn_in + buf.block_targets} steps exceed the "
-            f"{per_stream} steps per stream available at the first update",
-        )
-    _require(
-        not cfg.network.actor_batch_renorm or cfg.algo == "crossq",
-        "network.actor_batch_renorm",
-        f"is CrossQ's actor layout (algo=crossq); algo={cfg.algo!r}",
-    )
-    _require(
-        not cfg.network.separate_encoders
-        or (parts.encoder == "recurrent" and parts.theta is None and parts.bisim is None),
-        "network.separate_encoders",
-        f"gives the actor its own encoder beside the critic's, for a recurrent baseline "
-        f"(the recurrent encoder, no theta, no bisimulation: sac_encoder); "
-        f"variant={cfg.variant!r}, network.encoder={cfg.network.encoder!r}",
-    )
-    _require(
-        cfg.zeta_grad != "bisim" or (parts.encoder and parts.bisim is not None),
-        "zeta_grad",
-        f"'bisim' trains zeta by the bisimulation loss alone, which variant={cfg.variant!r} "
-        "does not have (the encoder would never learn)",
-    )
-    if parts.bisim == "pairwise":  # c_r, c_s weigh the pairwise form only
-        try:
-            check_bisimulation_weights(cfg.bisim.c_r, cfg.bisim.c_s, cfg.optim.gamma)
-        except ValueError as err:
-            raise ConfigError(f"bisim.c_r/c_s: {err}") from None
     # the algorithm's own settings: "auto" takes recipes/algos.py's preset
     _in_range(check_int, "optim.policy_delay", cfg.optim.policy_delay, unless="auto", low=1)
     _in_range(check_int, "network.critic_hidden", cfg.network.critic_hidden, unless="auto", low=1)
@@ -214,3 +166,12 @@ def validate(cfg: Any) -> None:
     if cfg.optim.max_grad_norm is not None:  # null: no clipping
         _in_range(check_number, "optim.max_grad_norm", cfg.optim.max_grad_norm, gt=0)
     _in_range(check_number, "optim.target_entropy", cfg.optim.target_entropy, unless="auto")
+    _require(
+        not cfg.network.actor_batch_renorm or cfg.algo == "crossq",
+        "network.actor_batch_renorm",
+        f"is CrossQ's actor layout (algo=crossq); algo={cfg.algo!r}",
+    )
+    return checked_components(cfg)
+
+
+__all__ = ["ConfigError", "validate"]

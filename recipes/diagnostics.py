@@ -35,6 +35,7 @@ from tensordict import TensorDictBase
 
 from cadiff_torchrl import keys
 from cadiff_torchrl.metrics.sure import sure
+from recipes.settings import withheld
 
 #: One draw for every call of a SURE: a denoiser whose sampler draws noise is then a function.
 SURE_SEED = 0
@@ -70,22 +71,6 @@ class SureGate:
         """A checkpoint's running ratio, and phi's place on the path with it."""
         self.ratio = None if ratio < 0 else ratio
         frontend.reward_on_path = self.ratio is not None and self.ratio < 1.0
-
-
-def withheld(cfg) -> dict[str, str]:
-    """The clean-copy diagnostics a run withholds, by input, with the reason: an env that
-    brings its own noise (declared ``env.own_obs_noise`` / ``own_reward_noise``) passes it
-    into the clean copies too, so a ratio against them divides by the library's noise only
-    (or by nothing). SURE, which reads the declared std, still reports."""
-    out = {}
-    for name, field in (("obs", "own_obs_noise"), ("reward", "own_reward_noise")):
-        if cfg.env[field] > 0:
-            out[name] = (
-                f"the clean copies of the {name} carry the env's own noise (env.{field}="
-                f"{cfg.env[field]}): the clean-copy {name} diagnostics are withheld, SURE "
-                "reports where its noise model holds"
-            )
-    return out
 
 
 def _acting_state(agent, td: TensorDictBase) -> torch.Tensor:

@@ -23,8 +23,9 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from recipes.builders import default_exp_name
+from cadiff_torchrl import default_mask
 from recipes.checkpoint import CheckpointMismatch
+from recipes.config import BufferConfig
 
 #: Fields a continued run may change: they steer how far and how visibly a run goes, not
 #: what it computes (``collector.total_frames`` lengthens a finished run).
@@ -32,6 +33,37 @@ RUN_CONTROL = ("resume", "collector.total_frames", "stop_after_frames", "logger.
 
 CHECKPOINT = "checkpoint.pt"
 SUMMARY = "summary.json"
+
+
+#: The recipe's default replayed blocks: (burn-in, trained rows).
+_DEFAULT_BLOCKS = (BufferConfig.burn_in, BufferConfig.block_targets)
+
+
+def default_exp_name(cfg) -> str:
+    """The run folder: ``<variant>[_<algo>][_<form>][_z<zeta_grad>][_sep][_blocks<B>+<T>]``
+    then ``_<env>_<pomdp>_n<noise>_r<reward noise>_d<delta>_s<seed>`` (the bracketed tags
+    only where not the defaults: separate actor and critic encoders, the replayed blocks'
+    burn-in and trained rows).
+
+    Noise, delta, a non-default algo, bisimulation form, ``zeta_grad`` and the recurrent
+    control's options are in the name so that sweeps over them don't collide.
+    """
+    env, buf = cfg.env, cfg.buffer
+    pomdp = default_mask(env.name) if env.pomdp == "auto" else env.pomdp  # as validate fills it
+    blocks = (buf.burn_in, buf.block_targets)
+    tags = "".join(
+        [
+            f"_{cfg.algo}" if cfg.algo != "sac" else "",
+            f"_{cfg.bisim.form}" if cfg.bisim.form != "paper" else "",
+            f"_z{cfg.zeta_grad}" if cfg.zeta_grad != "both" else "",
+            "_sep" if cfg.network.separate_encoders else "",
+            f"_blocks{blocks[0]}+{blocks[1]}" if blocks != _DEFAULT_BLOCKS else "",
+        ]
+    )
+    return (
+        f"{cfg.variant}{tags}_{env.name}_{pomdp}_n{env.obs_noise}_r{env.reward_noise}"
+        f"_d{cfg.adm.delta}_s{cfg.seed}"
+    )
 
 
 def path(cfg: DictConfig) -> Path:

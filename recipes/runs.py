@@ -105,8 +105,8 @@ def _read_scalar(path: Path, until: int | None = None) -> list[tuple[int, float]
 def grid_runs(experiment: str, log_dir: Path) -> tuple[list[str], list[str]]:
     """The run folders of an experiment's grid, in its sweep order (named as the recipe
     names them), and those of them without a ``summary.json`` under ``log_dir``."""
-    from recipes.builders import default_exp_name
     from recipes.config import compose, grid_overrides
+    from recipes.rundir import default_exp_name
 
     names = [default_exp_name(compose(overrides)) for overrides in grid_overrides(experiment)]
     return names, [name for name in names if not (log_dir / name / "summary.json").is_file()]

@@ -29,7 +29,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
-from cadiff_torchrl import keys
+from cadiff_torchrl import build_replay_buffer, keys
 from recipes import checkpoint, diagnostics, rundir
 from recipes.agent import Agent
 from recipes.builders import (
@@ -37,19 +37,15 @@ from recipes.builders import (
     build_collector,
     build_env,
     build_logger,
-    build_optimizer,
-    build_replay_buffer,
     env_factory,
     fit_env_stats,
     purpose_seed,
-    sample,
     seed_everything,
-    storable,
 )
 from recipes.checks import validate
 from recipes.config import PRESETS, methods, register_configs, structured
 from recipes.machine import machine
-from recipes.settings import nothing_to_denoise
+from recipes.settings import resolve_run
 
 
 def make_config(
@@ -70,12 +66,14 @@ class Trainer:
     """One run: the agent, its optimiser, replay buffer, logger and counters."""
 
     def __init__(self, cfg: DictConfig) -> None:
-        validate(cfg)
         if cfg.code_commit is None:
             cfg.code_commit = rundir.code_commit()
         self.cfg = cfg
-        seed_everything(cfg.seed)
-        torch.set_num_threads(cfg.threads)
+        # 1. the config resolved once: validated, every "auto" filled, the agent's spec
+        run = resolve_run(cfg)
+        for message in run.warnings:
+            warnings.warn(message, UserWarning, stacklevel=2)
+        # 2. the run's folder and the checkpoint it resumes from
         self.exp_dir = rundir.path(cfg)
         self.ckpt_path = self.exp_dir / rundir.CHECKPOINT
         resume_from = cfg.resume
@@ -83,54 +81,50 @@ class Trainer:
             rundir.check_same_run(self.exp_dir, cfg)
             resume_from = self.ckpt_path if self.ckpt_path.is_file() else None
         resume_state = checkpoint.read(resume_from) if resume_from else None
-        if resume_state is not None:
-            self.stats = EnvStats(**resume_state["env_stats"])
-        else:
-            self.stats = fit_env_stats(cfg, purpose_seed(cfg.seed, "normalisation"))
-        self.agent = Agent(cfg, self.stats)
+        stats = None
+        if resume_state is not None:  # another run's checkpoint is refused before any change
+            stats = EnvStats(**resume_state["env_stats"])
+            identity = checkpoint.identity(cfg, stats, run.spec.state_dim(stats.obs_dim))
+            checkpoint.verify(resume_from, resume_state, identity)
+        if resume_from or cfg.resume == "auto":  # rows past the checkpoint are replayed
+            frames = resume_state["counters"]["frames"] if resume_state else 0
+            rundir.truncate_scalars(self.exp_dir, frames)
+        # 3. the logger, the seeds and the task's statistics (the checkpoint's, or fitted on
+        # random-policy frames)
+        self.logger = build_logger(cfg, self.exp_dir.name, str(self.exp_dir.parent))
+        torch.set_num_threads(cfg.threads)
+        seed_everything(cfg.seed)
+        if stats is None:
+            stats = fit_env_stats(cfg, purpose_seed(cfg.seed, "normalisation"))
+        self.stats = stats
+        # 4. the agent, its optimiser and its replay (the encoder's layout), then the state
+        self.agent = Agent(cfg, self.stats, run)
         self.agent.to(cfg.device)
-        settings = self.agent.settings  # the config resolved once
-        for message in [*nothing_to_denoise(settings), *diagnostics.withheld(cfg).values()]:
-            warnings.warn(message, UserWarning, stacklevel=2)
-        self.optimizer = build_optimizer(
-            self.agent, settings["optim.lr"], settings["optim.adam_beta1"]
+        self.optimizer = self.agent.optimizer
+        buf = cfg.buffer
+        self.buffer = build_replay_buffer(
+            run.spec, buf.size, buf.batch_size, memmap=buf.memmap, scratch_dir=buf.scratch_dir
         )
-        self.buffer = build_replay_buffer(cfg, self.agent.parts)
         self.loss_fn = torch.compile(self.agent.loss) if cfg.compile else self.agent.loss
-        self.identity = {
-            "variant": cfg.variant,
-            "algo": cfg.algo,
-            "env": cfg.env.name,
-            "pomdp": cfg.env.pomdp,
-            "obs_dim": self.stats.obs_dim,
-            "action_dim": self.stats.action_dim,
-            "state_dim": self.agent.state_dim,
-            "obs_noise": float(cfg.env.obs_noise),
-            "reward_noise": float(cfg.env.reward_noise),
-            "delta": str(cfg.adm.delta),
-            "history": int(cfg.network.history),
-            "encoder": str(cfg.network.encoder),
-        }
         # TD3 updates the actor and the targets every 2nd update, CrossQ its actor every 3rd
-        self.policy_delay = settings["optim.policy_delay"]
-        self.sure_gate = diagnostics.SureGate() if settings.get("phi.on_path") == "auto" else None
+        self.policy_delay = run.settings["optim.policy_delay"]
+        gated = run.settings.get("phi.on_path") == "auto"
+        self.sure_gate = diagnostics.SureGate() if gated else None
         self.frames = self.updates = self.segment = 0
         self.update_credit = 0.0
         self.last_eval_frame = 0
-        if resume_state is not None:
-            checkpoint.verify(resume_from, resume_state, self.identity)
-            checkpoint.load_buffer(resume_from, resume_state, self.buffer)
-            self._restore(resume_state)
-        if resume_from or cfg.resume == "auto":  # rows past the checkpoint are replayed
-            rundir.truncate_scalars(self.exp_dir, self.frames)
-        self.logger = build_logger(cfg, self.exp_dir.name, str(self.exp_dir.parent))
+        if resume_state is not None:  # the modules, the optimiser, the buffer, the RNG...
+            counters = checkpoint.restore(resume_from, resume_state, self)
+            self.frames, self.updates = counters["frames"], counters["updates"]
+            self.segment, self.last_eval_frame = counters["segment"], counters["last_eval_frame"]
+            self.update_credit = float(resume_state["update_credit"])
         self.exp_dir.mkdir(parents=True, exist_ok=True)
         OmegaConf.save(cfg, self.exp_dir / "config.yaml")  # read by recipes/tables.py
 
     # ------------------------------------------------------------------ state
     def state(self) -> dict[str, Any]:
         return {
-            "identity": self.identity,
+            "identity": checkpoint.identity(self.cfg, self.stats, self.agent.state_dim),
             "agent": self.agent.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "counters": {
@@ -146,25 +140,6 @@ class Trainer:
             "env_stats": asdict(self.stats),
         }
 
-    def _restore(self, state: dict[str, Any]) -> None:
-        try:
-            self.agent.load_state_dict(state["agent"])
-        except RuntimeError as err:  # another layout of the agent's modules
-            raise checkpoint.CheckpointMismatch(
-                f"resume: the checkpoint's agent was written by another version of the recipe "
-                f"({str(err).splitlines()[0]})"
-            ) from None
-        self.optimizer.load_state_dict(state["optimizer"])
-        counters = state["counters"]
-        self.frames, self.updates = counters["frames"], counters["updates"]
-        self.segment, self.last_eval_frame = counters["segment"], counters["last_eval_frame"]
-        self.update_credit = float(state["update_credit"])
-        if self.sure_gate is not None:
-            self.sure_gate.restore(self.agent.frontend, float(state.get("sure_gate", -1.0)))
-        torch.set_rng_state(state["rng_torch"])
-        if state["rng_cuda"]:
-            torch.cuda.set_rng_state_all(state["rng_cuda"])
-
     def save_checkpoint(self, path: Path | None = None) -> None:
         buffer = self.buffer if self.cfg.checkpoint.save_buffer else None
         checkpoint.save(path or self.ckpt_path, self.state(), buffer)
@@ -173,7 +148,7 @@ class Trainer:
     def update(self, diagnose: bool = False) -> dict[str, float]:
         """One gradient step; with ``diagnose``, also the gradient each loss sends into zeta."""
         agent = self.agent
-        batch = sample(self.buffer).to(self.cfg.device)
+        batch = self.buffer.sample_batch().to(self.cfg.device)
         agent.before_update(batch, self.updates)
         losses = self.loss_fn(batch)
         # every entry in one tensor: one device sync per update for the NaN check and the logs
@@ -314,7 +289,7 @@ class Trainer:
     def store(self, data: TensorDictBase) -> None:
         """Extend the replay buffer with a collector batch (or rollout), as the spec's replay
         layout keeps it (blocks of consecutive steps for the recurrent encoder)."""
-        self.buffer.extend(storable(data, streams=self.agent.spec.replay == "blocks"))
+        self.buffer.store(data)
 
     def _after_batch(self, data: TensorDict, metrics: dict[str, float]) -> None:
         cfg = self.cfg

@@ -10,16 +10,66 @@ override against the defaults (an override changes only the settings it names).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
-from cadiff_torchrl.spec import AgentSpec, DenoiserSpec
-from recipes.algos import algo_setting
-from recipes.variants import Components, components_of, gradient_table
+from cadiff_torchrl import AgentSpec, DenoiserSpec, gradient_table
+from recipes.algos import algo_settings
+from recipes.checks import validate
+from recipes.variants import Components, components_of
 
 #: theta's delta on the latent with ``adm.delta=auto``: re-estimated from the latent noise.
 ESTIMATED = "estimated from the latent noise"
 #: theta's delta on raw observations, or phi's, with ``auto``: from the known noise std.
 FROM_NOISE = "from the known noise std"
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """A run's config resolved once (:func:`resolve_run`): what every later step reads.
+
+    Attributes:
+        parts: the variant's parts (``recipes/variants.py``), checked against the config.
+        settings: :func:`resolve`'s flat table of the settings used.
+        spec: the library's description of the agent (:func:`agent_spec`).
+        warnings: what the run says once at start (a denoiser with nothing to denoise,
+            diagnostics withheld).
+    """
+
+    parts: Components
+    settings: dict[str, Any]
+    spec: AgentSpec
+    warnings: tuple[str, ...]
+
+
+def resolve_run(cfg) -> RunSettings:
+    """Validate ``cfg`` (``env.pomdp=auto`` filled in place, ``recipes/checks.py``) and
+    resolve it: the one place a run's config becomes what its parts are built from."""
+    parts = validate(cfg)
+    return _resolved(cfg, parts, algo_settings(cfg))
+
+
+def _resolved(cfg, parts: Components, algo: dict[str, Any]) -> RunSettings:
+    settings = _table(cfg, parts, algo)
+    spec = _spec(cfg, parts, settings)
+    messages = (*nothing_to_denoise(settings), *withheld(cfg).values())
+    return RunSettings(parts=parts, settings=settings, spec=spec, warnings=messages)
+
+
+def withheld(cfg) -> dict[str, str]:
+    """The clean-copy diagnostics a run withholds, by input, with the reason: an env that
+    brings its own noise (declared ``env.own_obs_noise`` / ``own_reward_noise``) passes it
+    into the clean copies too, so a ratio against them divides by the library's noise only
+    (or by nothing). SURE, which reads the declared std, still reports."""
+    out = {}
+    for name, field in (("obs", "own_obs_noise"), ("reward", "own_reward_noise")):
+        if cfg.env[field] > 0:
+            out[name] = (
+                f"the clean copies of the {name} carry the env's own noise (env.{field}="
+                f"{cfg.env[field]}): the clean-copy {name} diagnostics are withheld, SURE "
+                "reports where its noise model holds"
+            )
+    return out
 
 
 def known_noise(cfg) -> tuple[float, float]:
@@ -42,6 +92,10 @@ def resolve(cfg, parts: Components | None = None) -> dict[str, Any]:
     agent); default :func:`~recipes.variants.components_of`.
     """
     parts = components_of(cfg) if parts is None else parts
+    return _table(cfg, parts, algo_settings(cfg))
+
+
+def _table(cfg, parts: Components, algo: dict[str, Any]) -> dict[str, Any]:
     adm, bisim, optim = cfg.adm, cfg.bisim, cfg.optim
     obs_std, reward_std = known_noise(cfg)
     out: dict[str, Any] = {
@@ -54,15 +108,15 @@ def resolve(cfg, parts: Components | None = None) -> dict[str, Any]:
         "collector.total_frames": int(cfg.collector.total_frames),
         "buffer.size": int(cfg.buffer.size),
         "buffer.batch_size": int(cfg.buffer.batch_size),
-        "optim.lr": float(algo_setting(cfg, "lr")),  # every optimiser group
-        "optim.adam_beta1": float(algo_setting(cfg, "adam_beta1")),
+        "optim.lr": float(algo["lr"]),  # every optimiser group
+        "optim.adam_beta1": float(algo["adam_beta1"]),
         "optim.gamma": float(optim.gamma),
         "optim.tau": float(optim.tau),
         "optim.target_entropy": (
             "-action_dim" if optim.target_entropy == "auto" else float(optim.target_entropy)
         ),
         "optim.max_grad_norm": None if optim.max_grad_norm is None else float(optim.max_grad_norm),
-        "optim.policy_delay": int(algo_setting(cfg, "policy_delay")),
+        "optim.policy_delay": int(algo["policy_delay"]),
         "encoder": parts.encoder,
         "encoder.separate_actor": bool(cfg.network.separate_encoders),
     }
@@ -168,15 +222,16 @@ def nothing_to_denoise(settings: dict[str, Any]) -> list[str]:
     return messages
 
 
-def agent_spec(
-    cfg, parts: Components | None = None, settings: dict[str, Any] | None = None
-) -> AgentSpec:
+def agent_spec(cfg) -> AgentSpec:
     """The library's description of the front-end of ``cfg``: what
     :func:`~cadiff_torchrl.build.build_cadiff` builds (the variant's parts, each denoiser's
-    delta rule and place on the path, the bisimulation, what trains zeta). ``parts`` and
-    ``settings``: the variant's resolution and :func:`resolve`'s, when the caller holds them."""
-    parts = components_of(cfg) if parts is None else parts
-    settings = resolve(cfg, parts) if settings is None else settings
+    delta rule and place on the path, the bisimulation, what trains zeta); not validated
+    (:func:`resolve_run` validates)."""
+    parts = components_of(cfg)
+    return _spec(cfg, parts, resolve(cfg, parts))
+
+
+def _spec(cfg, parts: Components, settings: dict[str, Any]) -> AgentSpec:
     adm, bisim = cfg.adm, cfg.bisim
 
     def denoiser(delta, on_path: bool, **extra) -> DenoiserSpec:

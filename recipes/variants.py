@@ -10,7 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from cadiff_torchrl import check_bisimulation_weights
 from cadiff_torchrl.spec import GRADIENT_TABLE, gradient_table
+from recipes.errors import ConfigError, require
 
 
 @dataclass(frozen=True)
@@ -108,5 +110,48 @@ def components(variant: str, form: str, encoder: str = "recurrent") -> Component
     )
 
 
-__all__ = ["GRADIENT_TABLE", "VARIANT_SPECS", "Components", "components", "components_of",
-           "gradient_table"]  # fmt: skip
+def checked_components(cfg) -> Components:
+    """:func:`components_of`, checked against the config fields the parts read (the recurrent
+    encoder's blocks, a separate actor encoder, what trains zeta, the pairwise weights);
+    :class:`~recipes.errors.ConfigError` names the field."""
+    parts = components_of(cfg)
+    col, buf = cfg.collector, cfg.buffer
+    first = max(col.init_random_frames, col.frames_per_batch)  # frames at the first update
+    if parts.encoder == "recurrent":
+        require(
+            buf.batch_size % buf.block_targets == 0,
+            "buffer.batch_size",
+            f"must be a multiple of buffer.block_targets={buf.block_targets} (the recurrent "
+            f"encoder trains on blocks), got {buf.batch_size}",
+        )
+        per_stream = first // col.num_workers
+        require(
+            per_stream >= buf.burn_in + buf.block_targets,
+            "buffer.burn_in",
+            f"burn_in + block_targets = {buf.burn_in + buf.block_targets} steps exceed the "
+            f"{per_stream} steps per stream available at the first update",
+        )
+    require(
+        not cfg.network.separate_encoders
+        or (parts.encoder == "recurrent" and parts.theta is None and parts.bisim is None),
+        "network.separate_encoders",
+        f"gives the actor its own encoder beside the critic's, for a recurrent baseline "
+        f"(the recurrent encoder, no theta, no bisimulation: sac_encoder); "
+        f"variant={cfg.variant!r}, network.encoder={cfg.network.encoder!r}",
+    )
+    require(
+        cfg.zeta_grad != "bisim" or (parts.encoder and parts.bisim is not None),
+        "zeta_grad",
+        f"'bisim' trains zeta by the bisimulation loss alone, which variant={cfg.variant!r} "
+        "does not have (the encoder would never learn)",
+    )
+    if parts.bisim == "pairwise":  # c_r, c_s weigh the pairwise form only
+        try:
+            check_bisimulation_weights(cfg.bisim.c_r, cfg.bisim.c_s, cfg.optim.gamma)
+        except ValueError as err:
+            raise ConfigError(f"bisim.c_r/c_s: {err}") from None
+    return parts
+
+
+__all__ = ["GRADIENT_TABLE", "VARIANT_SPECS", "Components", "checked_components", "components",
+           "components_of", "gradient_table"]  # fmt: skip

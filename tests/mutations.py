@@ -94,7 +94,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "paper bisimulation prediction detached": (
         "cadiff_torchrl/frontend.py",
-        'zeta_t = s_tilde_t if self.zeta_grad != "critic" else s_tilde_t.detach()',
+        "zeta_t = s_tilde_t if self.bisim_trains_zeta else s_tilde_t.detach()",
         "zeta_t = s_tilde_t.detach()",
         ["tests/test_gradient_table.py::test_each_loss_reaches_exactly_its_table_parameters"],
     ),
@@ -119,7 +119,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         ["tests/test_carry.py"],
     ),
     "storable keeps the clean copies": (
-        "recipes/builders.py",
+        "cadiff_torchrl/replay.py",
         "drop = [*EPHEMERAL_KEYS, *[(keys.NEXT, k) for k in EPHEMERAL_KEYS], *clean]",
         "drop = [*EPHEMERAL_KEYS, *[(keys.NEXT, k) for k in EPHEMERAL_KEYS]]",
         ["tests/test_carry.py"],
@@ -396,9 +396,9 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         ],
     ),
     "a run with nothing to denoise starts silently": (
-        "recipes/sac_cadiff.py",
-        "for message in [*nothing_to_denoise(settings), *diagnostics.withheld(cfg).values()]:",
-        "for message in [*diagnostics.withheld(cfg).values()]:",
+        "recipes/settings.py",
+        "messages = (*nothing_to_denoise(settings), *withheld(cfg).values())",
+        "messages = (*withheld(cfg).values(),)",
         ["tests/test_settings.py::test_a_run_with_nothing_to_denoise_says_so_at_start"],
     ),
     "the paper preset trains zeta with the critic": (
@@ -678,6 +678,30 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         [
             "tests/test_tables.py::test_headroom_runs_get_their_own_table_and_stay_out_of_the_ranking"
         ],
+    ),
+    "the bisimulation's table row forgets zeta (the front-end follows the table)": (
+        "cadiff_torchrl/spec.py",
+        '"loss_bisim_state": frozenset({"encoder"}),',
+        '"loss_bisim_state": frozenset(),',
+        ["tests/test_gradient_table.py::test_each_loss_reaches_exactly_its_table_parameters"],
+    ),
+    "the actor loss routed by the critic's row": (
+        "cadiff_torchrl/objectives/cadiff.py",
+        'row = self.frontend.table["loss_actor"]',
+        'row = self.frontend.table["loss_qvalue"]',
+        ["tests/test_gradient_table.py -k separate"],
+    ),
+    "the optimiser skips a group of the table": (
+        "cadiff_torchrl/objectives/cadiff.py",
+        "            if unique:\n                groups.append(",
+        '            if unique and name != "theta":\n                groups.append(',
+        ["tests/test_gradient_table.py -k optimiser"],
+    ),
+    "the replay buffer stores the recurrent states it should drop": (
+        "cadiff_torchrl/replay.py",
+        "        self.extend(storable(data, streams=self.blocks))",
+        "        self.extend(data.reshape(1, -1) if self.blocks else data.reshape(-1))",
+        ["tests/test_carry.py", "tests/test_gradient_table.py -k separate_encoders_acts"],
     ),
     "the gradient table forgets that the critic trains zeta": (
         "cadiff_torchrl/spec.py",

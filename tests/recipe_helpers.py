@@ -8,17 +8,12 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
-from cadiff_torchrl import keys
+from cadiff_torchrl import build_replay_buffer, keys
 from recipes.agent import Agent
-from recipes.builders import (
-    EnvStats,
-    build_env,
-    build_replay_buffer,
-    sample,
-    storable,
-)
+from recipes.builders import EnvStats, build_env
 from recipes.sac_cadiff import make_config
-from recipes.variants import VARIANT_SPECS, components_of
+from recipes.settings import agent_spec, resolve_run
+from recipes.variants import VARIANT_SPECS
 
 VARIANTS = tuple(VARIANT_SPECS)
 
@@ -57,7 +52,7 @@ def tiny(tmp_path: Path, variant: str, *extra: str, preset: str = "pendulum"):
 
 def agent_and_batch(variant: str, tmp_path: Path, *extra: str):
     cfg = tiny(tmp_path, variant, *extra)
-    agent = Agent(cfg, PENDULUM)
+    agent = build_agent(cfg)
     env = build_env(cfg, PENDULUM, agent.env_transforms(), seed=0)
     with torch.no_grad():
         data = env.rollout(40, agent.policy(), break_when_any_done=False)
@@ -67,13 +62,17 @@ def agent_and_batch(variant: str, tmp_path: Path, *extra: str):
     return agent, batch
 
 
+def build_agent(cfg, stats: EnvStats = PENDULUM) -> Agent:
+    """The recipe's agent of ``cfg`` (validated and resolved as a run resolves it)."""
+    return Agent(cfg, stats, resolve_run(cfg))
+
+
 def replay_batch(cfg, data):
     """One batch of the recipe's replay buffer holding the rollout ``data``: transitions, or
     the recurrent encoder's ``[blocks, block_len]`` blocks (``BlockSampler``)."""
-    parts = components_of(cfg)
-    buffer = build_replay_buffer(cfg, parts)
-    buffer.extend(storable(data, streams=parts.encoder == "recurrent"))
-    return sample(buffer)
+    buffer = build_replay_buffer(agent_spec(cfg), cfg.buffer.size, cfg.buffer.batch_size)
+    buffer.store(data)
+    return buffer.sample_batch()
 
 
 def _fit_denoisers(agent, batch, steps: int = 30) -> None:

@@ -12,7 +12,8 @@ from torchrl.envs.utils import check_env_specs
 
 from cadiff_torchrl import keys
 from cadiff_torchrl.envs.carry import CarryForward
-from recipes.builders import build_env, storable
+from cadiff_torchrl.replay import storable
+from recipes.builders import build_env
 
 
 def test_carry_forward_copies_step_t_into_step_t_plus_1_and_zeros_at_reset():

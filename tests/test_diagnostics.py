@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import pytest
 import torch
-from recipe_helpers import PENDULUM, replay_batch, tiny
+from recipe_helpers import PENDULUM, build_agent, replay_batch, tiny
 from tensordict import TensorDict
 from torch import nn
 
 from cadiff_torchrl import ADMLoss, AsyncDiffusionDenoiser, NoiseSchedule, keys
 from cadiff_torchrl.metrics.nearest_neighbour import nearest_neighbour_ratio
-from recipes.agent import Agent
 from recipes.builders import build_env
 from recipes.diagnostics import _eps_error_at_read_step
 
@@ -37,7 +36,7 @@ def test_nearest_neighbour_ratio_is_one_on_the_data_and_large_off_it():
 
 def test_an_untrained_theta_fails_the_sample_diagnostic(tmp_path):
     cfg = tiny(tmp_path, "cadiff")
-    agent = Agent(cfg, PENDULUM)  # untrained: its score network predicts eps = 0
+    agent = build_agent(cfg)  # untrained: its score network predicts eps = 0
     env = build_env(cfg, PENDULUM, agent.env_transforms(), seed=0)
     with torch.no_grad():
         data = env.rollout(60, agent.policy(), break_when_any_done=False)

@@ -10,7 +10,28 @@ from recipe_helpers import VARIANTS, agent_and_batch, tiny
 
 from cadiff_torchrl import keys
 from recipes.checks import ConfigError, validate
-from recipes.variants import gradient_table
+
+#: docs/method.md §4's table written out here, not read from the library: the front-end's
+#: detaches and the optimiser's groups follow the library's table, so a change of that table
+#: shows as a difference from this one.
+TABLE = {
+    "loss_qvalue": {"qvalue", "encoder"},
+    "loss_actor": {"actor", "actor_encoder"},
+    "loss_alpha": {"alpha"},
+    "loss_adm_state": {"theta"},
+    "loss_adm_reward": {"phi"},
+    **{n: {"encoder"} for n in ("loss_bisim_state", "loss_bisim_reward", "loss_bisim_pairwise")},
+    "loss_bisim": {"encoder"},
+    "loss_transition": {"encoder", "dbc_transition"},
+    "loss_reward": {"encoder", "dbc_transition", "dbc_reward"},
+}
+
+
+def gradient_table(zeta_grad: str) -> dict[str, set[str]]:
+    """``critic``: zeta trained by the critic alone; ``bisim``: by everything but the critic."""
+    drop = {"both": set(), "critic": set(TABLE) - {"loss_qvalue"}, "bisim": {"loss_qvalue"}}
+    return {n: g - {"encoder"} if n in drop[zeta_grad] else g for n, g in TABLE.items()}
+
 
 #: every variant at the defaults, then the other bisimulation form and zeta_grad settings
 GRADIENT_CASES = [(v, "paper", "both") for v in VARIANTS] + [
@@ -108,3 +129,17 @@ def test_a_run_with_separate_encoders_acts_stores_and_resumes_its_state(tmp_path
     for key in (keys.ACTOR_LATENT, keys.ACTOR_STATE, keys.RECURRENT_STATE, keys.LATENT):
         assert key not in stored.keys(True), key
     assert any(k.startswith("loss.frontend.actor_encoder.") for k in trainer.agent.state_dict())
+
+
+@pytest.mark.parametrize("variant", ["cadiff", "dbc", "sac_encoder"])
+def test_the_optimiser_steps_every_trained_parameter_once_by_its_table_group(variant, tmp_path):
+    """``CaDiffLoss.param_groups``: one group per module group, each named in the table (the
+    pairwise form's target encoder is no group: it follows zeta by a soft update)."""
+    agent, _ = agent_and_batch(variant, tmp_path)
+    optimizer = agent.optimizer
+    stepped = [id(p) for g in optimizer.param_groups for p in g["params"]]
+    trained = {id(p) for ps in agent.module_groups().values() for p in ps if p.requires_grad}
+    assert len(stepped) == len(set(stepped)) and set(stepped) == trained
+    names = [g["name"] for g in optimizer.param_groups]
+    assert set(names) <= set().union(*TABLE.values()) and "qvalue" in names
+    assert ("theta" in names) == (variant == "cadiff")

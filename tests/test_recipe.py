@@ -7,10 +7,9 @@ import math
 
 import pytest
 import torch
-from recipe_helpers import PENDULUM, VARIANTS, agent_and_batch, tiny
+from recipe_helpers import PENDULUM, VARIANTS, agent_and_batch, build_agent, tiny
 
 from cadiff_torchrl import keys
-from recipes.agent import Agent
 from recipes.builders import build_env
 from recipes.checks import ConfigError
 from recipes.sac_cadiff import Trainer, main, make_config
@@ -183,7 +182,7 @@ def test_auto_delta_uses_the_noise_std_in_normalised_units(tmp_path):
     from cadiff_torchrl import NoiseSchedule
 
     cfg = tiny(tmp_path, "dmbp", "adm.delta=auto", "env.obs_noise=0.5")
-    agent = Agent(cfg, PENDULUM)
+    agent = build_agent(cfg)
     # raw observations are divided by obs_scale=0.7: the noise std is 0.5 / 0.7 there
     assert agent.theta.delta == NoiseSchedule().delta_for_std(0.5 / 0.7)
     assert agent.theta.delta != NoiseSchedule().delta_for_std(0.5)
@@ -400,7 +399,7 @@ def test_delayed_actor_updates(tmp_path, algo, delay):
 def test_td3_noises_are_fractions_of_the_action_half_range(tmp_path):
     """Pendulum's torque spans [-2, 2]: exploration std 0.2, target smoothing 0.4 clipped at
     1.0 (Fujimoto et al.'s 0.1 / 0.2 / 0.5 of the half-range; TorchRL's are absolute)."""
-    agent = Agent(tiny(tmp_path, "sac", "algo=td3"), PENDULUM)
+    agent = build_agent(tiny(tmp_path, "sac", "algo=td3"))
     noise = agent.acting_actor[-1]
     assert float(noise.sigma) == pytest.approx(0.2)
     assert agent.rl_loss.policy_noise == pytest.approx(0.4)

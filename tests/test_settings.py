@@ -9,11 +9,10 @@ import warnings
 
 import pytest
 import torch
-from recipe_helpers import PENDULUM, agent_and_batch, tiny
+from recipe_helpers import PENDULUM, agent_and_batch, build_agent, tiny
 
 from cadiff_torchrl import NoiseSchedule, UNet1DScoreNet, keys
-from recipes.agent import Agent
-from recipes.builders import build_env, build_optimizer
+from recipes.builders import build_env
 from recipes.sac_cadiff import Trainer, make_config
 from recipes.settings import ESTIMATED, resolve
 
@@ -64,7 +63,7 @@ def test_paper_preset_is_table_ii_and_algorithm_1_field_by_field():
 
 def test_paper_preset_builds_what_it_resolves_to(tmp_path):
     cfg = tiny(tmp_path, "cadiff", *_paper_overrides())
-    agent = Agent(cfg, PENDULUM)
+    agent = build_agent(cfg)
     front = agent.frontend
     for den in (agent.theta, agent.phi):
         assert isinstance(den.network, UNet1DScoreNet)
@@ -76,7 +75,7 @@ def test_paper_preset_builds_what_it_resolves_to(tmp_path):
     bisim = front.bisim_loss.loss  # the paper form, on theta's and phi's samples
     assert (bisim.state_weight, bisim.reward_weight) == (0.5, 0.5)
     assert float(agent.rl_loss.target_entropy) == pytest.approx(0.2)
-    optimizer = build_optimizer(agent, 3e-4)
+    optimizer = agent.optimizer
     assert {g["lr"] for g in optimizer.param_groups} == {3e-4}
     agent.before_update(_batch(agent, cfg), 0)  # no estimate: delta stays 2
     assert agent.theta.delta == 2
@@ -197,10 +196,10 @@ def test_a_run_with_nothing_to_denoise_says_so_at_start(tmp_path):
         warnings.simplefilter("always")
         Trainer(tiny(tmp_path / "b", "cadiff", *declared))
     assert not [w for w in record if "nothing to denoise" in str(w.message)]
-    agent = Agent(tiny(tmp_path / "c", "cadiff", *declared), PENDULUM)
+    agent = build_agent(tiny(tmp_path / "c", "cadiff", *declared))
     assert agent.phi.delta == NoiseSchedule().delta_for_std(0.2 / 3.0) > 0
     assert agent.frontend.noise_estimator.obs_noise_std.tolist() == pytest.approx([0.2 / 0.7] * 2)
-    agent = Agent(tiny(tmp_path / "d", "dmbp", *declared), PENDULUM)
+    agent = build_agent(tiny(tmp_path / "d", "dmbp", *declared))
     assert agent.theta.delta == NoiseSchedule().delta_for_std(0.2 / 0.7) > 0
 
 

@@ -5,10 +5,9 @@ refused naming the field."""
 from __future__ import annotations
 
 import pytest
-from recipe_helpers import PENDULUM, VARIANTS, tiny
+from recipe_helpers import VARIANTS, build_agent, tiny
 
 from cadiff_torchrl import AgentSpec, DenoiserSpec, build_cadiff, keys
-from recipes.agent import Agent
 from recipes.sac_cadiff import make_config
 from recipes.settings import agent_spec
 
@@ -23,7 +22,7 @@ def test_the_default_spec_is_the_recipes_default_cadiff():
 
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_the_agent_builds_exactly_the_parts_its_spec_names(tmp_path, variant):
-    agent = Agent(tiny(tmp_path, variant), PENDULUM)
+    agent = build_agent(tiny(tmp_path, variant))
     spec, frontend = agent.spec, agent.frontend
     assert (frontend.encoder is None) == (spec.encoder is None)
     assert (frontend.theta is None) == (spec.theta is None)

@@ -79,8 +79,8 @@ def test_the_recipe_runs_1k_frames_on_a_popgym_task(tmp_path: Path):
 def test_the_default_config_runs_a_task_with_its_own_mask(tmp_path: Path):
     """``env.pomdp=auto`` (the default): a pomdp-baselines id's own mask, none for POPGym's
     ids, "P" for any other; an id with another mask asked for is still refused by name."""
-    from recipes.builders import default_exp_name
     from recipes.checks import ConfigError, validate
+    from recipes.rundir import default_exp_name
     from recipes.sac_cadiff import make_config
 
     expected = {"WalkerBLT-V-v0": "V", "HopperBLT-P-v0": "P", POPGYM: None, "AntBulletEnv-v0": "P"}

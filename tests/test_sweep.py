@@ -11,9 +11,9 @@ import pytest
 from omegaconf import OmegaConf
 from recipe_helpers import TINY
 
-from recipes.builders import default_exp_name
 from recipes.checks import validate
 from recipes.config import CONF_DIR, METHOD_GROUPS, PRESETS, compose, grid_overrides
+from recipes.rundir import default_exp_name
 from recipes.sac_cadiff import make_config
 from recipes.tables import grid_runs, variant_label
 

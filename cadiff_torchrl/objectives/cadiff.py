@@ -23,11 +23,23 @@ from torchrl.objectives import LossModule
 
 from cadiff_torchrl.frontend import CaDiffFrontEnd
 
-__all__ = ["ACTOR_LOSSES", "CaDiffLoss", "backward"]
+__all__ = ["ACTOR_LOSSES", "CaDiffLoss", "backward", "rl_groups"]
 
 #: TorchRL's actor losses (SAC, TD3, CrossQ) evaluate the critic on the state entry the
 #: critic loss reads, which carries the graph to zeta: :func:`backward` stops them at the actor.
 ACTOR_LOSSES = ("loss_actor",)
+
+
+def rl_groups(loss: LossModule) -> dict[str, list[nn.Parameter]]:
+    """A TorchRL loss's trainable parameters by gradient-table group (``actor``, ``qvalue``,
+    and ``alpha`` where it tunes the entropy temperature: SAC, CrossQ)."""
+    groups = {
+        "actor": list(loss.actor_network_params.values(True, True)),
+        "qvalue": list(loss.qvalue_network_params.values(True, True)),
+    }
+    if hasattr(loss, "log_alpha"):
+        groups["alpha"] = [loss.log_alpha]
+    return groups
 
 
 def backward(
@@ -98,13 +110,33 @@ class CaDiffLoss(LossModule):
         bisimulation terms, 1 elsewhere)."""
         return {n: self.bisim_weight if n.startswith("loss_bisim") else 1.0 for n in names}
 
+    def module_groups(self) -> dict[str, list[nn.Parameter]]:
+        """Every trainable part by its gradient-table name: the RL loss's, then the
+        front-end's."""
+        return {**rl_groups(self.rl_loss), **self.frontend.module_groups()}
+
+    def param_groups(self, lr: float) -> list[dict]:
+        """An optimiser's parameter groups, one per group the gradient table names (each
+        parameter once; a trainable group that no loss's row names is refused)."""
+        trained = set().union(*self.frontend.table.values())
+        seen: set[int] = set()
+        groups = []
+        for name, params in self.module_groups().items():
+            unique = [p for p in params if id(p) not in seen and p.requires_grad]
+            if unique and name not in trained:
+                raise ValueError(f"module group {name!r}: no loss of the gradient table trains it")
+            seen.update(id(p) for p in unique)
+            if unique:
+                groups.append({"params": unique, "lr": lr, "name": name})
+        return groups
+
     def actor_parameters(self) -> list[nn.Parameter]:
-        """The parameters the actor loss trains: the actor's, and the actor's own encoder
-        (``frontend.actor_encoder``) when it has one; nothing else of the front-end."""
+        """The parameters the actor loss trains: the groups of its gradient-table row (the
+        actor's, and the actor's own encoder when it has one)."""
         if self._actor_params is None:
-            params = list(self.rl_loss.actor_network_params.values(True, True))
-            if self.frontend.actor_encoder is not None:
-                params += list(self.frontend.actor_encoder.parameters())
+            row = self.frontend.table["loss_actor"]
+            groups = self.module_groups().items()
+            params = [p for name, ps in groups if name in row for p in ps]
             self._actor_params = [p for p in params if p.requires_grad]
         return self._actor_params
 
