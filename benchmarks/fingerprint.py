@@ -47,7 +47,9 @@ def parse_case(case: str) -> tuple[str, str, list[str]]:
     return variant, algo or "sac", overrides
 
 
-def fingerprint(variant: str, algo: str, frames: int, overrides: list[str]) -> tuple[str, str]:
+def fingerprint(
+    variant: str, algo: str, frames: int, overrides: list[str], exclude: list[str] = ()
+) -> tuple[str, str]:
     from recipes.config import CollectorConfig
     from recipes.sac_cadiff import main, make_config
 
@@ -77,6 +79,8 @@ def fingerprint(variant: str, algo: str, frames: int, overrides: list[str]) -> t
         summary = main(cfg)
         digest = hashlib.sha256()
         for path in sorted((Path(log_dir) / "run" / "scalars").rglob("*.csv")):
+            if any(part in path.name for part in exclude):
+                continue
             digest.update(str(path.relative_to(log_dir)).encode() + path.read_bytes())
         return digest.hexdigest()[:16], f"{summary['eval/return_clean']:.6f}"
 
@@ -86,6 +90,12 @@ def main() -> None:
     parser.add_argument("--code", type=Path, default=Path(__file__).resolve().parents[1])
     parser.add_argument("--frames", type=int, default=1600)
     parser.add_argument("--cases", default=None, help="comma-separated variant[@algo][/override]")
+    parser.add_argument(
+        "--exclude",
+        default="",
+        help="comma-separated parts of scalar file names left out of the digest (a diagnostic "
+        "added since: every other file must stay byte for byte)",
+    )
     args = parser.parse_args()
     code = args.code.resolve()
     import recipes
@@ -94,11 +104,13 @@ def main() -> None:
         # another tree: rerun this script there, its packages first on the path
         argv = [sys.executable, __file__, "--code", str(code), "--frames", str(args.frames)]
         argv += ["--cases", args.cases] if args.cases else []
+        argv += ["--exclude", args.exclude] if args.exclude else []
         env = {**os.environ, "PYTHONPATH": str(code)}
         raise SystemExit(subprocess.run(argv, env=env, cwd=code).returncode)
     for case in args.cases.split(",") if args.cases else cases():
         variant, algo, overrides = parse_case(case)
-        digest, final = fingerprint(variant, algo, args.frames, overrides)
+        exclude = [part for part in args.exclude.split(",") if part]
+        digest, final = fingerprint(variant, algo, args.frames, overrides, exclude)
         print(f"{case if '@' in case else variant + '@sac'} {digest} {final}", flush=True)
 
 

@@ -34,6 +34,7 @@ import torch
 from tensordict import TensorDictBase
 
 from cadiff_torchrl import keys
+from cadiff_torchrl.metrics.information import information_ratio
 from cadiff_torchrl.metrics.sure import sure
 from recipes.settings import withheld
 
@@ -133,14 +134,22 @@ def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: fl
         theta), ``encoder_burn_in_gap`` (recurrent encoder: RMS of an update's latent minus
         acting's over the RMS latent), ``obs_mse_ratio`` (theta on raw observations),
         ``reward_mse_ratio`` (with phi), ``reward_sure_ratio`` / ``obs_sure_ratio`` (the
-        clean-free estimates of those two ratios, :func:`sure_sums`); absent entries do not
-        apply.
+        clean-free estimates of those two ratios, :func:`sure_sums`),
+        ``latent_information_ratio`` / ``obs_information_ratio`` (theta's, against the clean
+        copies: what no rescaling can fake, ``cadiff_torchrl.metrics.information``); absent
+        entries do not apply.
     """
     sums: dict[str, float] = {}
     held = withheld(agent.cfg)
 
     def add(name: str, value: torch.Tensor) -> None:
         sums[name] = sums.get(name, 0.0) + float(value)
+
+    rows: dict[str, list[torch.Tensor]] = {}  # (denoised, noisy, clean) per input, all steps
+
+    def keep(name: str, denoised, noisy, clean) -> None:
+        for part, value in zip(("hat", "tilde", "clean"), (denoised, noisy, clean), strict=True):
+            rows.setdefault(f"{name}_{part}", []).append(value.reshape(-1, value.shape[-1]))
 
     for td in episodes:
         for name, value in sure_sums(agent, td).items():
@@ -158,6 +167,8 @@ def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: fl
             s_tilde = td.get(keys.LATENT)
             add("tilde", (s_tilde - z_clean).pow(2).sum())
             add("hat", (s_hat - z_clean).pow(2).sum())
+            if agent.theta is not None:
+                keep("latent", s_hat, s_tilde, z_clean)
             if agent.theta is not None and agent.theta.sampler != "ddim":
                 guidance = _stored_guidance(td, s_tilde)
                 s_ddim = agent.theta.denoise(s_tilde, guidance, sampler="ddim")
@@ -169,6 +180,7 @@ def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: fl
             obs, clean = td.get(keys.OBSERVATION), td.get(keys.OBSERVATION_CLEAN)
             add("obs", (obs - clean).pow(2).sum())
             add("obs_hat", (s_hat - clean).pow(2).sum())
+            keep("obs", s_hat, obs, clean)
         if agent.phi is not None and "reward" not in held:
             reward = td.get((keys.NEXT, keys.REWARD))
             clean = td.get((keys.NEXT, keys.REWARD_CLEAN)) / reward_scale
@@ -196,6 +208,11 @@ def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: fl
         out["reward_mse_ratio"] = sums["r_hat"] / max(sums["r"], 1e-12)
     if "r_hat_ddim" in sums:
         out["reward_mse_ratio_ddim"] = sums["r_hat_ddim"] / max(sums["r"], 1e-12)
+    for name in ("latent", "obs"):
+        if f"{name}_hat" in rows:
+            hat, tilde, clean = (torch.cat(rows[f"{name}_{p}"]) for p in ("hat", "tilde", "clean"))
+            if hat.shape[0] > 2 * (hat.shape[1] + 1):  # enough steps for an affine fit
+                out[f"{name}_information_ratio"] = information_ratio(hat, tilde, clean)
     return {**out, **sure_ratios(sums)}
 
 

@@ -101,3 +101,25 @@ def test_the_low_step_error_covers_the_step_tweedie_reads():
     low = float(loss(td)["adm_low_step_mse"])
     # rows with k <= delta + 1 are 3 of the 50 steps; a third of them are wrong, with error 1
     assert low == pytest.approx(1 / 3, abs=0.06)
+
+
+@pytest.mark.parametrize(("variant", "name"), [("cadiff", "latent"), ("dmbp", "obs")])
+def test_theta_s_information_ratio_is_logged_and_one_for_an_identity_theta(variant, name, tmp_path):
+    """Evaluation logs theta's information ratio against the clean copies (on the latent, or
+    the raw observation for DMBP). CaDiff's theta before its first update has delta 0 (its
+    delta is estimated then): the identity, exactly 1. An untrained DMBP theta has learned
+    nothing of the clean signal: not below 0.9."""
+    from recipes.diagnostics import denoising_quality
+
+    cfg = tiny(tmp_path, variant)
+    agent = build_agent(cfg)
+    env = build_env(cfg, PENDULUM, agent.env_transforms(), seed=0)
+    with torch.no_grad():
+        episode = env.rollout(80, agent.policy(), break_when_any_done=True)
+    quality = denoising_quality(agent, [episode], reward_scale=PENDULUM.reward_scale)
+    ratio = quality[f"{name}_information_ratio"]
+    if variant == "cadiff":
+        assert agent.theta.delta == 0
+        assert ratio == pytest.approx(1.0, abs=1e-6)
+    else:
+        assert ratio > 0.9

@@ -11,18 +11,17 @@ import tempfile
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from cadiff_torchrl import history_from_trajectory, keys
 from recipes.builders import build_env
-from recipes.config import structured
+from recipes.config import load_run_config
 from recipes.sac_cadiff import Trainer
 
 
 def load(run: Path) -> Trainer:
-    cfg = OmegaConf.merge(structured(), OmegaConf.load(run / "config.yaml"))
+    cfg = load_run_config(run / "config.yaml")  # in today's schema
     cfg.resume = str(run / "checkpoint.pt")
     cfg.logger.log_dir = tempfile.mkdtemp(prefix="bench_latent_denoising_")
     cfg.logger.exp_name = run.name
