@@ -1,10 +1,12 @@
 """What a config resolves to: every ``"auto"`` and every rule that ties two fields, in one place.
 
-:func:`resolve` flattens a run's config into the settings that are actually used (theta's and
-phi's delta, whitening, what the RL loss reads, what trains zeta, the learning rates...). The
-agent builds its denoisers from it, the trainer warns from :func:`nothing_to_denoise`, and
-the tests compare it field by field: ``preset=paper`` against the paper's Table II, and each
-override against the defaults (an override changes only the settings it names).
+:func:`resolve_run` is the one resolution of a run's config: validated (``recipes/checks.py``),
+its variant's parts, the flat table of the settings actually used (:func:`resolve`: theta's
+and phi's delta, whitening, what the RL loss reads, what trains zeta, the learning rates...),
+the library's :class:`~cadiff_torchrl.spec.AgentSpec` the agent is built from
+(:func:`agent_spec`) and the warnings a run starts with. The tests compare the table field
+by field: ``preset=paper`` against the paper's Table II, and each override against the
+defaults (an override changes only the settings it names).
 """
 
 from __future__ import annotations

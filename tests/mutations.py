@@ -120,8 +120,8 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "storable keeps the clean copies": (
         "cadiff_torchrl/replay.py",
-        "drop = [*EPHEMERAL_KEYS, *[(keys.NEXT, k) for k in EPHEMERAL_KEYS], *clean]",
-        "drop = [*EPHEMERAL_KEYS, *[(keys.NEXT, k) for k in EPHEMERAL_KEYS]]",
+        "for k in EPHEMERAL_KEYS], *clean]",
+        "for k in EPHEMERAL_KEYS]]",
         ["tests/test_carry.py"],
     ),
     "update ignores the stored prev_state_denoised": (
@@ -162,8 +162,8 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "the actor loss leaves out the actor's own encoder": (
         "cadiff_torchrl/objectives/cadiff.py",
-        "params += list(self.frontend.actor_encoder.parameters())",
-        "params += []",
+        "params = [p for name, ps in groups if name in row for p in ps]",
+        'params = [p for name, ps in groups if name in row - {"actor_encoder"} for p in ps]',
         ["tests/test_gradient_table.py -k separate"],
     ),
     "a pomdp-baselines id maps to the wrong mask": (
@@ -702,6 +702,30 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "        self.extend(storable(data, streams=self.blocks))",
         "        self.extend(data.reshape(1, -1) if self.blocks else data.reshape(-1))",
         ["tests/test_carry.py", "tests/test_gradient_table.py -k separate_encoders_acts"],
+    ),
+    "the information ratio scores the noisy input as the output": (
+        "cadiff_torchrl/metrics/information.py",
+        "return float(unexplained_fraction(denoised, clean).mean() / before)",
+        "return float(unexplained_fraction(noisy, clean).mean() / before)",
+        ["tests/test_information.py"],
+    ),
+    "the information ratio's fit has no intercept and no centring": (
+        "cadiff_torchrl/metrics/information.py",
+        "    f = f - f.mean(0)\n    y = y - y.mean(0)\n",
+        "",
+        ["tests/test_information.py"],
+    ),
+    "theta's latent information ratio reads the clean latent as theta's output": (
+        "recipes/diagnostics.py",
+        'keep("latent", s_hat, s_tilde, z_clean)',
+        'keep("latent", z_clean, s_tilde, z_clean)',
+        ["tests/test_diagnostics.py -k information"],
+    ),
+    "DMBP's information ratio reads the clean observation as theta's output": (
+        "recipes/diagnostics.py",
+        'keep("obs", s_hat, obs, clean)',
+        'keep("obs", clean, obs, clean)',
+        ["tests/test_diagnostics.py -k information"],
     ),
     "the gradient table forgets that the critic trains zeta": (
         "cadiff_torchrl/spec.py",
