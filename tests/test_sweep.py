@@ -65,6 +65,10 @@ CAMPAIGN = {
     },
     "campaign_headroom_reward": {"env.reward_noise": 0.0},
     "campaign_headroom_obs": {"env.obs_noise": 0.0},
+    "campaign_mechanism_theta": {
+        "collector.total_frames": 15_000,
+        "logger.log_dir": "runs/mechanism",
+    },
 }
 TIER_1 = {
     "env.pomdp": "P",
@@ -125,14 +129,14 @@ def test_a_campaign_composes_tier_1s_schedule_for_every_method(experiment):
 
 
 def test_the_campaign_experiments_write_disjoint_run_folders():
-    """All but the 150k runs (the headroom runs included) log into runs/campaign (their runs
-    are committed side by side under benchmarks/results/campaign), those into their own: no
-    two jobs share a folder."""
+    """All but the 150k and the mechanism runs (the headroom runs included) log into
+    runs/campaign (their runs are committed side by side under benchmarks/results/campaign),
+    those into their own: no two jobs share a folder."""
     folders = []
     for experiment in CAMPAIGN:
         log_dir = compose(grid_overrides(experiment)[0]).logger.log_dir
         folders += [(log_dir, name) for name in grid_runs(experiment, ROOT)[0]]
-    assert len(folders) == len(set(folders)) == 36 + 36 + 18 + 9 + 24 + 6 + 9 + 9
+    assert len(folders) == len(set(folders)) == 36 + 36 + 18 + 9 + 24 + 6 + 9 + 9 + 6
 
 
 def test_the_control_comparison_runs_each_option_in_its_own_folder_on_one_schedule():
