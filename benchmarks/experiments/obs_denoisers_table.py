@@ -1,0 +1,31 @@
+"""The table of ``bench_obs_denoisers.py``'s results (one JSON per task and data source):
+
+python benchmarks/experiments/obs_denoisers_table.py benchmarks/results/obs_denoisers
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def table(folder: Path) -> str:
+    lines = [
+        "| task | data | noisy 1 - R^2 | denoiser | MSE ratio | SURE ratio | information ratio |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for path in sorted(folder.glob("*.json")):
+        run = json.loads(path.read_text())
+        data = "random policy" if run["policy"] == "random" else "sac_encoder's policy"
+        for row in run["rows"]:
+            lines.append(
+                f"| {run['task']} | {data} | {run['noisy_unexplained']:.3f} | {row['denoiser']} "
+                f"| {row['mse_ratio']:.3f} | {row['sure_ratio']:.3f} "
+                f"| {row['information_ratio']:.3f} |"
+            )
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(table(Path(sys.argv[1])))
