@@ -77,12 +77,21 @@ MECHANISMS = {
         if _mean("eval/obs_sure_ratio")(s, until) is not None
         else None
     ),
+    # what rescaling cannot fake (docs/recipe.md): 1 = nothing gained over the input
+    "theta information ratio (eval mean)": lambda s, until=None: _first(
+        _mean("eval/latent_information_ratio")(s, until),
+        _mean("eval/obs_information_ratio")(s, until),
+    ),
     "bisim / critic grad into zeta (run mean)": _bisim_share,
     "min encoded_std / first": _spread_kept,
     "latent noise: estimate / true (final)": lambda s, until=None: _ratio(
         _final("train/latent_noise_std")(s, until), _final("eval/latent_noise_true")(s, until)
     ),
 }
+
+
+def _first(*values: float | None) -> float | None:
+    return next((v for v in values if v is not None), None)
 
 
 def _pair(a: float | None, b: float | None) -> str | None:
