@@ -439,7 +439,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "CaDiffLoss lets the actor loss train the front-end": (
         "cadiff_torchrl/objectives/cadiff.py",
-        "params = list(self.rl_loss.actor_network_params.values(True, True))",
+        "params = [p for name, ps in groups if name in row for p in ps]",
         "params = list(self.parameters())",
         ["tests/test_frontend.py -k update_shape"],
     ),
