@@ -776,7 +776,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         ["tests/test_sure.py::test_a_run_logs_sure_where_the_noise_model_holds"],
     ),
     "the env's own noise divides by the clean copies": (
-        "recipes/diagnostics.py",
+        "recipes/settings.py",
         "        if cfg.env[field] > 0:\n",
         "        if cfg.env[field] > 1e9:\n",
         ["tests/test_sure.py::test_an_env_s_own_noise_withholds_the_clean_copy_ratios"],
