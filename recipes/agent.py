@@ -41,7 +41,6 @@ class Agent(nn.Module):
         self.parts: Components = run.parts
         self.settings = settings = run.settings  # theta's and phi's delta, what RL reads...
         self.spec = spec = run.spec  # what the library builds
-        self.table = spec.gradient_table
         self.obs_dim, self.action_dim = stats.obs_dim, stats.action_dim
         # the state the policy reads: the latent with an encoder, else the observation
         self.state_dim = spec.state_dim(stats.obs_dim)
@@ -85,6 +84,11 @@ class Agent(nn.Module):
     @property
     def frontend(self) -> CaDiffFrontEnd:
         return self.loss.frontend
+
+    @property
+    def table(self) -> dict[str, frozenset[str]]:
+        """The gradient table the front-end's routing was built from."""
+        return self.frontend.table
 
     @property
     def rl_loss(self) -> LossModule:

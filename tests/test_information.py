@@ -1,7 +1,7 @@
 """The information ratio on jointly Gaussian data, where the answer is known: an affine map of
 the noisy input scores exactly 1 (shrinkage cannot pass for denoising), any function of the
-noisy input alone scores at least 1 (E[x | y] is affine there), a second independent view
-scores sigma^2/2 / (1 + sigma^2/2) over sigma^2 / (1 + sigma^2), the clean signal 0."""
+noisy input alone scores at least 1 (E[x | y] is affine there), averaging in a second
+independent view roughly halves the unexplained fraction, the clean signal scores 0."""
 
 from __future__ import annotations
 
