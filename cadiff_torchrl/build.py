@@ -23,9 +23,11 @@ from torchrl.objectives import LossModule
 
 from cadiff_torchrl import keys
 from cadiff_torchrl.diffusion.schedule import NoiseSchedule
+from cadiff_torchrl.envs.previous_window import window_dim
 from cadiff_torchrl.frontend import CaDiffFrontEnd
 from cadiff_torchrl.modules.denoiser import AsyncDiffusionDenoiser
 from cadiff_torchrl.modules.encoder import Encoder, make_encoder
+from cadiff_torchrl.modules.kalman import KalmanStep, KalmanStepLoss
 from cadiff_torchrl.modules.latent_noise import LatentNoiseEstimator
 from cadiff_torchrl.modules.recurrent_encoder import make_recurrent_encoder
 from cadiff_torchrl.modules.score_networks import ResidualMLPScoreNet, UNet1DScoreNet
@@ -52,7 +54,7 @@ def build_encoder(
     state_keys: tuple[NestedKey, NestedKey] = (keys.RECURRENT_STATE, keys.RECURRENT_STATE_OUT),
 ) -> Encoder:
     """zeta of ``spec.encoder``, writing ``out_key`` (the recurrent one carries its state under
-    ``state_keys``)."""
+    ``state_keys``, and reads theta's output with ``spec.theta_first``)."""
     hidden, latent_dim = spec.encoder_hidden, spec.latent_dim
     if spec.encoder == "recurrent":
         zeta = make_recurrent_encoder(
@@ -63,6 +65,7 @@ def build_encoder(
             burn_in=spec.burn_in,
             out_key=out_key,
             state_keys=state_keys,
+            obs_key=keys.STATE_DENOISED if spec.theta_first else keys.OBSERVATION,
         )
         return cast(Encoder, zeta)  # the protocol's ``module`` is an nn.Module
     if spec.encoder == "window" and out_key == keys.LATENT:
@@ -84,6 +87,7 @@ def _denoiser(
     in_key: NestedKey,
     out_key: NestedKey,
     noise_std: float,
+    guidance_keys: tuple[NestedKey, ...] = (keys.PREV_STATE_DENOISED, keys.PREV_ACTION),
     project: nn.Module | None = None,
     whiten: bool = False,
 ) -> AsyncDiffusionDenoiser:
@@ -99,7 +103,7 @@ def _denoiser(
         network=network,
         schedule=NoiseSchedule(num_steps=d.num_steps),
         in_key=in_key,
-        guidance_keys=(keys.PREV_STATE_DENOISED, keys.PREV_ACTION),
+        guidance_keys=guidance_keys,
         out_key=out_key,
         delta=delta,
         noise_std=noise_std if delta == "auto" else None,
@@ -110,9 +114,11 @@ def _denoiser(
     )
 
 
-def _adm_loss(d: DenoiserSpec | None, denoiser: AsyncDiffusionDenoiser | None) -> ADMLoss | None:
+def _adm_loss(d: DenoiserSpec | None, denoiser) -> ADMLoss | KalmanStepLoss | None:
     if d is None or denoiser is None:
         return None
+    if isinstance(denoiser, KalmanStep):
+        return KalmanStepLoss(denoiser)
     return ADMLoss(
         denoiser,
         asynchronous=d.asynchronous,
@@ -187,21 +193,37 @@ def build_cadiff(
     state_dim = spec.state_dim(obs_dim)
     obs_noise = torch.as_tensor(obs_noise_std, dtype=torch.float32).expand(obs_dim)
     guidance_dim = state_dim + action_dim
-    theta = None
+    theta: AsyncDiffusionDenoiser | KalmanStep | None = None
     if spec.theta is not None:
         latent = spec.theta_space == "latent"
         # the encoder's head is a LayerNorm: clean latents lie on its output sphere
         project = nn.LayerNorm(state_dim, elementwise_affine=False) if latent else None
-        theta = _denoiser(
-            spec.theta,
-            x_dim=state_dim,
-            guidance_dim=guidance_dim,
-            in_key=keys.LATENT if latent else keys.OBSERVATION,
-            out_key=keys.STATE_DENOISED,
-            noise_std=float(obs_noise.mean()),
-            project=project,
-            whiten=latent and spec.theta.denoises and spec.theta.whiten,
-        )
+        x_dim = state_dim if latent else obs_dim
+        guidance: tuple[NestedKey, ...] = (keys.PREV_STATE_DENOISED, keys.PREV_ACTION)
+        theta_guidance_dim = x_dim + action_dim
+        if spec.theta.guidance == "window":
+            guidance = (keys.PREV_WINDOW,)
+            theta_guidance_dim = window_dim(spec.theta.window, obs_dim, action_dim)
+        if spec.theta.kind == "kalman":  # the control: no diffusion
+            theta = KalmanStep(
+                x_dim=x_dim,
+                guidance_dim=theta_guidance_dim,
+                noise_std=obs_noise.tolist(),
+                guidance_keys=guidance,
+                hidden=spec.theta.hidden,
+            )
+        else:
+            theta = _denoiser(
+                spec.theta,
+                x_dim=x_dim,
+                guidance_dim=theta_guidance_dim,
+                in_key=keys.LATENT if latent else keys.OBSERVATION,
+                out_key=keys.STATE_DENOISED,
+                noise_std=float(obs_noise.mean()),
+                guidance_keys=guidance,
+                project=project,
+                whiten=latent and spec.theta.denoises and spec.theta.whiten,
+            )
     phi = None
     if spec.phi is not None:
         phi = _denoiser(

@@ -1,29 +1,22 @@
 """The CaDiff front-end: encoder ▸ theta (▸ phi) with their auxiliary losses, in front of any
 TorchRL off-policy loss (docs/method.md §4).
 
-Acting runs encoder ▸ theta ▸ actor (:meth:`CaDiffFrontEnd.policy`): zeta maps the
-observation history (a recurrent encoder's carried state, or a window) to ``s_tilde_t`` and
-theta denoises it guided by ``(s_hat_{t-1}, a_{t-1})``. An update applies the same zeta and
-theta to the batch root (guided by the stored acting-time ``prev_state_denoised`` /
-``prev_action`` written by :class:`~cadiff_torchrl.envs.carry.CarryForward`) and to
-``"next"`` (guided by the recomputed ``s_hat_t`` and ``a_t``):
+Acting runs encoder ▸ theta ▸ actor (``cadiff_torchrl/acting.py``). An update applies the
+same zeta and theta to the batch root (guided by the guidance stored at acting time) and to
+``"next"`` (guided by what follows from step t)::
 
     s_hat_t     = theta(zeta(o_t)     | stored s_hat_{t-1}, a_{t-1})
     s_hat_{t+1} = theta(zeta(o_{t+1}) | s_hat_t,            a_t)
 
-The encoder decides what a replay batch is (:class:`~cadiff_torchrl.modules.encoder.Encoder`):
-i.i.d. transitions with their stored windows, or a recurrent encoder's ``(N, T)`` blocks of
-consecutive steps (:class:`~cadiff_torchrl.replay.BlockSampler`) whose rows after
-``burn_in`` are the transitions (docs/encoder.md). :meth:`CaDiffFrontEnd.env_transforms`
-gives the transforms acting needs in the env.
+or, with theta on the observation before a recurrent zeta, ``s_tilde_t = zeta(theta(o_t |
+guidance))``. The encoder decides what a replay batch is: i.i.d. transitions, or a recurrent
+encoder's ``(N, T)`` blocks whose rows after ``burn_in`` are the transitions (docs/encoder.md).
 
-:meth:`CaDiffFrontEnd.forward` turns a replay batch into (1) the batch a TorchRL loss
-(``SACLoss``, ``TD3Loss``, ``CrossQLoss``, ...) reads through its normal keys: the state
-under :attr:`CaDiffFrontEnd.out_key` at the root and under ``"next"``, the denoised reward
-under ``("next", "reward")``; and (2) the ADM and bisimulation losses with their
-diagnostics. It reads, top to bottom: causal states -> denoised reward -> ADM losses ->
-bisimulation losses -> the RL loss's batch -> diagnostics.
-"""
+:meth:`CaDiffFrontEnd.forward` turns a replay batch into (1) the batch a TorchRL loss reads
+through its normal keys (the state under :attr:`CaDiffFrontEnd.out_key` at the root and
+under ``"next"``, the denoised reward under ``("next", "reward")``) and (2) the ADM and
+bisimulation losses with their diagnostics, top to bottom: causal states -> denoised reward
+-> ADM losses -> bisimulation losses -> the RL loss's batch -> diagnostics."""
 
 from __future__ import annotations
 
@@ -35,28 +28,22 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import nn
-from torchrl.envs import InitTracker
 from torchrl.envs.transforms import Transform
 from torchrl.objectives import LossModule
 
 from cadiff_torchrl import keys
 from cadiff_torchrl._utils import check_int, check_number, checked_once, frozen_parameters
-from cadiff_torchrl.envs.carry import CarryForward
+from cadiff_torchrl.acting import acting_policy, acting_transforms
+from cadiff_torchrl.envs.previous_window import next_window
+from cadiff_torchrl.metrics.denoising import denoising_diagnostics
 from cadiff_torchrl.modules.denoiser import AsyncDiffusionDenoiser
 from cadiff_torchrl.modules.encoder import Encoder
+from cadiff_torchrl.modules.kalman import KalmanStep
 from cadiff_torchrl.modules.latent_noise import LatentNoiseEstimator
 from cadiff_torchrl.objectives.adm import ADMLoss
 from cadiff_torchrl.spec import BISIM_LOSSES, gradient_table
 
-__all__ = ["CaDiffFrontEnd", "state_key"]
-
-
-def state_key(*, encoder: bool, theta: bool) -> str:
-    """The entry the RL loss's actor and critic read: ``s_hat`` with theta on the path, else
-    ``s_tilde`` with an encoder, else the observation."""
-    if theta:
-        return keys.STATE_DENOISED
-    return keys.LATENT if encoder else keys.OBSERVATION
+__all__ = ["CaDiffFrontEnd"]
 
 
 class CaDiffFrontEnd(nn.Module):
@@ -67,35 +54,31 @@ class CaDiffFrontEnd(nn.Module):
             (:func:`~cadiff_torchrl.modules.recurrent_encoder.make_recurrent_encoder` or
             :func:`~cadiff_torchrl.modules.encoder.make_encoder`; writes ``keys.LATENT``), or
             None: the policy reads the observation.
-        theta: the state denoiser (writes ``keys.STATE_DENOISED``), or None.
+        theta: the state denoiser (writes ``keys.STATE_DENOISED``), or None. On the latent
+            (reads ``keys.LATENT``) it runs after zeta; on the observation with an encoder,
+            before it (the encoder then reads ``keys.STATE_DENOISED``).
         phi: the reward denoiser (writes ``keys.REWARD_DENOISED``), or None.
         adm_state_loss: the ADM objective of ``theta`` (None: theta is not trained).
         adm_reward_loss: the ADM objective of ``phi``.
-        bisim_loss: a bisimulation loss on the update's states (reads ``keys.LATENT``,
-            ``keys.STATE_DENOISED``, ``keys.ACTION``, the next latent and reward,
-            ``keys.REWARD_DENOISED`` and, when its ``needs_target_encoder``,
-            ``keys.LATENT_TARGET``; ``parameter_groups()`` names its own parameters):
-            :class:`~cadiff_torchrl.objectives.diffusion_bisimulation.DiffusionBisimulation` (the
-            paper's form or the pairwise one, on theta's samples) or
-            :class:`~cadiff_torchrl.objectives.dbc.DBCBisimulationLoss`; None for none.
+        bisim_loss: a bisimulation loss on the update's states (``parameter_groups()`` names
+            its own parameters): :class:`~cadiff_torchrl.objectives.diffusion_bisimulation.
+            DiffusionBisimulation` or :class:`~cadiff_torchrl.objectives.dbc.
+            DBCBisimulationLoss`; None for none.
         noise_estimator: re-estimates theta's ``delta`` from the latent noise (None: fixed).
         zeta_grad: what trains zeta (:data:`~cadiff_torchrl.spec.ZETA_GRAD`): its
             :func:`~cadiff_torchrl.spec.gradient_table` sets the detaches.
         noise_every: updates between two latent-noise estimates.
         whiten_reg: ridge of the whitening from the noise estimate.
         target_tau: soft-update rate of the pairwise form's target encoder.
-        state_on_path: the RL loss reads theta's ``s_hat`` (True) or the encoder's
-            ``s_tilde`` (False: theta still runs, for its guidance and the bisimulation
-            target, and trains on its ADM objective, but no policy or critic reads it).
+        state_on_path: the RL loss (or a theta-first zeta) reads theta's ``s_hat`` (True),
+            else its input (theta still trains and serves the bisimulation).
         reward_on_path: the critic's TD target reads phi's ``r_hat`` (True) or the observed
             reward (False: phi still trains and serves the bisimulation).
         estimate_delta: with ``noise_estimator``, set theta's delta from the latent-noise
             estimate (False: theta keeps its delta; the estimate serves the whitening only).
-        actor_encoder: the actor's own encoder (the same kind as ``encoder``, its latent
-            under another key, e.g. ``keys.ACTOR_LATENT``), trained by the actor loss alone,
-            while ``encoder`` serves the critic (separate actor and critic RNNs, as
-            pomdp-baselines recommends); only for a recurrent baseline (no theta, no
-            bisimulation). The actor then reads :attr:`actor_key`.
+        actor_encoder: the actor's own encoder (its latent under another key), trained by
+            the actor loss alone, while ``encoder`` serves the critic; only for a recurrent
+            baseline (no theta, no bisimulation). The actor then reads :attr:`actor_key`.
 
     Raises:
         ValueError: on an unknown ``zeta_grad``, a bisimulation loss without an encoder,
@@ -107,7 +90,7 @@ class CaDiffFrontEnd(nn.Module):
         self,
         *,
         encoder: Encoder | None = None,
-        theta: AsyncDiffusionDenoiser | None = None,
+        theta: AsyncDiffusionDenoiser | KalmanStep | None = None,
         phi: AsyncDiffusionDenoiser | None = None,
         adm_state_loss: ADMLoss | None = None,
         adm_reward_loss: ADMLoss | None = None,
@@ -135,14 +118,16 @@ class CaDiffFrontEnd(nn.Module):
         check_number("whiten_reg", whiten_reg, gt=0)
         if bisim_loss is not None and encoder is None:
             raise ValueError("bisim_loss needs an encoder (it shapes zeta), got encoder=None")
-        others = (theta, bisim_loss)
-        if actor_encoder is not None and (encoder is None or any(m is not None for m in others)):
-            raise ValueError(
-                "actor_encoder is the actor's own encoder beside the critic's: it needs an "
-                "encoder and neither theta nor a bisimulation loss"
-            )
-        self.encoder, self.theta, self.phi = encoder, theta, phi
-        self.actor_encoder = actor_encoder
+        if actor_encoder is not None and not (encoder is not None and theta is bisim_loss is None):
+            raise ValueError("actor_encoder needs an encoder, and neither theta nor a bisim_loss")
+        self.encoder, self.theta, self.phi, self.actor_encoder = encoder, theta, phi, actor_encoder
+        #: theta denoises the observation before zeta reads it (zeta reads theta's output)
+        on_obs = theta is not None and theta.in_keys[0] == keys.OBSERVATION
+        self.theta_first = on_obs and encoder is not None
+        if self.theta_first and cast(Encoder, encoder).in_keys[0] != keys.STATE_DENOISED:
+            raise ValueError("theta on the observation before zeta: zeta must read its output")
+        #: theta is guided by the window of steps before t (else its carried s_hat_{t-1}, a_{t-1})
+        self.theta_window = theta is not None and keys.PREV_WINDOW in theta.in_keys
         self.adm_state_loss, self.adm_reward_loss = adm_state_loss, adm_reward_loss
         self.bisim_loss, self.noise_estimator = bisim_loss, noise_estimator
         self.noise_every, self.whiten_reg, self.target_tau = noise_every, whiten_reg, target_tau
@@ -155,9 +140,11 @@ class CaDiffFrontEnd(nn.Module):
 
     @property
     def out_key(self) -> str:
-        """The entry the RL loss's actor and critic read (:func:`state_key`)."""
-        on_path = self.theta is not None and self.state_on_path
-        return state_key(encoder=self.encoder is not None, theta=on_path)
+        """The entry the RL loss's actor and critic read: ``s_hat`` with theta on the path
+        after zeta (or without one), else ``s_tilde`` with an encoder, else the observation."""
+        if self.theta is not None and self.state_on_path and not self.theta_first:
+            return keys.STATE_DENOISED
+        return keys.LATENT if self.encoder is not None else keys.OBSERVATION
 
     @property
     def actor_key(self) -> str:
@@ -165,35 +152,17 @@ class CaDiffFrontEnd(nn.Module):
         encoder = self.actor_encoder
         return encoder.out_keys[0] if encoder is not None else self.out_key
 
-    def _encoders(self) -> list[Encoder]:
+    def encoders(self) -> list[Encoder]:
+        """zeta and the actor's own encoder, whichever exist."""
         return [e for e in (self.encoder, self.actor_encoder) if e is not None]
 
     def policy(self, actor: TensorDictModuleBase) -> TensorDictSequential:
-        """encoder (▸ the actor's own encoder) ▸ theta ▸ ``actor``, whichever exist, as one
-        flat TensorDictSequential. Acting runs the critic's encoder beside the actor's: its
-        state is carried like the actor's, and TD3's actor loss reads the critic's latent
-        from the actor's own input entries."""
-        parts = (*self._encoders(), self.theta, actor)
-        return TensorDictSequential(*[m for m in parts if m is not None])
+        """What acting runs (:func:`~cadiff_torchrl.acting.acting_policy`)."""
+        return acting_policy(self, actor)
 
     def env_transforms(self, action_dim: int) -> list[Transform]:
-        """Fresh env transforms that acting reads, to append after the perturbation and the
-        normalisation: the encoder's (its window, or its carried state), the carried
-        ``prev_action`` (a recurrent encoder and theta read it) and theta's carried guidance
-        ``prev_state_denoised`` (zeros at reset)."""
-        out: list[Transform] = []
-        for transform in (t for encoder in self._encoders() for t in encoder.env_transforms()):
-            if not (
-                isinstance(transform, InitTracker) and any(isinstance(t, InitTracker) for t in out)
-            ):
-                out.append(transform)  # one is_init flag for both encoders
-        reads_prev_action = any(keys.PREV_ACTION in e.in_keys for e in self._encoders())
-        if reads_prev_action or self.theta is not None:
-            out.append(CarryForward(keys.ACTION, keys.PREV_ACTION, shape=(action_dim,)))
-        if self.theta is not None:
-            width = int(cast(int, self.theta.network.x_dim))
-            out.append(CarryForward(keys.STATE_DENOISED, keys.PREV_STATE_DENOISED, shape=(width,)))
-        return out
+        """What acting needs in the env (:func:`~cadiff_torchrl.acting.acting_transforms`)."""
+        return acting_transforms(self, action_dim)
 
     def module_groups(self) -> dict[str, list[nn.Parameter]]:
         """Trainable parameters by the names of the gradient table (docs/method.md §4)."""
@@ -212,19 +181,28 @@ class CaDiffFrontEnd(nn.Module):
 
     # ------------------------------------------------------------------ around an update
     @torch.no_grad()
+    def calibrate(self, data: TensorDictBase) -> dict[str, float]:
+        """The Kalman step's gain from newly collected steps ``data`` (transitions with their
+        acting-time guidance), before an update trains on them; what to log."""
+        if not isinstance(self.theta, KalmanStep):
+            return {}
+        x, guidance = self.theta.read_inputs(self._state_inputs(data, None, guidance=True))
+        return {"kalman_gain": float(self.theta.calibrate(x, guidance).mean())}
+
     def before_update(self, batch: TensorDictBase, updates: int) -> None:
         """Re-estimate theta's latent noise and delta every ``noise_every`` updates."""
         if self.noise_estimator is None or updates % self.noise_every:
             return
-        assert self.encoder is not None and self.theta is not None
+        assert self.encoder is not None
+        theta = cast(AsyncDiffusionDenoiser, self.theta)  # a latent theta: a diffusion one
         std = self.encoder.estimate_noise(batch, self.noise_estimator)
-        if self.theta.whitened:
+        if theta.whitened:
             w, w_inv, std = self.noise_estimator.whitening(self.whiten_reg)
-            self.theta.set_whitening(w, w_inv)
+            theta.set_whitening(w, w_inv)
         if self.estimate_delta:
-            sched = self.theta.schedule
+            sched = theta.schedule
             top = sched.noise_to_signal(sched.num_steps)
-            self.theta.set_delta(sched.delta_for_std(min(std, top)))
+            theta.set_delta(sched.delta_for_std(min(std, top)))
 
     @torch.no_grad()
     def after_update(self) -> None:
@@ -252,32 +230,38 @@ class CaDiffFrontEnd(nn.Module):
 
     def _forward(self, batch: TensorDictBase) -> tuple[TensorDict, TensorDict]:
         out: dict[str, torch.Tensor] = {}
-        # 1. causal states: zeta on o_t (graph) and o_{t+1}, then theta (graph to zeta)
-        blocks = batch
+        # 1. causal states: zeta on o_t (graph) and o_{t+1}, then theta (graph to zeta); or,
+        # with theta first, theta on o_t and o_{t+1} (no graph), then zeta on its outputs
+        blocks = self.denoised_observations(batch) if self.theta_first else batch
         batch, td_t, s_tilde_next = self.causal_states(blocks)
         s_tilde_t = td_t.get(keys.LATENT) if self.encoder is not None else None
         nxt, action = batch.get(keys.NEXT), batch.get(keys.ACTION)
         rl_state = td_t.get(self.out_key)
-        s_hat_t = td_t.get(keys.STATE_DENOISED) if self.theta is not None else rl_state
-        next_in = self._state_inputs(nxt, s_tilde_next, guidance=False)
-        if self.theta is not None:
-            next_in.set(keys.PREV_STATE_DENOISED, s_hat_t.detach())
-            next_in.set(keys.PREV_ACTION, action)
-        with torch.no_grad():
-            td_next = self._denoise_state(next_in)
+        theta_on_state = self.theta is not None and not self.theta_first  # theta after zeta
+        s_hat_t = td_t.get(keys.STATE_DENOISED) if theta_on_state else rl_state
+        td_next = self._state_inputs(nxt, s_tilde_next, guidance=False)
+        if theta_on_state:
+            with torch.no_grad():
+                td_next = self._denoise_state(td_next.update(self._next_guidance(batch, s_hat_t)))
         # 2. the critic's reward: phi(r_{t+1} | s_hat_t, a_t)
         reward = nxt.get(keys.REWARD)
         r_hat = reward
         if self.phi is not None:
             with torch.no_grad():
-                r_hat = self.phi.denoise(reward, _guidance(s_hat_t, action))
-        # 3. ADM objectives on s_tilde_{t+1} and r_{t+1}, guided by (s_hat_t, a_t), detached
+                guidance = torch.cat([s_hat_t.detach(), action.to(s_hat_t.dtype)], dim=-1)
+                r_hat = self.phi.denoise(reward, guidance)
+        # 3. ADM objectives on s_tilde_{t+1} (or o_{t+1}) and r_{t+1}, guided by (s_hat_t, a_t)
+        # (or theta's window at t + 1), detached
         guide = {keys.PREV_STATE_DENOISED: s_hat_t.detach(), keys.PREV_ACTION: action}
         if self.adm_state_loss is not None:
-            x_key = self.adm_state_loss.tensor_keys.x
-            res = self.adm_state_loss(_td({x_key: td_next.get(x_key), **guide}, batch))
+            x_key = cast(KalmanStep | AsyncDiffusionDenoiser, self.theta).in_keys[0]
+            x_next = (nxt if self.theta_first else td_next).get(x_key)
+            theta_t = batch.get(keys.STATE_DENOISED) if self.theta_first else s_hat_t
+            theta_guide = self._next_guidance(batch, theta_t)
+            res = self.adm_state_loss(_td({x_key: x_next, **theta_guide}, batch))
             out["loss_adm_state"] = res.get("loss_adm")
-            out["adm_low_step_mse_state"] = res.get("adm_low_step_mse")
+            if "adm_low_step_mse" in res:  # a diffusion theta's (not the Kalman step's)
+                out["adm_low_step_mse_state"] = res.get("adm_low_step_mse")
         if self.adm_reward_loss is not None:
             res = self.adm_reward_loss(_td({keys.REWARD: reward, **guide}, batch))
             out["loss_adm_reward"] = res.get("loss_adm")
@@ -323,7 +307,8 @@ class CaDiffFrontEnd(nn.Module):
         if s_tilde_t is not None:
             flat = s_tilde_t.detach().reshape(-1, s_tilde_t.shape[-1])
             out["encoded_std"] = flat.std(0).mean()  # collapse monitor
-        out.update(self._denoising_diagnostics(td_t, reward, r_hat))
+        theta_io = batch if self.theta_first else td_t  # theta's input and output
+        out.update(denoising_diagnostics(self, theta_io, reward, r_hat))
         return rl_batch, TensorDict(out, batch_size=[])
 
     def causal_states(
@@ -337,6 +322,8 @@ class CaDiffFrontEnd(nn.Module):
         function acting applied (docs/method.md §4).
         """
         batch, s_tilde_t, s_tilde_next = self.encode(batch)
+        if self.theta_first:  # theta ran before zeta (denoised_observations)
+            return batch, self._state_inputs(batch, s_tilde_t, guidance=False), s_tilde_next
         # theta off the path: its s_hat_t carries no graph (nothing differentiates through it)
         graph = torch.no_grad() if not self.state_on_path else nullcontext()
         with graph:
@@ -354,6 +341,33 @@ class CaDiffFrontEnd(nn.Module):
         if encoder is None:
             return batch, None, None
         return encoder.replay(batch, with_next)
+
+    @torch.no_grad()
+    def denoised_observations(self, batch: TensorDictBase) -> TensorDictBase:
+        """A shallow copy of ``batch`` with theta's ``s_hat`` of ``o_t`` (guided by the
+        stored acting-time guidance) and of ``o_{t+1}`` (guided by what follows from step
+        ``t``), what a theta-first zeta reads; the observation itself when theta is off the
+        path."""
+        obs, nxt = batch.get(keys.OBSERVATION), batch.get(keys.NEXT)
+        s_hat, s_hat_next = obs, nxt.get(keys.OBSERVATION)
+        if self.state_on_path:
+            td = self._denoise_state(self._state_inputs(batch, None, guidance=True))
+            s_hat = td.get(keys.STATE_DENOISED)
+            td = self._state_inputs(nxt, None, guidance=False).update(
+                self._next_guidance(batch, s_hat)
+            )
+            s_hat_next = self._denoise_state(td).get(keys.STATE_DENOISED)
+        out = batch.clone(False).set(keys.STATE_DENOISED, s_hat)
+        return out.set((keys.NEXT, keys.STATE_DENOISED), s_hat_next)
+
+    def _next_guidance(self, batch: TensorDictBase, s_hat_t: torch.Tensor) -> dict:
+        """theta's guidance at ``t + 1`` from step ``t`` of ``batch``: the window moved on by
+        ``(o_t, a_t)``, or the carried ``(s_hat_t, a_t)``."""
+        action = batch.get(keys.ACTION)
+        if self.theta_window:
+            window = batch.get(keys.PREV_WINDOW)
+            return {keys.PREV_WINDOW: next_window(window, batch.get(keys.OBSERVATION), action)}
+        return {keys.PREV_STATE_DENOISED: s_hat_t.detach(), keys.PREV_ACTION: action}
 
     def _state_inputs(
         self, td: TensorDictBase, latent: torch.Tensor | None, *, guidance: bool
@@ -375,26 +389,6 @@ class CaDiffFrontEnd(nn.Module):
         with frozen_parameters(self.theta.network):
             return self.theta(inputs)
 
-    def _denoising_diagnostics(self, td_t, reward, r_hat) -> dict[str, torch.Tensor]:
-        """How much theta and phi change their inputs, and the deltas in use."""
-        out: dict[str, torch.Tensor] = {}
-        if self.theta is not None:
-            x = td_t.get(self.theta.in_keys[0]).detach()
-            change = (td_t.get(keys.STATE_DENOISED).detach() - x).norm(dim=-1)
-            out["denoise_state_rel"] = (change / x.norm(dim=-1).clamp_min(1e-8)).mean()
-            out["delta_state"] = self.theta.delta_step.detach().float()
-        if self.noise_estimator is not None:
-            out["latent_noise_std"] = torch.tensor(self.noise_estimator.noise_std).nan_to_num()
-            out["latent_noise_top3"] = torch.tensor(self.noise_estimator.top_share(3))
-        if self.phi is not None:
-            out["denoise_reward_abs"] = (r_hat - reward).abs().mean()
-            out["delta_reward"] = self.phi.delta_step.detach().float()
-        return out
-
 
 def _td(entries: dict, like: TensorDictBase) -> TensorDict:
     return TensorDict(entries, batch_size=like.batch_size)
-
-
-def _guidance(state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-    return torch.cat([state.detach(), action.to(state.dtype)], dim=-1)

@@ -30,6 +30,10 @@ LATENT_TARGET = "latent_target"
 #: Guidance of the ADM at step t: the previous denoised state and action.
 PREV_STATE_DENOISED = "prev_state_denoised"
 PREV_ACTION = "prev_action"
+#: Guidance of theta on the observation (``DenoiserSpec(guidance="window")``): the last k
+#: rows ``[o_j, a_j, valid]`` before step t, flattened (:class:`~cadiff_torchrl.envs.
+#: previous_window.PreviousWindow`); ``o_t`` itself is not in it.
+PREV_WINDOW = "prev_window"
 
 #: The recurrent encoder's carried GRU state: ``h_{t-1}`` read at step t (zeros at reset) and
 #: ``h_t`` written by the encoder at step t (carried into t + 1, never stored in replay).

@@ -48,6 +48,7 @@ def storable(data: TensorDictBase, *, streams: bool = False) -> TensorDictBase:
     (evaluation only: no training code may read them, docs/method.md §1)."""
     clean = [k for k in data.keys(True, True) if keys.is_clean_key(k)]
     drop: list[NestedKey] = [*EPHEMERAL_KEYS, *[(keys.NEXT, k) for k in EPHEMERAL_KEYS], *clean]
+    drop.append((keys.NEXT, keys.PREV_WINDOW))  # rebuilt from the root (next_window)
     if not streams:
         return data.reshape(-1).exclude(*drop)
     data = data if data.ndim == 2 else data.reshape(1, -1)

@@ -67,7 +67,15 @@ class DenoiserSpec:
     denoiser's own rule) or ``"estimated"`` (theta on the latent: from the latent-noise
     estimate, re-estimated during training). ``denoises=False`` keeps theta as the
     bisimulation's generator only (delta 0, the ``no_obs_denoise`` ablation).
-    ``on_path``: the RL loss reads its output (theta's ``s_hat``, phi's ``r_hat``).
+    ``on_path``: the RL loss reads its output (theta's ``s_hat``, phi's ``r_hat``; theta on
+    the observation before a recurrent zeta: zeta reads its output).
+    ``guidance``: what theta is guided by, ``"carried"`` (its previous output and action,
+    stored at acting time) or ``"window"`` (the ``window`` noisy steps before t and their
+    actions, :class:`~cadiff_torchrl.envs.previous_window.PreviousWindow`; theta on the
+    observation only). phi is guided by the RL state and the action.
+    ``kind="kalman"``: theta on the observation is the learned Kalman step
+    (:class:`~cadiff_torchrl.modules.kalman.KalmanStep`, the control a diffusion theta must
+    beat); the diffusion fields then do not apply.
     """
 
     delta: int | Literal["auto", "estimated"] = "auto"
@@ -84,6 +92,9 @@ class DenoiserSpec:
     k0: int | Literal["delta"] = 1
     low_step_fraction: float = 0.0
     term_a_weight: float = 1.0
+    guidance: Literal["carried", "window"] = "carried"
+    window: int = 4
+    kind: Literal["diffusion", "kalman"] = "diffusion"  # "kalman": the learned Kalman step
 
 
 @dataclass(frozen=True)
@@ -96,7 +107,8 @@ class AgentSpec:
             of consecutive steps) or ``"window"`` (a stored history window), or None (the
             policy reads the observation).
         theta_space: what theta denoises, ``"latent"`` (zeta's output) or ``"observation"``
-            (the normalised observation, DMBP-style), or None (no theta).
+            (the normalised observation, DMBP-style: the policy reads it without an encoder,
+            and a recurrent zeta reads it with one), or None (no theta).
         theta, phi: the state and reward denoisers (None: not built).
         bisim: the bisimulation form, ``"paper"`` (1/2 E[W2] on theta's and phi's samples),
             ``"pairwise"``, ``"dbc"`` or None.
@@ -144,8 +156,36 @@ class AgentSpec:
             raise ValueError("theta_space: 'latent' needs an encoder, got encoder=None")
         if self.bisim is not None and self.encoder is None:
             raise ValueError(f"bisim: {self.bisim!r} shapes the encoder, got encoder=None")
-        if self.bisim in ("paper", "pairwise") and self.theta is None:
-            raise ValueError(f"bisim: {self.bisim!r} reads theta's samples, got theta=None")
+        if self.bisim in ("paper", "pairwise") and self.theta_space != "latent":
+            raise ValueError(
+                f"bisim: {self.bisim!r} reads theta's samples of the latent, got "
+                f"theta_space={self.theta_space!r}"
+            )
+        if self.theta_first and self.encoder != "recurrent":
+            raise ValueError(
+                "theta_space: 'observation' before an encoder needs encoder='recurrent' (the "
+                f"window encoder reads stored windows of the raw observation), got {self.encoder!r}"
+            )
+        theta = self.theta
+        if (
+            theta is not None
+            and theta.kind == "kalman"
+            and (self.theta_space != "observation" or not theta.denoises)
+        ):
+            raise ValueError("theta.kind: 'kalman' denoises the observation (theta_space)")
+        if theta is not None and theta.on_path == "auto" and not self.theta_first:
+            raise ValueError(
+                "theta.on_path: 'auto' (a gate the caller opens) is for theta before zeta, whose "
+                f"output only zeta reads; got theta_space={self.theta_space!r}, "
+                f"encoder={self.encoder!r}"
+            )
+        if self.phi is not None and self.phi.kind != "diffusion":
+            raise ValueError(f"phi.kind: only 'diffusion', got {self.phi.kind!r}")
+        if self.theta is not None and self.theta.guidance == "window":
+            if self.theta_space != "observation":
+                raise ValueError("theta.guidance: 'window' guides theta on the observation only")
+            if not (isinstance(self.theta.window, int) and self.theta.window >= 1):
+                raise ValueError(f"theta.window must be an int >= 1, got {self.theta.window!r}")
 
     @property
     def bisim_terms(self) -> tuple[str, ...]:
@@ -166,8 +206,14 @@ class AgentSpec:
         return gradient_table(self.zeta_grad)
 
     @property
+    def theta_first(self) -> bool:
+        """theta denoises the observation before zeta reads it."""
+        return self.theta_space == "observation" and self.encoder is not None
+
+    @property
     def state_on_path(self) -> bool:
-        """The RL loss reads theta's ``s_hat`` (theta exists, denoises and sits on the path)."""
+        """theta's output is on the path from the start (the RL loss reads ``s_hat``, or a
+        theta-first zeta does); ``"auto"``: off until the caller's gate opens it."""
         return self.theta is not None and self.theta.denoises and self.theta.on_path is True
 
     @property
@@ -180,7 +226,7 @@ class AgentSpec:
     def state_key(self) -> str:
         """The entry the actor and the critic read: ``s_hat`` with theta on the path, else
         ``s_tilde`` with an encoder, else the observation."""
-        if self.state_on_path:
+        if self.state_on_path and not self.theta_first:
             return keys.STATE_DENOISED
         return keys.LATENT if self.encoder is not None else keys.OBSERVATION
 

@@ -19,10 +19,10 @@ from torchrl.objectives import LossModule
 
 from cadiff_torchrl import AsyncDiffusionDenoiser, build_cadiff
 from cadiff_torchrl.frontend import CaDiffFrontEnd
+from cadiff_torchrl.modules.kalman import KalmanStep
 from recipes.algos import make_rl_parts
 from recipes.builders import EnvStats
 from recipes.settings import RunSettings
-from recipes.variants import Components
 
 
 class Agent(nn.Module):
@@ -38,7 +38,6 @@ class Agent(nn.Module):
     def __init__(self, cfg, stats: EnvStats, run: RunSettings) -> None:
         super().__init__()
         self.cfg = cfg
-        self.parts: Components = run.parts
         self.settings = settings = run.settings  # theta's and phi's delta, what RL reads...
         self.spec = spec = run.spec  # what the library builds
         self.obs_dim, self.action_dim = stats.obs_dim, stats.action_dim
@@ -99,7 +98,7 @@ class Agent(nn.Module):
         return self.frontend.encoder
 
     @property
-    def theta(self) -> AsyncDiffusionDenoiser | None:
+    def theta(self) -> AsyncDiffusionDenoiser | KalmanStep | None:
         return self.frontend.theta
 
     @property

@@ -126,6 +126,8 @@ def restore(path: str | os.PathLike, state: dict[str, Any], trainer) -> dict[str
     load_buffer(path, state, trainer.buffer)
     if trainer.sure_gate is not None:
         trainer.sure_gate.restore(trainer.agent.frontend, float(state.get("sure_gate", -1.0)))
+    if trainer.state_gate is not None:
+        trainer.state_gate.restore(trainer.agent.frontend, float(state.get("state_gate", -1.0)))
     torch.set_rng_state(state["rng_torch"])
     if state["rng_cuda"]:
         torch.cuda.set_rng_state_all(state["rng_cuda"])

@@ -2,7 +2,7 @@
 field, :class:`~recipes.errors.ConfigError`): each field's range, as a table read with the
 library's one range check (``check_int`` / ``check_number``, which the constructors use
 too), then the rules between fields; the rules of the variant's parts last
-(``recipes/variants.py::checked_components``)."""
+(``recipes/variants.py::checked_parts``)."""
 
 from __future__ import annotations
 
@@ -11,11 +11,12 @@ from typing import Any
 import torch
 from omegaconf import OmegaConf
 
+from cadiff_torchrl import AgentSpec
 from cadiff_torchrl._utils import check_int, check_number
 from recipes.config import choices
 from recipes.errors import ConfigError
 from recipes.errors import require as _require
-from recipes.variants import Components, checked_components
+from recipes.variants import checked_parts
 
 #: Integer fields that must be >= the given minimum.
 _MIN_INT = {
@@ -76,11 +77,11 @@ def _in_range(check, name: str, value, *, unless: str | None = None, **bounds) -
         raise ConfigError(str(error) + (f" (or {unless!r})" if unless else "")) from None
 
 
-def validate(cfg: Any) -> Components:
+def validate(cfg: Any) -> AgentSpec:
     """Fails before training starts, naming the offending field; first fills
     ``env.pomdp=auto`` with the task's own mask (``default_mask``), so that the run's folder
     and its saved config name the mask it ran with. Returns the variant's parts, checked
-    against the fields they read (``recipes/variants.py::checked_components``)."""
+    against the fields they read (``recipes/variants.py::checked_parts``)."""
     from cadiff_torchrl import POMDP_PRESETS, default_mask, resolve_task
 
     if cfg.env.pomdp == "auto":
@@ -171,7 +172,7 @@ def validate(cfg: Any) -> Components:
         "network.actor_batch_renorm",
         f"is CrossQ's actor layout (algo=crossq); algo={cfg.algo!r}",
     )
-    return checked_components(cfg)
+    return checked_parts(cfg)
 
 
 __all__ = ["ConfigError", "validate"]

@@ -19,11 +19,11 @@ from pathlib import Path
 from typing import Any, Literal
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 
 from recipes.presets import CONTROLS, METHOD_GROUPS, PRESETS, methods, paper_method
 
-#: The variants of recipes/variants.py (a test checks they are VARIANT_SPECS' keys).
+#: The variants of recipes/variants.py (a test checks they are VARIANTS' keys).
 Variant = Literal[
     "cadiff",
     "sac",
@@ -105,9 +105,23 @@ class ADMConfig:
     sampling_steps: int = 2  # DDIM / DDPM steps on the acting/update path
     # what the RL loss reads (docs/method.md §6): theta's s_hat or the encoder's s_tilde, phi's
     # r_hat or the observed reward. Off by default: on the path they made their inputs worse
-    # (docs/method.md §6); they still train and serve the bisimulation. DMBP's raw-observation
-    # denoiser is always on the path (the variant is that denoising).
-    latent_on_path: bool = False
+    # (docs/method.md §6); they still train and serve the bisimulation. theta on the
+    # observation (DMBP's, or before zeta) is always on the path (it is that denoising).
+    # Saved configs call it adm.latent_on_path until its rename (load_run_config maps it).
+    # "auto" (theta on the observation before zeta only): on while the last evaluation's SURE
+    # ratio of theta is below 1, off until the first evaluation (recipes/diagnostics.py)
+    state_on_path: bool | Literal["auto"] = False
+    # what theta denoises beside an encoder: zeta's latent, or the observation before a
+    # recurrent zeta (zeta reads theta's output; no paper-form bisimulation, which samples
+    # latents: variant=no_bisim). DMBP's theta is on the observation whatever this says.
+    state_space: Literal["latent", "observation"] = "latent"
+    # theta's guidance on the observation: its carried previous output and action, or the
+    # adm.window noisy steps before t with their actions (o_t excluded)
+    guidance: Literal["carried", "window"] = "carried"
+    window: int = 4
+    # theta on the observation as a diffusion model, or as the learned Kalman step (a
+    # predictor from the same guidance and a per-dimension gain: the control it must beat)
+    state_denoiser: Literal["diffusion", "kalman"] = "diffusion"
     # "auto": phi on the path while its running SURE ratio is below 1 (recipes/diagnostics.py)
     reward_on_path: bool | Literal["auto"] = False
     network: Literal["mlp", "unet"] = "mlp"  # the score network
@@ -241,19 +255,38 @@ def structured():
     return OmegaConf.structured(_schema(Config))
 
 
+#: today's field -> its name in the configs saved before it was renamed
+FORMER_NAMES = {"adm.state_on_path": "adm.latent_on_path"}
+
+
+def select(cfg, path: str, default: Any = None) -> Any:
+    """``OmegaConf.select`` of ``path`` in a saved config, under its former name where it was
+    saved before a rename (:data:`FORMER_NAMES`); ``default`` where it has neither."""
+    absent = object()
+    value = OmegaConf.select(cfg, path, default=absent)
+    if value is absent and path in FORMER_NAMES:
+        value = OmegaConf.select(cfg, FORMER_NAMES[path], default=absent)
+    return default if value is absent else value
+
+
 def load_run_config(path: str | Path):
     """A run's saved ``config.yaml`` in today's schema, to rerun it: fields added since it
-    was written take their defaults (every option added since runs record ``code_commit``
-    defaults to the behaviour before it; benchmarks/results/fingerprints.md), and a field
+    was written take their defaults and a field renamed since its new name
+    (:data:`FORMER_NAMES`); every option added since runs record ``code_commit``
+    defaults to the behaviour before it (benchmarks/results/fingerprints.md); a field
     the schema no longer has is refused. A config without ``code_commit`` predates that
     (theta's place on the RL path got a field then, with a new default) and is refused."""
-    saved = OmegaConf.load(path)
+    saved = typing.cast(DictConfig, OmegaConf.load(path))
     if OmegaConf.select(saved, "code_commit", default=None) is None:
         raise ValueError(
             f"{path}: code_commit: expected the commit the run was written by; a config without "
             "one predates the options added since, whose defaults may not be its behaviour: "
             "run it at its own version of the code"
         )
+    for name, former in FORMER_NAMES.items():
+        group, old = former.split(".")
+        if old in saved.get(group, {}):
+            OmegaConf.update(saved, name, saved[group].pop(old), merge=True)
     if OmegaConf.select(saved, "collector.reseed_every_frames", default=None) is None:
         # written before the option: its segments were its checkpoint period (0: one segment)
         OmegaConf.update(

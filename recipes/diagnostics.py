@@ -20,7 +20,7 @@ episodes we can measure what training cannot see:
   denoisers have not trained on yet, which is how a denoiser can certify itself in training.
 
 The ratios measure what theta and phi do, whether or not the RL loss reads their outputs
-(``adm.latent_on_path``, ``adm.reward_on_path``): off the path they say what putting them on
+(``adm.state_on_path``, ``adm.reward_on_path``): off the path they say what putting them on
 it would do to the actor's and the critic's inputs.
 
 Only this module and evaluation read clean keys; no loss does.
@@ -46,10 +46,16 @@ SURE_SEED = 0
 class SureGate:
     """``adm.reward_on_path=auto``: phi sits on the critic's path while its running SURE
     ratio (an exponential mean of each new batch's, before the batch is trained on) is below
-    1, that is while SURE says phi moves the reward toward the clean one; off otherwise."""
+    1, that is while SURE says phi moves the reward toward the clean one; off otherwise.
+
+    ``adm.state_on_path=auto`` (theta on the observation before zeta): the same rule on the
+    ``obs`` ratio of each evaluation's steps (``momentum=1``: the latest evaluation decides
+    until the next), the front-end's ``state_on_path`` switch; off until the first."""
 
     momentum: float = 0.1
     ratio: float | None = None
+    name: str = "reward"  # the SURE ratio read: f"{name}_sure_ratio"
+    switch: str = "reward_on_path"  # the front-end's attribute it sets
 
     def update(self, ratio: float) -> bool:
         """Fold in one batch's ratio; whether phi is on the path for the next updates."""
@@ -58,25 +64,33 @@ class SureGate:
         return self.ratio < 1.0
 
     def step(self, frontend, ratios: dict[str, float]) -> dict[str, float]:
-        """Gate ``frontend``'s reward by one batch's :func:`sure_ratios`; what to log."""
-        if "reward_sure_ratio" not in ratios:
+        """Gate ``frontend``'s input by one batch's :func:`sure_ratios`; what to log."""
+        key = f"{self.name}_sure_ratio"
+        if key not in ratios:
             return {}
-        frontend.reward_on_path = on = self.update(ratios["reward_sure_ratio"])
-        return {"reward_on_path": float(on), "reward_sure_running": float(self.ratio)}
+        on = self.update(ratios[key])
+        setattr(frontend, self.switch, on)
+        return {self.switch: float(on), f"{self.name}_sure_running": float(self.ratio)}
 
     def state(self) -> float:
         """The running ratio for a checkpoint (-1: none yet)."""
         return -1.0 if self.ratio is None else float(self.ratio)
 
     def restore(self, frontend, ratio: float) -> None:
-        """A checkpoint's running ratio, and phi's place on the path with it."""
+        """A checkpoint's running ratio, and the input's place on the path with it."""
         self.ratio = None if ratio < 0 else ratio
-        frontend.reward_on_path = self.ratio is not None and self.ratio < 1.0
+        setattr(frontend, self.switch, self.ratio is not None and self.ratio < 1.0)
+
+
+def _theta_on_obs(agent) -> bool:
+    """theta denoises the observation (DMBP's, or before zeta)."""
+    return agent.theta is not None and agent.theta.in_keys[0] == keys.OBSERVATION
 
 
 def _acting_state(agent, td: TensorDictBase) -> torch.Tensor:
-    """The state acting read (theta's s_hat, else the policy's input)."""
-    return td.get(keys.STATE_DENOISED if agent.theta is not None else agent.policy_key)
+    """The state acting read after theta (theta's s_hat, else the policy's input)."""
+    after = agent.theta is not None and not agent.frontend.theta_first
+    return td.get(keys.STATE_DENOISED if after else agent.policy_key)
 
 
 def _reward_guidance(agent, td: TensorDictBase) -> torch.Tensor:
@@ -106,9 +120,9 @@ def sure_sums(agent, td: TensorDictBase) -> dict[str, float]:
             fixed(agent.phi, guidance), reward, agent.reward_noise_std, generator=probe
         )
         out["reward_sure"], out["reward_sure_noise"] = float(risk), float(noise)
-    if agent.theta is not None and agent.encoder is None and min(agent.obs_noise_std) > 0:
+    if _theta_on_obs(agent) and min(agent.obs_noise_std) > 0:
         obs = td.get(keys.OBSERVATION)
-        guidance = _stored_guidance(td, obs)
+        guidance = _stored_guidance(agent.theta, td, obs)
         risk, noise = sure(
             fixed(agent.theta, guidance), obs, torch.tensor(agent.obs_noise_std), generator=probe
         )
@@ -155,6 +169,7 @@ def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: fl
         for name, value in sure_sums(agent, td).items():
             sums[name] = sums.get(name, 0.0) + value
         s_hat = _acting_state(agent, td)
+        latent_theta = agent.theta is not None and not _theta_on_obs(agent)
         if "obs" in held:
             pass
         elif agent.encoder is not None:
@@ -166,18 +181,21 @@ def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: fl
                 add("gap_ref", gap[1])
             s_tilde = td.get(keys.LATENT)
             add("tilde", (s_tilde - z_clean).pow(2).sum())
-            add("hat", (s_hat - z_clean).pow(2).sum())
-            if agent.theta is not None:
+            if latent_theta:
+                add("hat", (s_hat - z_clean).pow(2).sum())
                 keep("latent", s_hat, s_tilde, z_clean)
-            if agent.theta is not None and agent.theta.sampler != "ddim":
-                guidance = _stored_guidance(td, s_tilde)
+            if latent_theta and agent.theta.sampler != "ddim":
+                guidance = _stored_guidance(agent.theta, td, s_tilde)
                 s_ddim = agent.theta.denoise(s_tilde, guidance, sampler="ddim")
                 add("hat_ddim", (s_ddim - z_clean).pow(2).sum())
             add("latent_count", torch.tensor(s_tilde.numel()))
-            if agent.theta is not None and agent.theta.delta > 0:
+            if latent_theta and agent.theta.delta > 0:
                 add("eps_err", _eps_error_at_read_step(agent.theta, z_clean, td))
-        elif agent.theta is not None:  # DMBP: theta on the raw observation
+        if "obs" not in held and _theta_on_obs(agent):  # DMBP's theta, or theta before zeta
             obs, clean = td.get(keys.OBSERVATION), td.get(keys.OBSERVATION_CLEAN)
+            s_hat = td.get(keys.STATE_DENOISED)
+            if not agent.frontend.state_on_path:  # gated off: theta's own output, as SURE's
+                s_hat = agent.theta.denoise(obs, _stored_guidance(agent.theta, td, obs))
             add("obs", (obs - clean).pow(2).sum())
             add("obs_hat", (s_hat - clean).pow(2).sum())
             keep("obs", s_hat, obs, clean)
@@ -194,7 +212,7 @@ def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: fl
     out: dict[str, float] = {}
     if "tilde" in sums:
         out["latent_noise_true"] = (sums["tilde"] / sums["latent_count"]) ** 0.5
-        if agent.theta is not None:
+        if "hat" in sums:
             out["latent_mse_ratio"] = sums["hat"] / max(sums["tilde"], 1e-12)
         if "hat_ddim" in sums:
             out["latent_mse_ratio_ddim"] = sums["hat_ddim"] / max(sums["tilde"], 1e-12)
@@ -216,10 +234,10 @@ def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: fl
     return {**out, **sure_ratios(sums)}
 
 
-def _stored_guidance(td: TensorDictBase, like: torch.Tensor) -> torch.Tensor:
-    """theta's guidance as acting used it: the carried ``(s_hat_{t-1}, a_{t-1})``."""
-    state, action = td.get(keys.PREV_STATE_DENOISED), td.get(keys.PREV_ACTION)
-    return torch.cat([state.to(like.dtype), action.to(like.dtype)], dim=-1)
+def _stored_guidance(theta, td: TensorDictBase, like: torch.Tensor) -> torch.Tensor:
+    """theta's guidance as acting used it: the carried ``(s_hat_{t-1}, a_{t-1})``, or the
+    window of the steps before t."""
+    return torch.cat([td.get(k).to(like.dtype) for k in theta.in_keys[1:]], dim=-1)
 
 
 def _burn_in_gap(encoder, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor] | None:
@@ -227,7 +245,7 @@ def _burn_in_gap(encoder, td: TensorDictBase) -> tuple[torch.Tensor, torch.Tenso
     zero state) are from acting's (carried from the episode start), on the rows the update
     computes: summed squared difference and summed squared acting latent (None where the
     update reads acting's latents by construction, or the episode is too short)."""
-    replayed = encoder.replay_latents(td.get(keys.OBSERVATION), td.get(keys.ACTION))
+    replayed = encoder.replay_latents(td.get(encoder.in_keys[0]), td.get(keys.ACTION))
     if replayed is None:
         return None
     acting = td.get(keys.LATENT)[-replayed.shape[0] :]

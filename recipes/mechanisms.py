@@ -62,6 +62,7 @@ MECHANISMS = {
     "reward MSE ratio (final)": _final("eval/reward_mse_ratio"),
     "latent MSE ratio (max)": _largest("eval/latent_mse_ratio"),
     "reward MSE ratio (max)": _largest("eval/reward_mse_ratio"),
+    "obs MSE ratio (max)": _largest("eval/obs_mse_ratio"),  # theta on the observation
     "latent / reward MSE ratio with DDIM (max)": lambda s, until=None: _pair(
         _largest("eval/latent_mse_ratio_ddim")(s, until),
         _largest("eval/reward_mse_ratio_ddim")(s, until),

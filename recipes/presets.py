@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from recipes.variants import VARIANT_SPECS
+from recipes.variants import VARIANTS
 
 #: Presets: overrides on top of Config (``preset=<name>``).
 PRESETS: dict[str, dict[str, Any]] = {
@@ -22,7 +22,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "whiten": False,
             "sampler": "ddpm",  # the reverse process from x^delta: DDPM steps delta -> 0
             "sampling_steps": 2,
-            "latent_on_path": True,
+            "state_on_path": True,
             "reward_on_path": True,
             "k0": 1,
             "term_a_weight": 1.0,
@@ -96,9 +96,41 @@ CONTROLS: dict[str, dict[str, Any]] = {
 }
 
 
+#: theta on the observation before the recurrent zeta (docs/method.md §6), no bisimulation
+#: (the paper form samples latents), phi trained off the path: the candidates of the
+#: denoisers' mechanism runs (recipes/conf/experiment/campaign_mechanism_theta_obs.yaml).
+DENOISERS: dict[str, dict[str, Any]] = {
+    "theta_obs_window": {
+        "variant": "no_bisim",
+        "adm": {"state_space": "observation", "guidance": "window"},
+    },
+    # the control: the learned Kalman step from the same window in theta's place
+    "theta_obs_kalman": {
+        "variant": "no_bisim",
+        "adm": {"state_space": "observation", "guidance": "window", "state_denoiser": "kalman"},
+    },
+    # the same, gated by the evaluations' SURE (off until the first evaluation says it helps)
+    "theta_obs_kalman_gated": {
+        "variant": "no_bisim",
+        "adm": {
+            "state_space": "observation",
+            "guidance": "window",
+            "state_denoiser": "kalman",
+            "state_on_path": "auto",
+        },
+    },
+}
+
+
 def methods() -> dict[str, dict[str, Any]]:
     """``method=<name>``, one axis of a sweep (recipes/conf/experiment/): every variant with
     our defaults, ``paper`` (the paper's CaDiff method on the run's budget) and the recurrent
-    control's options (:data:`CONTROLS`; ``td3_gru``: pomdp-baselines' recurrent TD3)."""
-    named = {name: {"variant": name} for name in VARIANT_SPECS}  # the Variant literal's
-    return {**named, "paper": {"variant": "cadiff", **paper_method()}, **CONTROLS}
+    control's options (:data:`CONTROLS`; ``td3_gru``: pomdp-baselines' recurrent TD3) and
+    the observation denoisers' candidates (:data:`DENOISERS`)."""
+    named = {name: {"variant": name} for name in VARIANTS}  # the Variant literal's
+    return {
+        **named,
+        "paper": {"variant": "cadiff", **paper_method()},
+        **CONTROLS,
+        **DENOISERS,
+    }

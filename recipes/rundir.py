@@ -39,11 +39,21 @@ SUMMARY = "summary.json"
 _DEFAULT_BLOCKS = (BufferConfig.burn_in, BufferConfig.block_targets)
 
 
+def _theta_tag(adm) -> str:
+    """theta on the observation before zeta (``_tobs``), the Kalman step in its place
+    (``_kalman``), its SURE gate (``_gated``) and its window guidance (``_w<k>``)."""
+    tag = "_tobs" if adm.get("state_space", "latent") == "observation" else ""
+    tag += "_kalman" if adm.get("state_denoiser", "diffusion") == "kalman" else ""
+    tag += "_gated" if adm.get("state_on_path", False) == "auto" else ""
+    return tag + (f"_w{adm.window}" if adm.get("guidance", "carried") == "window" else "")
+
+
 def default_exp_name(cfg) -> str:
     """The run folder: ``<variant>[_<algo>][_<form>][_z<zeta_grad>][_sep][_blocks<B>+<T>]``
-    then ``_<env>_<pomdp>_n<noise>_r<reward noise>_d<delta>_s<seed>`` (the bracketed tags
-    only where not the defaults: separate actor and critic encoders, the replayed blocks'
-    burn-in and trained rows).
+    ``[_tobs][_kalman][_gated][_w<k>]``, then ``_<env>_<pomdp>_n<noise>_r<reward noise>_d<delta>``
+    ``_s<seed>`` (the bracketed tags only where not the defaults: separate actor and critic
+    encoders, the replayed blocks' burn-in and trained rows, theta on the observation, the
+    Kalman step in its place, its gate, its window guidance).
 
     Noise, delta, a non-default algo, bisimulation form, ``zeta_grad`` and the recurrent
     control's options are in the name so that sweeps over them don't collide.
@@ -58,6 +68,7 @@ def default_exp_name(cfg) -> str:
             f"_z{cfg.zeta_grad}" if cfg.zeta_grad != "both" else "",
             "_sep" if cfg.network.separate_encoders else "",
             f"_blocks{blocks[0]}+{blocks[1]}" if blocks != _DEFAULT_BLOCKS else "",
+            _theta_tag(cfg.adm),
         ]
     )
     return (

@@ -46,7 +46,7 @@ def read_runs(root: Path, until: int | None = None) -> list[dict]:
 def _is_paper_method(cfg) -> bool:
     """Whether ``cfg`` runs the method of ``preset=paper`` (``method=paper``: its adm, bisim,
     optim and zeta_grad fields; the budget and the task may differ)."""
-    from recipes.config import paper_method
+    from recipes.config import paper_method, select
 
     flat = OmegaConf.to_container(OmegaConf.create(paper_method()))
     assert isinstance(flat, dict)
@@ -54,7 +54,7 @@ def _is_paper_method(cfg) -> bool:
         fields = values if isinstance(values, dict) else {None: values}
         for name, value in fields.items():
             path = group if name is None else f"{group}.{name}"
-            if OmegaConf.select(cfg, path, default="<absent>") != value:
+            if select(cfg, path, default="<absent>") != value:
                 return False
     return True
 
@@ -65,12 +65,24 @@ def variant_label(cfg) -> str:
     replayed blocks where they are not the defaults and ``on-path`` for denoisers the RL loss
     reads (runs of versions before the field existed had them there), and the reward noise
     where it is not the observations' (the headroom runs)."""
+    from recipes.config import select
+
     if _is_paper_method(cfg):
         return f"{cfg.variant}[paper]"
     extra = []
-    on_path = OmegaConf.select(cfg, "adm.latent_on_path", default=True)
+    on_path = select(cfg, "adm.state_on_path", default=True)  # absent: it was on the path
     if on_path and cfg.variant in ("cadiff", "no_reward_denoise"):
         extra.append("on-path")
+    if OmegaConf.select(cfg, "adm.state_space", default="latent") == "observation" and (
+        cfg.variant in ("cadiff", "no_bisim", "no_reward_denoise")
+    ):
+        extra.append("theta-obs")
+    if OmegaConf.select(cfg, "adm.state_denoiser", default="diffusion") == "kalman":
+        extra.append("kalman")
+    if OmegaConf.select(cfg, "adm.state_on_path", default=False) == "auto":
+        extra.append("gated")
+    if OmegaConf.select(cfg, "adm.guidance", default="carried") == "window":
+        extra.append(f"window={cfg.adm.window}")
     form = OmegaConf.select(cfg, "bisim.form", default="paper")
     if form != "paper" and cfg.variant in ("cadiff", "no_obs_denoise", "no_reward_denoise"):
         extra.append(str(form))

@@ -110,6 +110,9 @@ class Trainer:
         self.policy_delay = run.settings["optim.policy_delay"]
         gated = run.settings.get("phi.on_path") == "auto"
         self.sure_gate = diagnostics.SureGate() if gated else None
+        self.state_gate = None  # adm.state_on_path=auto: theta-first, by the evaluations' SURE
+        if run.settings.get("theta.on_path") == "auto":
+            self.state_gate = diagnostics.SureGate(momentum=1.0, name="obs", switch="state_on_path")
         self.frames = self.updates = self.segment = 0
         self.update_credit = 0.0
         self.last_eval_frame = 0
@@ -135,6 +138,7 @@ class Trainer:
             },
             "update_credit": self.update_credit,
             "sure_gate": self.sure_gate.state() if self.sure_gate is not None else -1.0,
+            "state_gate": self.state_gate.state() if self.state_gate is not None else -1.0,
             "rng_torch": torch.get_rng_state(),
             "rng_cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
             "env_stats": asdict(self.stats),
@@ -199,6 +203,9 @@ class Trainer:
         quality = diagnostics.denoising_quality(
             self.agent, episodes, reward_scale=self.stats.reward_scale
         )
+        if self.state_gate is not None:  # theta's place during these episodes, then the gate's
+            quality["theta_on_path"] = float(self.agent.frontend.state_on_path)
+            quality.update(self.state_gate.step(self.agent.frontend, quality))
         return {
             "eval/return_clean": sum(clean) / len(clean),
             "eval/return_perturbed": sum(perturbed) / len(perturbed),
@@ -302,6 +309,13 @@ class Trainer:
             if self.sure_gate is not None:  # adm.reward_on_path=auto
                 sure.update(self.sure_gate.step(self.agent.frontend, sure))
             logged.update({f"train/{k}": v for k, v in sure.items()})
+            # the Kalman step's gain from these steps, before an update trains on them
+            logged.update(
+                {
+                    f"train/{k}": v
+                    for k, v in self.agent.frontend.calibrate(data.reshape(-1)).items()
+                }
+            )
             self.update_credit += data.numel() * cfg.optim.utd_ratio
             n = math.floor(self.update_credit)
             self.update_credit -= n

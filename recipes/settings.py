@@ -12,13 +12,13 @@ defaults (an override changes only the settings it names).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from cadiff_torchrl import AgentSpec, DenoiserSpec, gradient_table
 from recipes.algos import algo_settings
 from recipes.checks import validate
-from recipes.variants import Components, components_of
+from recipes.variants import parts_of
 
 #: theta's delta on the latent with ``adm.delta=auto``: re-estimated from the latent noise.
 ESTIMATED = "estimated from the latent noise"
@@ -31,14 +31,15 @@ class RunSettings:
     """A run's config resolved once (:func:`resolve_run`): what every later step reads.
 
     Attributes:
-        parts: the variant's parts (``recipes/variants.py``), checked against the config.
+        parts: the variant's parts (``recipes/variants.py``: a spec of which parts exist,
+            the library's defaults for their settings), checked against the config.
         settings: :func:`resolve`'s flat table of the settings used.
         spec: the library's description of the agent (:func:`agent_spec`).
         warnings: what the run says once at start (a denoiser with nothing to denoise,
             diagnostics withheld).
     """
 
-    parts: Components
+    parts: AgentSpec
     settings: dict[str, Any]
     spec: AgentSpec
     warnings: tuple[str, ...]
@@ -51,7 +52,7 @@ def resolve_run(cfg) -> RunSettings:
     return _resolved(cfg, parts, algo_settings(cfg))
 
 
-def _resolved(cfg, parts: Components, algo: dict[str, Any]) -> RunSettings:
+def _resolved(cfg, parts: AgentSpec, algo: dict[str, Any]) -> RunSettings:
     settings = _table(cfg, parts, algo)
     spec = _spec(cfg, parts, settings)
     messages = (*nothing_to_denoise(settings), *withheld(cfg).values())
@@ -85,7 +86,7 @@ def known_noise(cfg) -> tuple[float, float]:
     )
 
 
-def resolve(cfg, parts: Components | None = None) -> dict[str, Any]:
+def resolve(cfg, parts: AgentSpec | None = None) -> dict[str, Any]:
     """The settings one run uses, as a flat ``{name: value}`` dict (JSON-friendly values).
 
     Denoiser entries (``theta.*``, ``phi.*``) appear only when the variant builds that
@@ -93,11 +94,11 @@ def resolve(cfg, parts: Components | None = None) -> dict[str, Any]:
     :data:`FROM_NOISE`. ``parts``: the variant's resolution, when the caller holds it (the
     agent); default :func:`~recipes.variants.components_of`.
     """
-    parts = components_of(cfg) if parts is None else parts
+    parts = parts_of(cfg) if parts is None else parts
     return _table(cfg, parts, algo_settings(cfg))
 
 
-def _table(cfg, parts: Components, algo: dict[str, Any]) -> dict[str, Any]:
+def _table(cfg, parts: AgentSpec, algo: dict[str, Any]) -> dict[str, Any]:
     adm, bisim, optim = cfg.adm, cfg.bisim, cfg.optim
     obs_std, reward_std = known_noise(cfg)
     out: dict[str, Any] = {
@@ -127,28 +128,33 @@ def _table(cfg, parts: Components, algo: dict[str, Any]) -> dict[str, Any]:
     out["zeta.trained_by"] = (
         tuple(n for n in losses if "encoder" in table[n]) if parts.encoder else ()
     )
-    if parts.theta is not None:
-        latent = parts.theta == "latent"
-        delta: int | str = 0 if not parts.denoise_state else adm.delta
+    theta = parts.theta
+    if theta is not None:
+        latent = parts.theta_space == "latent"
+        delta: int | str = 0 if not theta.denoises else adm.delta
         if delta == "auto":
             delta = ESTIMATED if latent else FROM_NOISE
-        estimate = latent and parts.denoise_state and (adm.delta == "auto" or adm.whiten)
+        estimate = latent and theta.denoises and (adm.delta == "auto" or adm.whiten)
         out.update(
             {
-                "theta.input": parts.theta,
-                "theta.denoises": parts.denoise_state,  # False: the no_obs_denoise ablation
-                "theta.objective": "adm" if parts.asynchronous else "plain",
+                "theta.input": "latent" if latent else "raw",
+                "theta.denoises": theta.denoises,  # False: the no_obs_denoise ablation
+                "theta.objective": _theta_objective(adm, parts),
                 "theta.network": adm.network,
                 "theta.delta": delta,
                 "theta.known_obs_noise": obs_std,
                 "theta.noise_estimate": estimate,
-                "theta.whiten": latent and parts.denoise_state and bool(adm.whiten),
+                "theta.whiten": latent and theta.denoises and bool(adm.whiten),
                 "theta.sampler": adm.sampler,
                 "theta.sampling_steps": int(adm.sampling_steps),
-                "theta.on_path": parts.denoise_state and (bool(adm.latent_on_path) or not latent),
+                "theta.on_path": _theta_on_path(adm.state_on_path, theta.denoises, latent),
             }
         )
-    if parts.phi:
+        if parts.encoder is not None and not latent:
+            out["theta.before_encoder"] = True
+        if adm.get("guidance", "carried") == "window":
+            out["theta.guidance"], out["theta.window"] = "window", int(adm.window)
+    if parts.phi is not None:
         out.update(
             {
                 "phi.network": adm.network,
@@ -159,7 +165,7 @@ def _table(cfg, parts: Components, algo: dict[str, Any]) -> dict[str, Any]:
                 "phi.on_path": "auto" if adm.reward_on_path == "auto" else bool(adm.reward_on_path),
             }
         )
-    if parts.theta is not None or parts.phi:
+    if theta is not None or parts.phi is not None:
         out.update(
             {
                 "adm.num_steps": int(adm.num_steps),
@@ -183,6 +189,21 @@ def _table(cfg, parts: Components, algo: dict[str, Any]) -> dict[str, Any]:
         out["bisim.num_samples"] = int(bisim.num_samples)
         out["bisim.generation_steps"] = int(bisim.generation_steps)
     return out
+
+
+def _theta_on_path(option, denoises: bool, latent: bool) -> bool | str:
+    """theta on the latent: ``adm.state_on_path``; on the observation: always, or ``"auto"``
+    (the SURE gate)."""
+    if option == "auto":
+        return "auto"
+    return denoises and (bool(option) or not latent)
+
+
+def _theta_objective(adm, parts: AgentSpec) -> str:
+    """``"kalman"`` (the learned Kalman step), ``"adm"`` or ``"plain"`` (DMBP's diffusion)."""
+    if adm.get("state_denoiser", "diffusion") == "kalman":
+        return "kalman"
+    return "adm" if parts.theta is not None and parts.theta.asynchronous else "plain"
 
 
 def bisim_weight(cfg, form: str | None) -> float:
@@ -229,17 +250,21 @@ def agent_spec(cfg) -> AgentSpec:
     :func:`~cadiff_torchrl.build.build_cadiff` builds (the variant's parts, each denoiser's
     delta rule and place on the path, the bisimulation, what trains zeta); not validated
     (:func:`resolve_run` validates)."""
-    parts = components_of(cfg)
+    parts = parts_of(cfg)
     return _spec(cfg, parts, resolve(cfg, parts))
 
 
-def _spec(cfg, parts: Components, settings: dict[str, Any]) -> AgentSpec:
-    adm, bisim = cfg.adm, cfg.bisim
+def _spec(cfg, parts: AgentSpec, settings: dict[str, Any]) -> AgentSpec:
+    """``parts`` (the variant's spec: which parts exist) with every setting from the config,
+    field by field; each denoiser's delta and place on the path as :func:`resolve` has them."""
+    adm, bisim, net, buf = cfg.adm, cfg.bisim, cfg.network, cfg.buffer
 
-    def denoiser(delta, on_path: bool, **extra) -> DenoiserSpec:
-        return DenoiserSpec(
-            delta=delta,
-            on_path=on_path,
+    def denoiser(d: DenoiserSpec, name: str) -> DenoiserSpec:
+        delta = settings[f"{name}.delta"]
+        return replace(
+            d,
+            delta={ESTIMATED: "estimated", FROM_NOISE: "auto"}.get(delta, delta),
+            on_path=settings[f"{name}.on_path"],
             network=adm.network,
             hidden=int(adm.hidden),
             num_steps=int(adm.num_steps),
@@ -249,36 +274,19 @@ def _spec(cfg, parts: Components, settings: dict[str, Any]) -> AgentSpec:
             k0=adm.k0,
             low_step_fraction=float(adm.low_step_fraction),
             term_a_weight=float(adm.term_a_weight),
-            **extra,
+            **({"whiten": settings["theta.whiten"]} if name == "theta" else {}),
         )
 
-    theta = None
-    if parts.theta is not None:
-        delta = settings["theta.delta"]
-        theta = denoiser(
-            {ESTIMATED: "estimated", FROM_NOISE: "auto"}.get(delta, delta),
-            settings["theta.on_path"],
-            denoises=parts.denoise_state,
-            asynchronous=parts.asynchronous,
-            whiten=settings["theta.whiten"],
-        )
-    phi = None
-    if parts.phi:
-        delta = settings["phi.delta"]
-        phi = denoiser("auto" if delta == FROM_NOISE else delta, settings["phi.on_path"])
-    net, buf = cfg.network, cfg.buffer
-    return AgentSpec(
-        encoder=parts.encoder,
+    return replace(
+        parts,
         latent_dim=int(net.latent_dim),
         encoder_hidden=int(net.encoder_hidden),
         history=int(net.history),
         burn_in=int(buf.burn_in),
         block_targets=int(buf.block_targets),
         separate_actor_encoder=bool(net.separate_encoders),
-        theta_space={"latent": "latent", "raw": "observation", None: None}[parts.theta],
-        theta=theta,
-        phi=phi,
-        bisim=parts.bisim,  # type: ignore[arg-type]
+        theta=None if parts.theta is None else denoiser(parts.theta, "theta"),
+        phi=None if parts.phi is None else denoiser(parts.phi, "phi"),
         bisim_weight=bisim_weight(cfg, parts.bisim),  # DBC's too (resolve lists two forms')
         bisim_state_weight=float(bisim.state_weight),
         bisim_reward_weight=float(bisim.reward_weight),

@@ -1,120 +1,113 @@
-"""What each ``variant=`` switches on (docs/method.md §4) and which parameters each loss trains.
+"""What each ``variant=`` is made of (docs/method.md §4): the library's
+:class:`~cadiff_torchrl.spec.AgentSpec` of its parts.
 
-The one place a variant is given meaning: builders, the agent and the gradient-flow test
-read :func:`components`; which parameters each loss trains is the library's gradient table
-(``cadiff_torchrl.spec``), re-exported here for the recipe's readers.
+The one place a variant is given meaning: :data:`VARIANTS` are specs (which parts exist,
+with the library's defaults); :func:`variant_parts` applies the config's choices of form
+(the bisimulation's, the encoder's kind, theta's space, guidance and kind) and
+:func:`checked_parts` checks them against the fields they read. ``recipes/settings.py``
+then fills the spec's settings from the config, field by field. Which parameters each loss
+trains is the library's gradient table, re-exported here for the recipe's readers.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import replace
 from typing import Any
 
-from cadiff_torchrl import check_bisimulation_weights
+from cadiff_torchrl import AgentSpec, DenoiserSpec, check_bisimulation_weights
 from cadiff_torchrl.spec import GRADIENT_TABLE, gradient_table
 from recipes.errors import ConfigError, require
 
+_NOTHING: dict[str, Any] = dict(encoder=None, theta_space=None, theta=None, phi=None, bisim=None)
 
-@dataclass(frozen=True)
-class VariantSpec:
-    """What a variant switches on; the defaults are the full CaDiff agent."""
-
-    encoder: bool = True  # recurrent encoder zeta over the observation history
-    state_denoiser: str | None = "latent"  # "latent" (ADM on zeta's output), "raw" (on obs), None
-    denoise_state: bool = True  # theta on the acting / critic path (False: identity)
-    reward_denoiser: bool = True  # phi denoises the critic's reward
-    bisim: str | None = "cadiff"  # "cadiff", "dbc" or None
-    asynchronous: bool = True  # ADM objective; False: plain (DMBP-style) diffusion from delta
-
-
-_NOTHING: dict[str, Any] = dict(
-    encoder=False, state_denoiser=None, reward_denoiser=False, bisim=None
-)
-
-VARIANT_SPECS: dict[str, VariantSpec] = {
-    "cadiff": VariantSpec(),
-    "sac": VariantSpec(**_NOTHING),
-    "dmbp": VariantSpec(**{**_NOTHING, "state_denoiser": "raw"}, asynchronous=False),
-    "dbc": VariantSpec(**{**_NOTHING, "encoder": True, "bisim": "dbc"}),
+#: Each variant's parts (the library's defaults for everything else; ``cadiff``: recurrent
+#: zeta, theta on its latent, phi, the paper-form bisimulation).
+VARIANTS: dict[str, AgentSpec] = {
+    "cadiff": AgentSpec(),
+    "sac": AgentSpec(**_NOTHING),
+    # theta on the observation, on the path, plain diffusion from delta; no encoder
+    "dmbp": AgentSpec(
+        **{
+            **_NOTHING,
+            "theta_space": "observation",
+            "theta": DenoiserSpec(asynchronous=False, on_path=True),
+        }
+    ),
+    "dbc": AgentSpec(**{**_NOTHING, "encoder": "recurrent", "bisim": "dbc"}),
     # recurrent SAC: the same encoder, trained by the critic only (isolates the encoder)
-    "sac_encoder": VariantSpec(**{**_NOTHING, "encoder": True}),
-    "no_bisim": VariantSpec(bisim=None),
+    "sac_encoder": AgentSpec(**{**_NOTHING, "encoder": "recurrent"}),
+    "no_bisim": AgentSpec(bisim=None),
     # theta kept only as the bisimulation's generative model (delta 0 on the path)
-    "no_obs_denoise": VariantSpec(denoise_state=False),
-    "no_reward_denoise": VariantSpec(reward_denoiser=False),
+    "no_obs_denoise": AgentSpec(theta=DenoiserSpec(delta="estimated", whiten=True, denoises=False)),
+    "no_reward_denoise": AgentSpec(phi=None),
 }
 
 
-@dataclass(frozen=True)
-class Components:
-    """The parts one (variant, bisimulation form) builds.
-
-    Attributes:
-        encoder: zeta's kind, ``"recurrent"`` or ``"window"`` (``network.encoder``), or None.
-        theta: ``"latent"``, ``"raw"`` or None.
-        denoise_state: theta denoises on the path (False: ``delta = 0``, a generator only).
-        phi: the reward denoiser exists.
-        bisim: ``"paper"``, ``"pairwise"``, ``"dbc"`` or None.
-        bisim_terms: the loss entries the bisimulation loss adds.
-        asynchronous: ADM objective (False: plain diffusion, DMBP).
-    """
-
-    encoder: str | None
-    theta: str | None
-    denoise_state: bool
-    phi: bool
-    bisim: str | None
-    bisim_terms: tuple[str, ...]
-    asynchronous: bool
+def parts_of(cfg) -> AgentSpec:
+    """The parts the run of ``cfg`` builds (:func:`variant_parts` of its fields)."""
+    adm = cfg.adm
+    return variant_parts(
+        cfg.variant,
+        cfg.bisim.form,
+        cfg.network.encoder,
+        state_space=adm.get("state_space", "latent"),
+        guidance=adm.get("guidance", "carried"),
+        window=int(adm.get("window", 4)),
+        kind="kalman" if adm.get("state_denoiser", "diffusion") == "kalman" else "diffusion",
+    )
 
 
-def components_of(cfg) -> Components:
-    """The parts the run of ``cfg`` builds (its variant, ``bisim.form`` and
-    ``network.encoder``): what the agent resolves once and its builders receive."""
-    return components(cfg.variant, cfg.bisim.form, cfg.network.encoder)
-
-
-def components(variant: str, form: str, encoder: str = "recurrent") -> Components:
-    """Resolve ``variant`` with ``bisim.form`` (``"paper"`` or ``"pairwise"``) and the
-    encoder kind (``"recurrent"`` or ``"window"``).
+def variant_parts(
+    variant: str,
+    form: str,
+    encoder: str = "recurrent",
+    *,
+    state_space: str = "latent",
+    guidance: str = "carried",
+    window: int = 4,
+    kind: str = "diffusion",
+) -> AgentSpec:
+    """The spec of ``variant`` with ``bisim.form`` (``"paper"`` or ``"pairwise"``), the
+    encoder kind (``"recurrent"`` or ``"window"``) and theta's space beside an encoder
+    (``adm.state_space``: ``"latent"``, or ``"observation"``, before zeta), guidance and kind.
 
     In the paper form the target is guided by ``s_hat_t`` and the prediction by
     ``zeta(o_t)``: with theta the identity (``no_obs_denoise``) the two are equal and both
     terms vanish identically, so that variant then needs neither theta nor a bisimulation
     loss. The pairwise form uses theta's predictions whatever theta does on the path.
+
+    Raises:
+        ConfigError: on a combination the library's spec refuses, naming the field.
     """
-    spec = VARIANT_SPECS[variant]
-    bisim: str | None = spec.bisim
-    if bisim == "cadiff":
-        bisim = form if (form == "pairwise" or spec.denoise_state) else None
-    theta = spec.state_denoiser if (spec.denoise_state or bisim == "pairwise") else None
-    terms: tuple[str, ...] = ()
-    if bisim == "paper":
-        terms = (
-            ("loss_bisim_state", "loss_bisim_reward")
-            if spec.reward_denoiser
-            else ("loss_bisim_state",)
-        )
-    elif bisim == "pairwise":
-        terms = ("loss_bisim_pairwise",)
-    elif bisim == "dbc":
-        terms = ("loss_bisim", "loss_transition", "loss_reward")
-    return Components(
-        encoder=encoder if spec.encoder else None,
-        theta=theta,
-        denoise_state=spec.denoise_state,
-        phi=spec.reward_denoiser,
-        bisim=bisim,
-        bisim_terms=terms,
-        asynchronous=spec.asynchronous,
-    )
+    spec = VARIANTS[variant]
+    theta, space, bisim = spec.theta, spec.theta_space, spec.bisim
+    if bisim == "paper":  # CaDiff's bisimulation: the configured form
+        denoises = theta is not None and theta.denoises
+        bisim = form if (form == "pairwise" or denoises) else None
+    if theta is not None and not theta.denoises and bisim != "pairwise":
+        theta, space = None, None
+    if space == "latent" and state_space == "observation":
+        space = "observation"
+    if theta is not None:
+        theta = replace(theta, guidance=guidance, window=window, kind=kind)
+    fields: dict[str, Any] = dict(theta_space=space, theta=theta, bisim=bisim)
+    if spec.encoder is not None:
+        fields["encoder"] = encoder
+    try:
+        return replace(spec, **fields)
+    except ValueError as err:
+        field = {"theta_space": "adm.state_space", "theta.guidance": "adm.guidance",
+                 "theta.kind": "adm.state_denoiser", "bisim": "adm.state_space",
+                 "theta.window": "adm.window"}  # fmt: skip
+        name = next((v for k, v in field.items() if str(err).startswith(k)), "variant")
+        raise ConfigError(f"{name}: {err} (variant={variant!r})") from None
 
 
-def checked_components(cfg) -> Components:
-    """:func:`components_of`, checked against the config fields the parts read (the recurrent
+def checked_parts(cfg) -> AgentSpec:
+    """:func:`parts_of`, checked against the config fields the parts read (the recurrent
     encoder's blocks, a separate actor encoder, what trains zeta, the pairwise weights);
     :class:`~recipes.errors.ConfigError` names the field."""
-    parts = components_of(cfg)
+    parts = parts_of(cfg)
     col, buf = cfg.collector, cfg.buffer
     first = max(col.init_random_frames, col.frames_per_batch)  # frames at the first update
     if parts.encoder == "recurrent":
@@ -145,6 +138,26 @@ def checked_components(cfg) -> Components:
         f"'bisim' trains zeta by the bisimulation loss alone, which variant={cfg.variant!r} "
         "does not have (the encoder would never learn)",
     )
+    on_obs = parts.theta_space == "observation"
+    require(
+        cfg.adm.guidance == "carried" or on_obs,
+        "adm.guidance",
+        "'window' guides theta on the observation (variant=dmbp or adm.state_space="
+        f"observation), got theta on {parts.theta_space!r}",
+    )
+    require(
+        cfg.adm.state_denoiser == "diffusion" or on_obs,
+        "adm.state_denoiser",
+        f"'kalman' denoises the observation (variant=dmbp or adm.state_space=observation), "
+        f"got theta on {parts.theta_space!r}",
+    )
+    require(
+        cfg.adm.state_on_path != "auto" or parts.theta_first,
+        "adm.state_on_path",
+        "'auto' gates theta on the observation before zeta by the evaluations' SURE "
+        "(adm.state_space=observation; theta on the latent has no SURE), got theta on "
+        f"{parts.theta_space!r} with encoder {parts.encoder!r}",
+    )
     if parts.bisim == "pairwise":  # c_r, c_s weigh the pairwise form only
         try:
             check_bisimulation_weights(cfg.bisim.c_r, cfg.bisim.c_s, cfg.optim.gamma)
@@ -153,5 +166,5 @@ def checked_components(cfg) -> Components:
     return parts
 
 
-__all__ = ["GRADIENT_TABLE", "VARIANT_SPECS", "Components", "checked_components", "components",
-           "components_of", "gradient_table"]  # fmt: skip
+__all__ = ["GRADIENT_TABLE", "VARIANTS", "checked_parts", "gradient_table", "parts_of",
+           "variant_parts"]  # fmt: skip

@@ -35,7 +35,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "whitening never set": (
         "cadiff_torchrl/frontend.py",
-        "self.theta.set_whitening(w, w_inv)",
+        "theta.set_whitening(w, w_inv)",
         "pass",
         [
             "tests/test_recipe.py::test_before_update_sets_theta_delta_and_whitening_from_the_latent_noise"
@@ -43,7 +43,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "delta not re-estimated": (
         "cadiff_torchrl/frontend.py",
-        "self.theta.set_delta(sched.delta_for_std(min(std, top)))",
+        "theta.set_delta(sched.delta_for_std(min(std, top)))",
         "pass",
         [
             "tests/test_recipe.py::test_before_update_sets_theta_delta_and_whitening_from_the_latent_noise"
@@ -143,15 +143,15 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         ["tests/test_recurrent_encoder.py"],
     ),
     "the recurrent encoder's prev_action is not carried": (
-        "cadiff_torchrl/frontend.py",
-        "if reads_prev_action or self.theta is not None:",
-        "if self.theta is not None:",
+        "cadiff_torchrl/acting.py",
+        "if reads_prev_action or carried:",
+        "if carried:",
         ["tests/test_recurrent_encoder.py"],
     ),
     "next latent reads o_t": (
         "cadiff_torchrl/modules/recurrent_encoder.py",
-        "rows.get((keys.NEXT, keys.OBSERVATION)), rows.get(keys.ACTION), h_t",
-        "rows.get(keys.OBSERVATION), rows.get(keys.ACTION), h_t",
+        "rows.get((keys.NEXT, self.in_keys[0])), rows.get(keys.ACTION), h_t",
+        "rows.get(self.in_keys[0]), rows.get(keys.ACTION), h_t",
         ["tests/test_recurrent_encoder.py"],
     ),
     "the actor's own encoder gets no actor gradient": (
@@ -357,8 +357,8 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "theta on the RL path by default": (
         "recipes/config.py",
-        "    latent_on_path: bool = False\n",
-        "    latent_on_path: bool = True\n",
+        '    state_on_path: bool | Literal["auto"] = False\n',
+        '    state_on_path: bool | Literal["auto"] = True\n',
         ["tests/test_settings.py::test_default_denoisers_train_but_stay_off_the_rl_path"],
     ),
     "critic reads phi's reward off the path": (
@@ -771,7 +771,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "SURE reads the latent theta as if its noise were known": (
         "recipes/diagnostics.py",
-        "if agent.theta is not None and agent.encoder is None and min(agent.obs_noise_std) > 0:",
+        "if _theta_on_obs(agent) and min(agent.obs_noise_std) > 0:",
         "if agent.theta is not None and min(agent.obs_noise_std) > 0:",
         ["tests/test_sure.py::test_a_run_logs_sure_where_the_noise_model_holds"],
     ),
@@ -805,8 +805,8 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "the SURE gate never reaches the front-end": (
         "recipes/diagnostics.py",
-        'frontend.reward_on_path = on = self.update(ratios["reward_sure_ratio"])',
-        'on = self.update(ratios["reward_sure_ratio"])',
+        "        setattr(frontend, self.switch, on)\n",
+        "        pass\n",
         ["tests/test_sure.py -k gate"],
     ),
     "the 150k runs take tier 1's folders": (
@@ -814,6 +814,78 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "logger:\n  log_dir: runs/campaign_150k\n",
         "",
         ["tests/test_sweep.py::test_the_campaign_experiments_write_disjoint_run_folders"],
+    ),
+    "theta's window holds o_t itself": (
+        "cadiff_torchrl/envs/previous_window.py",
+        "obs, action = tensordict.get(self.in_keys[0]), tensordict.get(self.in_keys[1])",
+        "obs, action = next_tensordict.get(self.in_keys[0]), tensordict.get(self.in_keys[1])",
+        ["tests/test_theta_first.py"],
+    ),
+    "theta's window at t + 1 not moved on": (
+        "cadiff_torchrl/frontend.py",
+        "return {keys.PREV_WINDOW: next_window(window, batch.get(keys.OBSERVATION), action)}",
+        "return {keys.PREV_WINDOW: window}",
+        ["tests/test_theta_first.py"],
+    ),
+    "acting runs zeta before a theta-first theta": (
+        "cadiff_torchrl/acting.py",
+        "parts: tuple = (GatedTheta(frontend), *encoders, actor)",
+        "parts: tuple = (*encoders, GatedTheta(frontend), actor)",
+        ["tests/test_theta_first.py"],
+    ),
+    "theta-first zeta reads the raw observation": (
+        "cadiff_torchrl/build.py",
+        "obs_key=keys.STATE_DENOISED if spec.theta_first else keys.OBSERVATION,",
+        "obs_key=keys.OBSERVATION,",
+        ["tests/test_theta_first.py"],
+    ),
+    "the replay stores theta's next window": (
+        "cadiff_torchrl/replay.py",
+        "    drop.append((keys.NEXT, keys.PREV_WINDOW))",
+        "    pass",
+        ["tests/test_theta_first.py"],
+    ),
+    "the Kalman gain reads the noise std as its variance": (
+        "cadiff_torchrl/modules/kalman.py",
+        "self.gain.copy_(prior / (prior + self.noise_var))",
+        "self.gain.copy_(prior / (prior + self.noise_var.sqrt()))",  # std for variance
+        ["tests/test_theta_first.py"],
+    ),
+    "the Kalman step calibrates on nothing": (
+        "cadiff_torchrl/frontend.py",
+        'return {"kalman_gain": float(self.theta.calibrate(x, guidance).mean())}',
+        'return {"kalman_gain": float(self.theta.gain.mean())}',
+        ["tests/test_theta_first.py"],
+    ),
+    "adm.state_space ignored": (
+        "recipes/variants.py",
+        '    if space == "latent" and state_space == "observation":',
+        "    if False:",
+        ["tests/test_theta_first.py"],
+    ),
+    "a renamed option loses its saved value": (
+        "recipes/config.py",
+        "            OmegaConf.update(saved, name, saved[group].pop(old), merge=True)",
+        "            saved[group].pop(old)",
+        ["tests/test_campaign_results.py"],
+    ),
+    "acting's gated theta ignores the switch": (
+        "cadiff_torchrl/acting.py",
+        '        if self.__dict__["frontend"].state_on_path:',
+        "        if True:",
+        ["tests/test_theta_first.py"],
+    ),
+    "theta's gate never reads the evaluation's SURE": (
+        "recipes/sac_cadiff.py",
+        "            quality.update(self.state_gate.step(self.agent.frontend, quality))",
+        "            pass",
+        ["tests/test_theta_first.py"],
+    ),
+    "theta's gate starts on": (
+        "cadiff_torchrl/spec.py",
+        "and self.theta.denoises and self.theta.on_path is True",
+        "and self.theta.denoises and bool(self.theta.on_path)",
+        ["tests/test_theta_first.py"],
     ),
 }
 

@@ -13,9 +13,9 @@ from recipes.agent import Agent
 from recipes.builders import EnvStats, build_env
 from recipes.sac_cadiff import make_config
 from recipes.settings import agent_spec, resolve_run
-from recipes.variants import VARIANT_SPECS
+from recipes.variants import VARIANTS as VARIANT_PARTS
 
-VARIANTS = tuple(VARIANT_SPECS)
+VARIANTS = tuple(VARIANT_PARTS)
 
 PENDULUM = EnvStats(
     obs_loc=(0.0, 0.0),

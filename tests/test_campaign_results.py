@@ -21,6 +21,8 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "campaign"
 PLOTS = "benchmarks/results/campaign/plots"
 RESULTS_DOC = "docs/results.md"
+#: (group, saved name) -> today's name of an option renamed since (load_run_config maps it)
+RENAMED = {("adm", "latent_on_path"): "state_on_path"}
 WRITE = (
     f"python recipes/tables.py benchmarks/results/campaign --readme {RESULTS_DOC} --plots {PLOTS}"
 )
@@ -67,6 +69,7 @@ def test_a_committed_config_loads_into_todays_schema(tmp_path):
         assert loaded.keys() == defaults.keys()
         for group, value in saved.items():
             if isinstance(value, dict):
+                value = {RENAMED.get((group, k), k): v for k, v in value.items()}
                 assert {k: loaded[group][k] for k in value} == value, (path, group)
                 assert loaded[group].keys() == defaults[group].keys()
             else:

@@ -13,7 +13,7 @@ from cadiff_torchrl import keys
 from recipes.builders import build_env
 from recipes.checks import ConfigError
 from recipes.sac_cadiff import Trainer, main, make_config
-from recipes.variants import components
+from recipes.variants import variant_parts
 
 
 @pytest.mark.parametrize(
@@ -110,11 +110,11 @@ def test_every_variant_trains_logs_and_evaluates(tmp_path, variant, algo, preset
     summary = main(tiny(tmp_path, variant, f"algo={algo}", preset=preset))
     assert summary["frames"] == 400
     # exactly the losses the variant is made of, each finite (TD3 has no temperature)
-    parts = components(variant, "paper")
+    parts = variant_parts(variant, "paper")
     expected = {"loss_qvalue", "loss_actor", *parts.bisim_terms}
     expected |= {"loss_alpha"} if algo != "td3" else set()
     expected |= {"loss_adm_state"} if parts.theta is not None else set()
-    expected |= {"loss_adm_reward"} if parts.phi else set()
+    expected |= {"loss_adm_reward"} if parts.phi is not None else set()
     losses = {k.removeprefix("train/"): v for k, v in summary.items() if k.startswith("train/loss")}
     assert set(losses) == expected, (variant, sorted(losses))
     assert all(math.isfinite(v) for v in losses.values())
@@ -322,7 +322,7 @@ def test_cadiff_itself_learns_pendulum_p_well_above_random(tmp_path):
 
 
 def test_config_literals_name_every_variant_and_validate_choices(tmp_path):
-    """The ``Literal`` types are the one list of choices: the variants are VARIANT_SPECS'
+    """The ``Literal`` types are the one list of choices: the variants are VARIANTS'
     keys, and a value outside a Literal is refused naming the field."""
     from typing import get_args
 

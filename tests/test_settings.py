@@ -119,7 +119,7 @@ def _batch(agent, cfg):
         ("adm.reward_delta=3", {"phi.delta"}),
         ("adm.whiten=false", {"theta.whiten"}),  # the estimate still sets delta
         ("adm.sampler=ddim", {"theta.sampler", "phi.sampler"}),  # documented: both
-        ("adm.latent_on_path=true", {"theta.on_path"}),
+        ("adm.state_on_path=true", {"theta.on_path"}),
         ("adm.reward_on_path=true", {"phi.on_path"}),
         ("bisim.reward_weight=0.1", {"bisim.reward_weight"}),
         ("optim.max_grad_norm=null", {"optim.max_grad_norm"}),
@@ -172,7 +172,7 @@ def test_default_denoisers_train_but_stay_off_the_rl_path(tmp_path):
     assert aux["loss_bisim_state"] > 0 and aux["loss_bisim_reward"] > 0
     # on the path: the RL batch reads s_hat and r_hat
     agent, batch = agent_and_batch(
-        "cadiff", tmp_path, "adm.latent_on_path=true", "adm.reward_on_path=true"
+        "cadiff", tmp_path, "adm.state_on_path=true", "adm.reward_on_path=true"
     )
     front = agent.frontend
     rl_batch, _ = front(batch)

@@ -92,8 +92,8 @@ def test_each_variant_s_rl_loss_reads_the_state_it_should():
     assert set(READS) == set(VARIANTS)
     for variant, key in READS.items():
         assert agent_spec(make_config("default", [f"variant={variant}"])).state_key == key
-    on_path = make_config("default", ["adm.latent_on_path=true"])
+    on_path = make_config("default", ["adm.state_on_path=true"])
     assert agent_spec(on_path).state_key == keys.STATE_DENOISED
     assert agent_spec(make_config("paper")).state_key == keys.STATE_DENOISED
-    no_denoise = make_config("default", ["variant=no_obs_denoise", "adm.latent_on_path=true"])
+    no_denoise = make_config("default", ["variant=no_obs_denoise", "adm.state_on_path=true"])
     assert agent_spec(no_denoise).state_key == keys.LATENT  # theta, a generator only

@@ -57,11 +57,14 @@ def test_labels_name_the_paper_method_and_denoisers_on_the_path():
     on_pendulum = make_config("paper", ["env.name=Pendulum-v1", "collector.total_frames=24000"])
     assert variant_label(on_pendulum) == "cadiff[paper]"  # the method, not the budget
     assert variant_label(make_config("paper", ["adm.delta=5"])) == "cadiff[on-path,zeta_grad=bisim]"
-    assert variant_label(make_config("pendulum", ["adm.latent_on_path=true"])) == "cadiff[on-path]"
+    assert variant_label(make_config("pendulum", ["adm.state_on_path=true"])) == "cadiff[on-path]"
     # a config written before the option existed: theta was on the path
     old = OmegaConf.to_container(make_config("pendulum"))
-    del old["adm"]["latent_on_path"]
+    del old["adm"]["state_on_path"]
     assert variant_label(OmegaConf.create(old)) == "cadiff[on-path]"
+    # and one written under its former name
+    old["adm"]["latent_on_path"] = False
+    assert variant_label(OmegaConf.create(old)) == "cadiff"
 
 
 def test_until_keeps_a_prefix_and_last_averages_the_final_evaluations(tmp_path):

@@ -151,12 +151,13 @@ class RecurrentEncoder(TensorDictModule):
         burn_in: int,
         out_key: NestedKey,
         state_keys: tuple[NestedKey, NestedKey] = (keys.RECURRENT_STATE, keys.RECURRENT_STATE_OUT),
+        obs_key: NestedKey = keys.OBSERVATION,
     ) -> None:
         check_int("burn_in", burn_in, low=0)
         state_in, state_out = state_keys
         super().__init__(
             net,
-            in_keys=[keys.OBSERVATION, keys.PREV_ACTION, state_in],
+            in_keys=[obs_key, keys.PREV_ACTION, state_in],
             out_keys=[out_key, state_out],
         )
         self.burn_in = burn_in
@@ -180,7 +181,7 @@ class RecurrentEncoder(TensorDictModule):
             )
 
     def _targets(self, blocks: TensorDictBase) -> tuple[Tensor, Tensor]:
-        return encode_blocks(self.module, blocks, self.burn_in)
+        return encode_blocks(self.module, blocks, self.burn_in, obs_key=self.in_keys[0])
 
     def replay(
         self, batch: TensorDictBase, with_next: bool = True
@@ -196,7 +197,7 @@ class RecurrentEncoder(TensorDictModule):
             return rows, s_t, None
         with torch.no_grad():
             s_next, _ = self.module(
-                rows.get((keys.NEXT, keys.OBSERVATION)), rows.get(keys.ACTION), h_t
+                rows.get((keys.NEXT, self.in_keys[0])), rows.get(keys.ACTION), h_t
             )
         return rows, s_t, s_next
 
@@ -204,9 +205,9 @@ class RecurrentEncoder(TensorDictModule):
         """zeta's response on the target rows to one draw of the observation noise added to
         every row of the blocks."""
         self._check_blocks(batch)
-        obs = batch.get(keys.OBSERVATION)
+        obs = batch.get(self.in_keys[0])
         std = estimator.obs_noise_std.to(obs)
-        bumped = batch.clone(False).set(keys.OBSERVATION, obs + std * torch.randn_like(obs))
+        bumped = batch.clone(False).set(self.in_keys[0], obs + std * torch.randn_like(obs))
         response = self._targets(bumped)[0]
         return estimator.fold(response - self._targets(batch)[0])
 
@@ -230,13 +231,16 @@ class RecurrentEncoder(TensorDictModule):
 
 
 def encode_blocks(
-    net: RecurrentGRUEncoder, blocks: TensorDictBase, burn_in: int
+    net: RecurrentGRUEncoder,
+    blocks: TensorDictBase,
+    burn_in: int,
+    obs_key: NestedKey = keys.OBSERVATION,
 ) -> tuple[Tensor, Tensor]:
     """``(s_tilde_t, h_t)`` of the target rows ``blocks[:, burn_in:]`` of ``(N, T)`` blocks
-    (``observation``, ``prev_action``, ``is_init``), each ``(N, T - burn_in, ...)``: one GRU
+    (``obs_key``, ``prev_action``, ``is_init``), each ``(N, T - burn_in, ...)``: one GRU
     pass over the blocks."""
     h = net.sequence(
-        blocks.get(keys.OBSERVATION),
+        blocks.get(obs_key),
         blocks.get(keys.PREV_ACTION),
         blocks.get(keys.IS_INIT).reshape(blocks.batch_size),
     )[:, burn_in:]
@@ -257,6 +261,7 @@ def make_recurrent_encoder(
     burn_in: int = 0,
     out_key: NestedKey = keys.LATENT,
     state_keys: tuple[NestedKey, NestedKey] = (keys.RECURRENT_STATE, keys.RECURRENT_STATE_OUT),
+    obs_key: NestedKey = keys.OBSERVATION,
 ) -> RecurrentEncoder:
     """``zeta`` carried over the episode: reads ``observation``, ``prev_action`` and the
     carried ``encoder_state`` (:data:`keys.RECURRENT_STATE`), writes ``out_key`` and
@@ -264,7 +269,8 @@ def make_recurrent_encoder(
     :meth:`RecurrentEncoder.env_transforms`); an update replays ``(N, T)`` blocks whose
     first ``burn_in`` rows are context (``BlockSampler(burn_in=...)``). ``state_keys``:
     the carried state's ``(h_{t-1}, h_t)`` entries (another pair for a second encoder, e.g.
-    the actor's own: ``keys.ACTOR_STATE, keys.ACTOR_STATE_OUT``).
+    the actor's own: ``keys.ACTOR_STATE, keys.ACTOR_STATE_OUT``); ``obs_key``: what it
+    reads as the observation (theta's output when theta denoises the observation first).
 
     Returns:
         a :class:`RecurrentEncoder` (a ``TensorDictModule``) whose ``.module`` is a
@@ -281,4 +287,6 @@ def make_recurrent_encoder(
     net = RecurrentGRUEncoder(
         obs_dim=obs_dim, action_dim=action_dim, hidden=hidden, latent_dim=latent_dim
     )
-    return RecurrentEncoder(net, burn_in=burn_in, out_key=out_key, state_keys=state_keys)
+    return RecurrentEncoder(
+        net, burn_in=burn_in, out_key=out_key, state_keys=state_keys, obs_key=obs_key
+    )
