@@ -35,7 +35,7 @@ from tensordict import TensorDictBase
 
 from cadiff_torchrl import keys
 from cadiff_torchrl.metrics.information import information_ratio
-from cadiff_torchrl.metrics.sure import sure
+from cadiff_torchrl.metrics.sure import sure_terms
 from recipes.settings import withheld
 
 #: One draw for every call of a SURE: a denoiser whose sampler draws noise is then a function.
@@ -103,8 +103,9 @@ def _reward_guidance(agent, td: TensorDictBase) -> torch.Tensor:
 def sure_sums(agent, td: TensorDictBase) -> dict[str, float]:
     """SURE of phi (``reward_sure``) and of a raw-observation theta (``obs_sure``) on the
     transitions ``td`` (acting-time entries present), with their noise sums
-    (``*_sure_noise``: the input's own expected squared error); nothing for a denoiser
-    without a known noise std."""
+    (``*_sure_noise``: the input's own expected squared error) and what their standard
+    error needs (``*_sure_sq``, ``*_sure_steps``: each step's risk squared, summed, and the
+    number of steps); nothing for a denoiser without a known noise std."""
     out: dict[str, float] = {}
 
     def fixed(denoiser, guidance):
@@ -112,31 +113,40 @@ def sure_sums(agent, td: TensorDictBase) -> dict[str, float]:
             x, guidance, generator=torch.Generator(device=x.device).manual_seed(SURE_SEED)
         )
 
+    def add(name: str, risk: torch.Tensor, var: torch.Tensor) -> None:
+        per_step = risk.reshape(-1, risk.shape[-1]).sum(-1)
+        out[f"{name}_sure"], out[f"{name}_sure_noise"] = float(risk.sum()), float(var.sum())
+        out[f"{name}_sure_sq"] = float(per_step.pow(2).sum())
+        out[f"{name}_sure_steps"] = float(per_step.numel())
+
     probe = torch.Generator().manual_seed(SURE_SEED + 1)
     if agent.phi is not None and agent.reward_noise_std > 0:
         guidance = _reward_guidance(agent, td)
         reward = td.get((keys.NEXT, keys.REWARD))
-        risk, noise = sure(
-            fixed(agent.phi, guidance), reward, agent.reward_noise_std, generator=probe
-        )
-        out["reward_sure"], out["reward_sure_noise"] = float(risk), float(noise)
+        denoise = fixed(agent.phi, guidance)
+        add("reward", *sure_terms(denoise, reward, agent.reward_noise_std, generator=probe))
     if _theta_on_obs(agent) and min(agent.obs_noise_std) > 0:
         obs = td.get(keys.OBSERVATION)
         guidance = _stored_guidance(agent.theta, td, obs)
-        risk, noise = sure(
-            fixed(agent.theta, guidance), obs, torch.tensor(agent.obs_noise_std), generator=probe
-        )
-        out["obs_sure"], out["obs_sure_noise"] = float(risk), float(noise)
+        std = torch.tensor(agent.obs_noise_std)
+        add("obs", *sure_terms(fixed(agent.theta, guidance), obs, std, generator=probe))
     return out
 
 
 def sure_ratios(sums: dict[str, float]) -> dict[str, float]:
-    """``reward_sure_ratio`` / ``obs_sure_ratio`` of :func:`sure_sums`' (pooled) sums."""
-    return {
-        f"{name}_sure_ratio": sums[f"{name}_sure"] / sums[f"{name}_sure_noise"]
-        for name in ("reward", "obs")
-        if f"{name}_sure" in sums
-    }
+    """``reward_sure_ratio`` / ``obs_sure_ratio`` of :func:`sure_sums`' (pooled) sums, and
+    their standard errors (``*_sure_se``: the spread of the steps' risks over the root of
+    their number, in the ratio's units; steps taken as independent)."""
+    out = {}
+    for name in ("reward", "obs"):
+        if f"{name}_sure" not in sums:
+            continue
+        n, noise = sums[f"{name}_sure_steps"], sums[f"{name}_sure_noise"]
+        mean = sums[f"{name}_sure"] / n
+        spread = max(sums[f"{name}_sure_sq"] / n - mean**2, 0.0) ** 0.5
+        out[f"{name}_sure_ratio"] = sums[f"{name}_sure"] / noise
+        out[f"{name}_sure_se"] = spread / n**0.5 / (noise / n)
+    return out
 
 
 @torch.no_grad()

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import statistics
 from collections import defaultdict
+from functools import partial
 from pathlib import Path
 
 from recipes.runs import _read_scalar
@@ -57,6 +58,19 @@ def _spread_kept(scalars: Path, until: int | None = None) -> float | None:
     return min(v for _, v in curve) / curve[0][1] if curve and curve[0][1] > 0 else None
 
 
+def _sure_pair(name: str, scalars: Path, until: int | None = None) -> str | None:
+    """``"SURE (± s.e.) / clean"``: the evaluations' mean SURE ratio, the standard error of
+    that mean (root of the summed squared per-evaluation errors over their number), and the
+    clean copies' mean ratio."""
+    sure = _mean(f"eval/{name}_sure_ratio")(scalars, until)
+    if sure is None:
+        return None
+    clean = _mean(f"eval/{name}_mse_ratio")(scalars, until)
+    errors = [v for _, v in _read_scalar(scalars / f"eval/{name}_sure_se.csv", until)]
+    se = f" (± {sum(e * e for e in errors) ** 0.5 / len(errors):.3f})" if errors else ""
+    return f"{sure:.3f}{se} / " + ("-" if clean is None else f"{clean:.3f}")
+
+
 MECHANISMS = {
     "latent MSE ratio (final)": _final("eval/latent_mse_ratio"),
     "reward MSE ratio (final)": _final("eval/reward_mse_ratio"),
@@ -67,17 +81,10 @@ MECHANISMS = {
         _largest("eval/latent_mse_ratio_ddim")(s, until),
         _largest("eval/reward_mse_ratio_ddim")(s, until),
     ),
-    # SURE (no clean copies) against the clean copies' ratio, where the noise model holds
-    "reward MSE ratio: SURE / clean copies (eval mean)": lambda s, until=None: (
-        _pair(_mean("eval/reward_sure_ratio")(s, until), _mean("eval/reward_mse_ratio")(s, until))
-        if _mean("eval/reward_sure_ratio")(s, until) is not None
-        else None
-    ),
-    "obs MSE ratio: SURE / clean copies (eval mean)": lambda s, until=None: (
-        _pair(_mean("eval/obs_sure_ratio")(s, until), _mean("eval/obs_mse_ratio")(s, until))
-        if _mean("eval/obs_sure_ratio")(s, until) is not None
-        else None
-    ),
+    # SURE (no clean copies) against the clean copies' ratio, where the noise model holds;
+    # SURE's standard error of the mean over the evaluations where the run logged it
+    "reward MSE ratio: SURE (± s.e.) / clean copies (eval mean)": partial(_sure_pair, "reward"),
+    "obs MSE ratio: SURE (± s.e.) / clean copies (eval mean)": partial(_sure_pair, "obs"),
     # what rescaling cannot fake (docs/recipe.md): 1 = nothing gained over the input
     "theta information ratio (eval mean)": lambda s, until=None: _first(
         _mean("eval/latent_information_ratio")(s, until),

@@ -753,15 +753,21 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "SURE drops its divergence term": (
         "cadiff_torchrl/metrics/sure.py",
-        "risk = (fy - y).pow(2).sum() - var.sum() + 2.0 * divergence",
-        "risk = (fy - y).pow(2).sum() - var.sum()",
+        "return (fy - y).pow(2) - var + 2.0 * divergence, var",
+        "return (fy - y).pow(2) - var, var",
         ["tests/test_sure.py"],
     ),
     "SURE's probe ignores the per-dimension noise": (
         "cadiff_torchrl/metrics/sure.py",
-        "divergence = (var * probe * (denoise(y + step * probe) - fy)).sum() / step",
-        "divergence = (var.mean() * probe * (denoise(y + step * probe) - fy)).sum() / step",
+        "divergence = var * probe * (denoise(y + step * probe) - fy) / step",
+        "divergence = var.mean() * probe * (denoise(y + step * probe) - fy) / step",
         ["tests/test_sure.py"],
+    ),
+    "SURE's standard error forgets the number of steps": (
+        "recipes/diagnostics.py",
+        'out[f"{name}_sure_se"] = spread / n**0.5 / (noise / n)',
+        'out[f"{name}_sure_se"] = spread / (noise / n)',
+        ["tests/test_sure.py::test_sure_s_standard_error_is_its_spread_over_independent_draws"],
     ),
     "training logs no SURE": (
         "recipes/sac_cadiff.py",

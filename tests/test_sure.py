@@ -49,6 +49,34 @@ def test_sure_matches_the_clean_values_mse_with_per_dimension_noise(name, denois
         assert float(risk / noise) > 1.2  # a diagnostic that can fail
 
 
+def test_sure_s_standard_error_is_its_spread_over_independent_draws():
+    """The logged ``*_sure_se`` (recipes/diagnostics.sure_ratios, from the steps' SURE terms)
+    against the real spread of the ratio over 400 independent batches of 100 steps, for the
+    Wiener shrinkage of a 3-dimensional observation; a constant spread (the identity's, 0)
+    or one without the root of the number of steps would miss it by 10x."""
+    from cadiff_torchrl.metrics.sure import sure_terms
+    from recipes.diagnostics import sure_ratios
+
+    sigma, a = torch.tensor([0.5, 1.0, 0.3]), 0.8
+    ratios, errors = [], []
+    for seed in range(400):
+        _, y = _data(100, sigma, seed=seed)
+        risk, var = sure_terms(lambda v: a * v, y, sigma)
+        per_step = risk.sum(-1)
+        sums = {
+            "obs_sure": float(risk.sum()),
+            "obs_sure_noise": float(var.sum()),
+            "obs_sure_sq": float(per_step.pow(2).sum()),
+            "obs_sure_steps": float(per_step.numel()),
+        }
+        out = sure_ratios(sums)
+        ratios.append(out["obs_sure_ratio"])
+        errors.append(out["obs_sure_se"])
+    spread = torch.tensor(ratios).std().item()
+    assert torch.tensor(errors).mean().item() == pytest.approx(spread, rel=0.15)
+    assert 0.01 < spread < 0.5  # a problem where the error is neither nothing nor everything
+
+
 def test_sure_refuses_an_unknown_noise_and_a_reshaping_denoiser():
     y = torch.zeros(4, 2)
     with pytest.raises(ValueError, match="noise_std"):

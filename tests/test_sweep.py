@@ -75,6 +75,10 @@ CAMPAIGN = {
     },
     "campaign_tier2_denoiser": {},
     "campaign_tier2_denoiser_controls": {},
+    "campaign_tier2_denoiser_150k": {
+        "collector.total_frames": 150_000,
+        "logger.log_dir": "runs/campaign_150k",
+    },
 }
 TIER_1 = {
     "env.pomdp": "P",
@@ -142,7 +146,8 @@ def test_the_campaign_experiments_write_disjoint_run_folders():
     for experiment in CAMPAIGN:
         log_dir = compose(grid_overrides(experiment)[0]).logger.log_dir
         folders += [(log_dir, name) for name in grid_runs(experiment, ROOT)[0]]
-    assert len(folders) == len(set(folders)) == 36 + 36 + 18 + 9 + 24 + 6 + 9 + 9 + 6 + 9 + 5 + 4
+    expected = 36 + 36 + 18 + 9 + 24 + 6 + 9 + 9 + 6 + 9 + 5 + 4 + 30
+    assert len(folders) == len(set(folders)) == expected
 
 
 def test_the_control_comparison_runs_each_option_in_its_own_folder_on_one_schedule():

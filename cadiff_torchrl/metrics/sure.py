@@ -31,7 +31,7 @@ from torch import Tensor
 
 from cadiff_torchrl._utils import check_number
 
-__all__ = ["sure", "sure_ratio"]
+__all__ = ["sure", "sure_ratio", "sure_terms"]
 
 
 def sure(
@@ -52,6 +52,21 @@ def sure(
         tau: the finite difference's step, relative to the largest std.
         generator: draws the divergence probe (default: the global RNG).
     """
+    risk, var = sure_terms(denoise, y, noise_std, tau=tau, generator=generator)
+    return risk.sum(), var.sum()
+
+
+def sure_terms(
+    denoise: Callable[[Tensor], Tensor],
+    y: Tensor,
+    noise_std: float | Tensor,
+    *,
+    tau: float = 1e-3,
+    generator: torch.Generator | None = None,
+) -> tuple[Tensor, Tensor]:
+    """:func:`sure`'s terms element by element, ``(risk, sigma^2)``, both of ``y``'s shape:
+    each element's risk is an unbiased estimate of its own squared error (with the probe's
+    divergence), so their spread gives the sum's standard error."""
     sigma = torch.as_tensor(noise_std, dtype=y.dtype, device=y.device)
     if not bool((sigma > 0).all()):
         raise ValueError(f"noise_std: expected > 0 (a known Gaussian std), got {noise_std}")
@@ -64,9 +79,8 @@ def sure(
         raise ValueError(
             f"denoise: expected an output of shape {tuple(y.shape)}, got {tuple(fy.shape)}"
         )
-    divergence = (var * probe * (denoise(y + step * probe) - fy)).sum() / step
-    risk = (fy - y).pow(2).sum() - var.sum() + 2.0 * divergence
-    return risk, var.sum()
+    divergence = var * probe * (denoise(y + step * probe) - fy) / step
+    return (fy - y).pow(2) - var + 2.0 * divergence, var
 
 
 def sure_ratio(
