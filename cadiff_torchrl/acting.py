@@ -17,7 +17,7 @@ from cadiff_torchrl.envs.previous_window import PreviousWindow
 if TYPE_CHECKING:
     from cadiff_torchrl.frontend import CaDiffFrontEnd
 
-__all__ = ["GatedTheta", "acting_policy", "acting_transforms"]
+__all__ = ["GatedTheta", "acting_policy", "acting_transforms", "theta_guidance"]
 
 
 class GatedTheta(TensorDictModuleBase):
@@ -40,6 +40,20 @@ class GatedTheta(TensorDictModuleBase):
         return tensordict.set(self.out_keys[0], tensordict.get(self.in_keys[0]))
 
 
+def theta_guidance(theta, theta_first: bool) -> str:
+    """What guides ``theta``: ``"window"`` (the steps before t), ``"latent"`` (zeta's latent of
+    step t - 1: theta before zeta only) or ``"carried"`` (theta's own previous output), the
+    last two with ``a_{t-1}``."""
+    read = () if theta is None else theta.in_keys
+    if keys.PREV_WINDOW in read:
+        return "window"
+    if keys.PREV_LATENT in read:
+        if not theta_first:
+            raise ValueError("theta guided by zeta's previous latent must run before zeta")
+        return "latent"
+    return "carried"
+
+
 def acting_policy(frontend: CaDiffFrontEnd, actor: TensorDictModuleBase) -> TensorDictSequential:
     """encoder (▸ the actor's own encoder) ▸ theta ▸ ``actor`` (theta ▸ encoder ▸ ``actor``
     when theta denoises the observation first), whichever exist, as one flat
@@ -58,7 +72,8 @@ def acting_transforms(frontend: CaDiffFrontEnd, action_dim: int) -> list[Transfo
     """Fresh env transforms that acting reads, to append after the perturbation and the
     normalisation: the encoders' (a window, or a carried state), the carried ``prev_action``
     (a recurrent encoder and a carried-guidance theta read it) and theta's guidance: its
-    carried ``prev_state_denoised`` (zeros at reset) or the window of the steps before t."""
+    carried ``prev_state_denoised`` (zeros at reset), zeta's carried ``prev_latent`` or the
+    window of the steps before t."""
     out: list[Transform] = []
     encoders = frontend.encoders()
     for transform in (t for encoder in encoders for t in encoder.env_transforms()):
@@ -68,13 +83,16 @@ def acting_transforms(frontend: CaDiffFrontEnd, action_dim: int) -> list[Transfo
             out.append(transform)  # one is_init flag for both encoders
     theta = frontend.theta
     reads_prev_action = any(keys.PREV_ACTION in e.in_keys for e in encoders)
-    carried = theta is not None and not frontend.theta_window
-    if reads_prev_action or carried:
+    guidance = frontend.theta_guidance
+    if reads_prev_action or guidance in ("carried", "latent"):
         out.append(CarryForward(keys.ACTION, keys.PREV_ACTION, shape=(action_dim,)))
     if theta is not None:
         width = int(cast(int, theta.network.x_dim))
-        if carried:
+        if guidance == "carried":
             out.append(CarryForward(keys.STATE_DENOISED, keys.PREV_STATE_DENOISED, shape=(width,)))
+        elif guidance == "latent":  # zeta's latent of step t - 1
+            latent = int(cast(int, theta.network.guidance_dim)) - action_dim
+            out.append(CarryForward(keys.LATENT, keys.PREV_LATENT, shape=(latent,)))
         else:
             row = width + action_dim + 1  # [o_j, a_j, valid]
             out.append(PreviousWindow(window=int(cast(int, theta.network.guidance_dim)) // row))

@@ -204,6 +204,9 @@ def build_cadiff(
         if spec.theta.guidance == "window":
             guidance = (keys.PREV_WINDOW,)
             theta_guidance_dim = window_dim(spec.theta.window, obs_dim, action_dim)
+        elif spec.theta.guidance == "latent":  # zeta's previous latent, theta before zeta
+            guidance = (keys.PREV_LATENT, keys.PREV_ACTION)
+            theta_guidance_dim = spec.latent_dim + action_dim
         if spec.theta.kind == "kalman":  # the control: no diffusion
             theta = KalmanStep(
                 x_dim=x_dim,
@@ -254,6 +257,7 @@ def build_cadiff(
         bisim_loss=_bisim_loss(spec, encoder, theta, phi, state_dim, action_dim),
         noise_estimator=estimator,
         zeta_grad=spec.zeta_grad,
+        theta_trains_zeta=spec.theta_trains_zeta,
         noise_every=spec.noise_every,
         whiten_reg=spec.whiten_reg,
         target_tau=spec.bisim_target_tau,

@@ -8,15 +8,13 @@ same zeta and theta to the batch root (guided by the guidance stored at acting t
     s_hat_t     = theta(zeta(o_t)     | stored s_hat_{t-1}, a_{t-1})
     s_hat_{t+1} = theta(zeta(o_{t+1}) | s_hat_t,            a_t)
 
-or, with theta on the observation before a recurrent zeta, ``s_tilde_t = zeta(theta(o_t |
-guidance))``. The encoder decides what a replay batch is: i.i.d. transitions, or a recurrent
-encoder's ``(N, T)`` blocks whose rows after ``burn_in`` are the transitions (docs/encoder.md).
+or, with theta on the observation before a recurrent zeta, ``zeta(theta(o_t | guidance))``.
+The encoder decides what a replay batch is: transitions, or a recurrent encoder's blocks.
 
 :meth:`CaDiffFrontEnd.forward` turns a replay batch into (1) the batch a TorchRL loss reads
-through its normal keys (the state under :attr:`CaDiffFrontEnd.out_key` at the root and
-under ``"next"``, the denoised reward under ``("next", "reward")``) and (2) the ADM and
-bisimulation losses with their diagnostics, top to bottom: causal states -> denoised reward
--> ADM losses -> bisimulation losses -> the RL loss's batch -> diagnostics."""
+through its normal keys (:attr:`CaDiffFrontEnd.out_key`, the denoised reward) and (2) the
+ADM and bisimulation losses with their diagnostics, top to bottom: causal states ->
+denoised reward -> ADM losses -> bisimulation losses -> the RL loss's batch -> diagnostics."""
 
 from __future__ import annotations
 
@@ -33,7 +31,7 @@ from torchrl.objectives import LossModule
 
 from cadiff_torchrl import keys
 from cadiff_torchrl._utils import check_int, check_number, checked_once, frozen_parameters
-from cadiff_torchrl.acting import acting_policy, acting_transforms
+from cadiff_torchrl.acting import acting_policy, acting_transforms, theta_guidance
 from cadiff_torchrl.envs.previous_window import next_window
 from cadiff_torchrl.metrics.denoising import denoising_diagnostics
 from cadiff_torchrl.modules.denoiser import AsyncDiffusionDenoiser
@@ -67,6 +65,8 @@ class CaDiffFrontEnd(nn.Module):
         noise_estimator: re-estimates theta's ``delta`` from the latent noise (None: fixed).
         zeta_grad: what trains zeta (:data:`~cadiff_torchrl.spec.ZETA_GRAD`): its
             :func:`~cadiff_torchrl.spec.gradient_table` sets the detaches.
+        theta_trains_zeta: theta's loss reaches zeta through its guidance (theta before zeta
+            guided by zeta's previous latent; the table's ``loss_adm_state`` row).
         noise_every: updates between two latent-noise estimates.
         whiten_reg: ridge of the whitening from the noise estimate.
         target_tau: soft-update rate of the pairwise form's target encoder.
@@ -97,6 +97,7 @@ class CaDiffFrontEnd(nn.Module):
         bisim_loss: LossModule | None = None,
         noise_estimator: LatentNoiseEstimator | None = None,
         zeta_grad: str = "both",
+        theta_trains_zeta: bool = False,
         noise_every: int = 10,
         whiten_reg: float = 0.1,
         target_tau: float = 0.005,
@@ -107,7 +108,7 @@ class CaDiffFrontEnd(nn.Module):
     ) -> None:
         super().__init__()
         #: loss -> the groups it trains; the detaches below are read from it
-        self.table = gradient_table(zeta_grad)
+        self.table = gradient_table(zeta_grad, theta_trains_zeta=theta_trains_zeta)
         bisim_rows = {"encoder" in self.table[n] for n in BISIM_LOSSES}
         if len(bisim_rows) != 1:  # they share one zeta_t: all reach zeta or none does
             raise ValueError(f"gradient table: the bisimulation rows disagree on zeta {self.table}")
@@ -126,8 +127,11 @@ class CaDiffFrontEnd(nn.Module):
         self.theta_first = on_obs and encoder is not None
         if self.theta_first and cast(Encoder, encoder).in_keys[0] != keys.STATE_DENOISED:
             raise ValueError("theta on the observation before zeta: zeta must read its output")
-        #: theta is guided by the window of steps before t (else its carried s_hat_{t-1}, a_{t-1})
-        self.theta_window = theta is not None and keys.PREV_WINDOW in theta.in_keys
+        self.theta_guidance = theta_guidance(theta, self.theta_first)  # what guides theta
+        #: theta's loss reaches zeta (through the latent that guides it)
+        self.theta_trains_zeta = theta is not None and "encoder" in self.table["loss_adm_state"]
+        if theta_trains_zeta and self.theta_guidance != "latent":
+            raise ValueError("theta_trains_zeta: theta must be guided by zeta's latent")
         self.adm_state_loss, self.adm_reward_loss = adm_state_loss, adm_reward_loss
         self.bisim_loss, self.noise_estimator = bisim_loss, noise_estimator
         self.noise_every, self.whiten_reg, self.target_tau = noise_every, whiten_reg, target_tau
@@ -166,15 +170,10 @@ class CaDiffFrontEnd(nn.Module):
 
     def module_groups(self) -> dict[str, list[nn.Parameter]]:
         """Trainable parameters by the names of the gradient table (docs/method.md §4)."""
-        groups: dict[str, list[nn.Parameter]] = {}
-        if self.encoder is not None:
-            groups["encoder"] = list(self.encoder.parameters())
-        if self.actor_encoder is not None:
-            groups["actor_encoder"] = list(self.actor_encoder.parameters())
-        if self.theta is not None:
-            groups["theta"] = list(self.theta.network.parameters())
-        if self.phi is not None:
-            groups["phi"] = list(self.phi.network.parameters())
+        modules = {"encoder": self.encoder, "actor_encoder": self.actor_encoder,
+                   "theta": getattr(self.theta, "network", None),
+                   "phi": getattr(self.phi, "network", None)}  # fmt: skip
+        groups = {name: list(m.parameters()) for name, m in modules.items() if m is not None}
         if self.bisim_loss is not None:
             groups.update(self.bisim_loss.parameter_groups())
         return groups
@@ -201,8 +200,7 @@ class CaDiffFrontEnd(nn.Module):
             theta.set_whitening(w, w_inv)
         if self.estimate_delta:
             sched = theta.schedule
-            top = sched.noise_to_signal(sched.num_steps)
-            theta.set_delta(sched.delta_for_std(min(std, top)))
+            theta.set_delta(sched.delta_for_std(min(std, sched.noise_to_signal(sched.num_steps))))
 
     @torch.no_grad()
     def after_update(self) -> None:
@@ -250,14 +248,16 @@ class CaDiffFrontEnd(nn.Module):
             with torch.no_grad():
                 guidance = torch.cat([s_hat_t.detach(), action.to(s_hat_t.dtype)], dim=-1)
                 r_hat = self.phi.denoise(reward, guidance)
-        # 3. ADM objectives on s_tilde_{t+1} (or o_{t+1}) and r_{t+1}, guided by (s_hat_t, a_t)
-        # (or theta's window at t + 1), detached
+        # 3. ADM objectives on s_tilde_{t+1} (or o_{t+1}) and r_{t+1}, guided by step t
         guide = {keys.PREV_STATE_DENOISED: s_hat_t.detach(), keys.PREV_ACTION: action}
         if self.adm_state_loss is not None:
             x_key = cast(KalmanStep | AsyncDiffusionDenoiser, self.theta).in_keys[0]
             x_next = (nxt if self.theta_first else td_next).get(x_key)
             theta_t = batch.get(keys.STATE_DENOISED) if self.theta_first else s_hat_t
-            theta_guide = self._next_guidance(batch, theta_t)
+            zeta_t = s_tilde_t  # the update's zeta_t: its graph to zeta where the table says
+            if zeta_t is not None and not self.theta_trains_zeta:
+                zeta_t = zeta_t.detach()
+            theta_guide = self._next_guidance(batch, theta_t, zeta_t)
             res = self.adm_state_loss(_td({x_key: x_next, **theta_guide}, batch))
             out["loss_adm_state"] = res.get("loss_adm")
             if "adm_low_step_mse" in res:  # a diffusion theta's (not the Kalman step's)
@@ -360,13 +360,19 @@ class CaDiffFrontEnd(nn.Module):
         out = batch.clone(False).set(keys.STATE_DENOISED, s_hat)
         return out.set((keys.NEXT, keys.STATE_DENOISED), s_hat_next)
 
-    def _next_guidance(self, batch: TensorDictBase, s_hat_t: torch.Tensor) -> dict:
+    def _next_guidance(
+        self, batch: TensorDictBase, s_hat_t: torch.Tensor, latent: torch.Tensor | None = None
+    ) -> dict:
         """theta's guidance at ``t + 1`` from step ``t`` of ``batch``: the window moved on by
-        ``(o_t, a_t)``, or the carried ``(s_hat_t, a_t)``."""
+        ``(o_t, a_t)``, zeta's ``latent`` of step t (default: as acting stored it) with
+        ``a_t``, or the carried ``(s_hat_t, a_t)``."""
         action = batch.get(keys.ACTION)
-        if self.theta_window:
+        if self.theta_guidance == "window":
             window = batch.get(keys.PREV_WINDOW)
             return {keys.PREV_WINDOW: next_window(window, batch.get(keys.OBSERVATION), action)}
+        if self.theta_guidance == "latent":
+            z_t = batch.get((keys.NEXT, keys.PREV_LATENT)) if latent is None else latent
+            return {keys.PREV_LATENT: z_t.to(action.dtype), keys.PREV_ACTION: action}
         return {keys.PREV_STATE_DENOISED: s_hat_t.detach(), keys.PREV_ACTION: action}
 
     def _state_inputs(

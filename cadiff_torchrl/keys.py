@@ -34,6 +34,9 @@ PREV_ACTION = "prev_action"
 #: rows ``[o_j, a_j, valid]`` before step t, flattened (:class:`~cadiff_torchrl.envs.
 #: previous_window.PreviousWindow`); ``o_t`` itself is not in it.
 PREV_WINDOW = "prev_window"
+#: Guidance of theta on the observation before a recurrent zeta (``DenoiserSpec(guidance=
+#: "latent")``): zeta's latent of step t - 1 as acting computed it (zeros at reset).
+PREV_LATENT = "prev_latent"
 
 #: The recurrent encoder's carried GRU state: ``h_{t-1}`` read at step t (zeros at reset) and
 #: ``h_t`` written by the encoder at step t (carried into t + 1, never stored in replay).

@@ -53,8 +53,11 @@ def storable(data: TensorDictBase, *, streams: bool = False) -> TensorDictBase:
         return data.reshape(-1).exclude(*drop)
     data = data if data.ndim == 2 else data.reshape(1, -1)
     data = data.exclude(*drop, *_RECURRENT_EPHEMERAL)
-    if keys.PREV_STATE_DENOISED in data:  # theta's guidance, O(1) values: half precision
-        data.set(keys.PREV_STATE_DENOISED, data.get(keys.PREV_STATE_DENOISED).half())
+    # theta's guidance, O(1) values: half precision (zeta's previous latent at t + 1 too:
+    # theta on o_{t+1} reads it before the update's zeta has run)
+    for key in (keys.PREV_STATE_DENOISED, keys.PREV_LATENT, (keys.NEXT, keys.PREV_LATENT)):
+        if key in data.keys(True):
+            data.set(key, data.get(key).half())
     return data
 
 

@@ -46,12 +46,18 @@ BISIM_LOSSES = ("loss_bisim_state", "loss_bisim_reward", "loss_bisim_pairwise", 
                 "loss_transition", "loss_reward")  # fmt: skip
 
 
-def gradient_table(zeta_grad: str = "both") -> dict[str, frozenset[str]]:
+def gradient_table(
+    zeta_grad: str = "both", *, theta_trains_zeta: bool = False
+) -> dict[str, frozenset[str]]:
     """The table for ``zeta_grad``: ``critic`` keeps the encoder out of every non-critic loss,
-    ``bisim`` keeps it out of the critic (the paper's Alg. 1: zeta trained by L_BS + L_BR)."""
+    ``bisim`` keeps it out of the critic (the paper's Alg. 1: zeta trained by L_BS + L_BR).
+    ``theta_trains_zeta``: theta's loss reaches zeta too, through its guidance (theta before
+    zeta guided by zeta's previous latent: a self-predictive loss for the encoder)."""
     if zeta_grad not in ZETA_GRAD:
         raise ValueError(f"zeta_grad must be one of {ZETA_GRAD}, got {zeta_grad!r}")
     table = dict(GRADIENT_TABLE)
+    if theta_trains_zeta:
+        table["loss_adm_state"] = table["loss_adm_state"] | {"encoder"}
     for name, groups in table.items():
         critic = name == "loss_qvalue"
         if (zeta_grad == "critic" and not critic) or (zeta_grad == "bisim" and critic):
@@ -70,9 +76,11 @@ class DenoiserSpec:
     ``on_path``: the RL loss reads its output (theta's ``s_hat``, phi's ``r_hat``; theta on
     the observation before a recurrent zeta: zeta reads its output).
     ``guidance``: what theta is guided by, ``"carried"`` (its previous output and action,
-    stored at acting time) or ``"window"`` (the ``window`` noisy steps before t and their
+    stored at acting time), ``"window"`` (the ``window`` noisy steps before t and their
     actions, :class:`~cadiff_torchrl.envs.previous_window.PreviousWindow`; theta on the
-    observation only). phi is guided by the RL state and the action.
+    observation only) or ``"latent"`` (zeta's latent of step t - 1 and the action, as acting
+    computed them; theta before a recurrent zeta only). phi is guided by the RL state and
+    the action.
     ``kind="kalman"``: theta on the observation is the learned Kalman step
     (:class:`~cadiff_torchrl.modules.kalman.KalmanStep`, the control a diffusion theta must
     beat); the diffusion fields then do not apply.
@@ -92,7 +100,7 @@ class DenoiserSpec:
     k0: int | Literal["delta"] = 1
     low_step_fraction: float = 0.0
     term_a_weight: float = 1.0
-    guidance: Literal["carried", "window"] = "carried"
+    guidance: Literal["carried", "window", "latent"] = "carried"
     window: int = 4
     kind: Literal["diffusion", "kalman"] = "diffusion"  # "kalman": the learned Kalman step
 
@@ -115,6 +123,9 @@ class AgentSpec:
         zeta_grad: what trains zeta (:data:`ZETA_GRAD`).
         separate_actor_encoder: the actor gets its own recurrent encoder (a recurrent
             baseline: no theta, no bisimulation).
+        theta_trains_zeta: theta's loss trains zeta through its guidance (the learned Kalman
+            step guided by zeta's latent: its predictor's loss is then a self-predictive
+            loss for the encoder; :func:`gradient_table`).
     """
 
     encoder: Literal["recurrent", "window"] | None = "recurrent"
@@ -140,6 +151,7 @@ class AgentSpec:
     bisim_target_tau: float = 0.005
     gamma: float = 0.99
     zeta_grad: str = "both"
+    theta_trains_zeta: bool = False
     noise_every: int = 10
     noise_momentum: float = 0.05
     whiten_reg: float = 0.1
@@ -186,6 +198,20 @@ class AgentSpec:
                 raise ValueError("theta.guidance: 'window' guides theta on the observation only")
             if not (isinstance(self.theta.window, int) and self.theta.window >= 1):
                 raise ValueError(f"theta.window must be an int >= 1, got {self.theta.window!r}")
+        if theta is not None and theta.guidance == "latent" and not self.theta_first:
+            raise ValueError(
+                "theta.guidance: 'latent' (zeta's previous latent) guides theta before a "
+                f"recurrent zeta only, got theta_space={self.theta_space!r}, "
+                f"encoder={self.encoder!r}"
+            )
+        if self.theta_trains_zeta and not (
+            theta is not None and theta.guidance == "latent" and theta.kind == "kalman"
+        ):
+            raise ValueError(
+                "theta_trains_zeta: theta's loss reaches zeta through zeta's latent as its "
+                "guidance: needs theta.guidance='latent' and theta.kind='kalman', got "
+                f"theta={theta!r}"
+            )
 
     @property
     def bisim_terms(self) -> tuple[str, ...]:
@@ -203,7 +229,7 @@ class AgentSpec:
     @property
     def gradient_table(self) -> dict[str, frozenset[str]]:
         """Loss -> the parameter groups it trains (:func:`gradient_table` of ``zeta_grad``)."""
-        return gradient_table(self.zeta_grad)
+        return gradient_table(self.zeta_grad, theta_trains_zeta=self.theta_trains_zeta)
 
     @property
     def theta_first(self) -> bool:

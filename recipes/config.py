@@ -115,10 +115,14 @@ class ADMConfig:
     # recurrent zeta (zeta reads theta's output; no paper-form bisimulation, which samples
     # latents: variant=no_bisim). DMBP's theta is on the observation whatever this says.
     state_space: Literal["latent", "observation"] = "latent"
-    # theta's guidance on the observation: its carried previous output and action, or the
-    # adm.window noisy steps before t with their actions (o_t excluded)
-    guidance: Literal["carried", "window"] = "carried"
+    # theta's guidance on the observation: its carried previous output and action, the
+    # adm.window noisy steps before t with their actions (o_t excluded), or (theta before a
+    # recurrent zeta) zeta's latent of step t - 1 and the action, as acting computed them
+    guidance: Literal["carried", "window", "latent"] = "carried"
     window: int = 4
+    # with guidance=latent and the Kalman step: its predictor's loss trains zeta through the
+    # latent (a self-predictive loss for the encoder: the gradient table's loss_adm_state row)
+    state_trains_zeta: bool = False
     # theta on the observation as a diffusion model, or as the learned Kalman step (a
     # predictor from the same guidance and a per-dimension gain: the control it must beat)
     state_denoiser: Literal["diffusion", "kalman"] = "diffusion"

@@ -119,6 +119,28 @@ DENOISERS: dict[str, dict[str, Any]] = {
             "state_on_path": "auto",
         },
     },
+    # the gated step guided by zeta's previous latent (a filter over the whole history)...
+    "theta_obs_kalman_latent_gated": {
+        "variant": "no_bisim",
+        "adm": {
+            "state_space": "observation",
+            "guidance": "latent",
+            "state_denoiser": "kalman",
+            "state_on_path": "auto",
+        },
+    },
+    # ...and with its predictor's loss training zeta (self-predictive: zeta learns to filter
+    # from the noisy observations alone, not only from the critic)
+    "theta_obs_kalman_latent_zeta_gated": {
+        "variant": "no_bisim",
+        "adm": {
+            "state_space": "observation",
+            "guidance": "latent",
+            "state_denoiser": "kalman",
+            "state_on_path": "auto",
+            "state_trains_zeta": True,
+        },
+    },
 }
 
 

@@ -41,19 +41,24 @@ _DEFAULT_BLOCKS = (BufferConfig.burn_in, BufferConfig.block_targets)
 
 def _theta_tag(adm) -> str:
     """theta on the observation before zeta (``_tobs``), the Kalman step in its place
-    (``_kalman``), its SURE gate (``_gated``) and its window guidance (``_w<k>``)."""
+    (``_kalman``), its SURE gate (``_gated``), its window guidance (``_w<k>``) or zeta's
+    latent as its guidance (``_zl``; ``_zlz`` when its loss trains zeta)."""
     tag = "_tobs" if adm.get("state_space", "latent") == "observation" else ""
     tag += "_kalman" if adm.get("state_denoiser", "diffusion") == "kalman" else ""
     tag += "_gated" if adm.get("state_on_path", False) == "auto" else ""
-    return tag + (f"_w{adm.window}" if adm.get("guidance", "carried") == "window" else "")
+    guidance = adm.get("guidance", "carried")
+    if guidance == "latent":
+        return tag + ("_zlz" if adm.get("state_trains_zeta", False) else "_zl")
+    return tag + (f"_w{adm.window}" if guidance == "window" else "")
 
 
 def default_exp_name(cfg) -> str:
     """The run folder: ``<variant>[_<algo>][_<form>][_z<zeta_grad>][_sep][_blocks<B>+<T>]``
-    ``[_tobs][_kalman][_gated][_w<k>]``, then ``_<env>_<pomdp>_n<noise>_r<reward noise>_d<delta>``
-    ``_s<seed>`` (the bracketed tags only where not the defaults: separate actor and critic
-    encoders, the replayed blocks' burn-in and trained rows, theta on the observation, the
-    Kalman step in its place, its gate, its window guidance).
+    ``[_tobs][_kalman][_gated][_w<k>|_zl|_zlz]``, then
+    ``_<env>_<pomdp>_n<noise>_r<reward noise>_d<delta>_s<seed>`` (the bracketed tags only
+    where not the defaults: separate actor and critic encoders, the replayed blocks' burn-in
+    and trained rows, theta on the observation, the Kalman step in its place, its gate, its
+    window or latent guidance).
 
     Noise, delta, a non-default algo, bisimulation form, ``zeta_grad`` and the recurrent
     control's options are in the name so that sweeps over them don't collide.

@@ -123,8 +123,8 @@ def _table(cfg, parts: AgentSpec, algo: dict[str, Any]) -> dict[str, Any]:
         "encoder": parts.encoder,
         "encoder.separate_actor": bool(cfg.network.separate_encoders),
     }
-    table = gradient_table(cfg.zeta_grad)
-    losses = ["loss_qvalue", *parts.bisim_terms]
+    table = gradient_table(cfg.zeta_grad, theta_trains_zeta=parts.theta_trains_zeta)
+    losses = ["loss_qvalue", *parts.bisim_terms, "loss_adm_state"]
     out["zeta.trained_by"] = (
         tuple(n for n in losses if "encoder" in table[n]) if parts.encoder else ()
     )
@@ -154,6 +154,8 @@ def _table(cfg, parts: AgentSpec, algo: dict[str, Any]) -> dict[str, Any]:
             out["theta.before_encoder"] = True
         if adm.get("guidance", "carried") == "window":
             out["theta.guidance"], out["theta.window"] = "window", int(adm.window)
+        if adm.get("guidance", "carried") == "latent":
+            out["theta.guidance"] = "latent"
     if parts.phi is not None:
         out.update(
             {

@@ -54,6 +54,7 @@ def parts_of(cfg) -> AgentSpec:
         guidance=adm.get("guidance", "carried"),
         window=int(adm.get("window", 4)),
         kind="kalman" if adm.get("state_denoiser", "diffusion") == "kalman" else "diffusion",
+        trains_zeta=bool(adm.get("state_trains_zeta", False)),
     )
 
 
@@ -66,10 +67,12 @@ def variant_parts(
     guidance: str = "carried",
     window: int = 4,
     kind: str = "diffusion",
+    trains_zeta: bool = False,
 ) -> AgentSpec:
     """The spec of ``variant`` with ``bisim.form`` (``"paper"`` or ``"pairwise"``), the
     encoder kind (``"recurrent"`` or ``"window"``) and theta's space beside an encoder
-    (``adm.state_space``: ``"latent"``, or ``"observation"``, before zeta), guidance and kind.
+    (``adm.state_space``: ``"latent"``, or ``"observation"``, before zeta), guidance and kind,
+    and whether theta's loss trains zeta (``adm.state_trains_zeta``).
 
     In the paper form the target is guided by ``s_hat_t`` and the prediction by
     ``zeta(o_t)``: with theta the identity (``no_obs_denoise``) the two are equal and both
@@ -91,6 +94,8 @@ def variant_parts(
     if theta is not None:
         theta = replace(theta, guidance=guidance, window=window, kind=kind)
     fields: dict[str, Any] = dict(theta_space=space, theta=theta, bisim=bisim)
+    if trains_zeta:
+        fields["theta_trains_zeta"] = True
     if spec.encoder is not None:
         fields["encoder"] = encoder
     try:
@@ -98,7 +103,8 @@ def variant_parts(
     except ValueError as err:
         field = {"theta_space": "adm.state_space", "theta.guidance": "adm.guidance",
                  "theta.kind": "adm.state_denoiser", "bisim": "adm.state_space",
-                 "theta.window": "adm.window"}  # fmt: skip
+                 "theta.window": "adm.window",
+                 "theta_trains_zeta": "adm.state_trains_zeta"}  # fmt: skip
         name = next((v for k, v in field.items() if str(err).startswith(k)), "variant")
         raise ConfigError(f"{name}: {err} (variant={variant!r})") from None
 
@@ -142,8 +148,8 @@ def checked_parts(cfg) -> AgentSpec:
     require(
         cfg.adm.guidance == "carried" or on_obs,
         "adm.guidance",
-        "'window' guides theta on the observation (variant=dmbp or adm.state_space="
-        f"observation), got theta on {parts.theta_space!r}",
+        f"{cfg.adm.guidance!r} guides theta on the observation (variant=dmbp or "
+        f"adm.state_space=observation), got theta on {parts.theta_space!r}",
     )
     require(
         cfg.adm.state_denoiser == "diffusion" or on_obs,

@@ -751,6 +751,46 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "    noise_momentum: float = 0.1\n",
         ["tests/test_spec.py::test_the_default_spec_is_the_recipes_default_cadiff"],
     ),
+    "theta's loss never reaches zeta through the latent guidance": (
+        "cadiff_torchrl/frontend.py",
+        "if zeta_t is not None and not self.theta_trains_zeta:",
+        "if zeta_t is not None:",
+        [
+            "tests/test_theta_latent_guidance.py::test_the_kalman_predictor_trains_zeta_only_when_the_spec_says"
+        ],
+    ),
+    "the gradient table forgets theta_trains_zeta": (
+        "cadiff_torchrl/spec.py",
+        'table["loss_adm_state"] = table["loss_adm_state"] | {"encoder"}',
+        'table["loss_adm_state"] = table["loss_adm_state"]',
+        [
+            "tests/test_theta_latent_guidance.py::test_the_kalman_predictor_trains_zeta_only_when_the_spec_says"
+        ],
+    ),
+    "the Kalman step's loss detaches its guidance": (
+        "cadiff_torchrl/modules/kalman.py",
+        "loss = (self.step.network(guidance) - x.detach()).pow(2).mean()",
+        "loss = (self.step.network(guidance.detach()) - x.detach()).pow(2).mean()",
+        [
+            "tests/test_theta_latent_guidance.py::test_the_kalman_predictor_trains_zeta_only_when_the_spec_says"
+        ],
+    ),
+    "the update guides theta on o_(t+1) by zeta's latent of t - 1": (
+        "cadiff_torchrl/frontend.py",
+        "z_t = batch.get((keys.NEXT, keys.PREV_LATENT)) if latent is None else latent",
+        "z_t = batch.get(keys.PREV_LATENT) if latent is None else latent",
+        [
+            "tests/test_theta_latent_guidance.py::test_an_update_denoises_as_acting_did_from_the_stored_latents"
+        ],
+    ),
+    "acting carries theta's output, not zeta's latent, as the latent guidance": (
+        "cadiff_torchrl/acting.py",
+        "out.append(CarryForward(keys.LATENT, keys.PREV_LATENT, shape=(latent,)))",
+        "out.append(CarryForward(keys.STATE_DENOISED, keys.PREV_LATENT, shape=(latent,)))",
+        [
+            "tests/test_theta_latent_guidance.py::test_acting_guides_theta_by_zetas_latent_of_the_step_before"
+        ],
+    ),
     "SURE drops its divergence term": (
         "cadiff_torchrl/metrics/sure.py",
         "return (fy - y).pow(2) - var + 2.0 * divergence, var",

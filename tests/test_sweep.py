@@ -73,6 +73,10 @@ CAMPAIGN = {
         "collector.total_frames": 15_000,
         "logger.log_dir": "runs/mechanism",
     },
+    "campaign_mechanism_theta_latent": {
+        "collector.total_frames": 15_000,
+        "logger.log_dir": "runs/mechanism",
+    },
     "campaign_tier2_denoiser": {},
     "campaign_tier2_denoiser_controls": {},
     "campaign_tier2_denoiser_150k": {
@@ -146,7 +150,7 @@ def test_the_campaign_experiments_write_disjoint_run_folders():
     for experiment in CAMPAIGN:
         log_dir = compose(grid_overrides(experiment)[0]).logger.log_dir
         folders += [(log_dir, name) for name in grid_runs(experiment, ROOT)[0]]
-    expected = 36 + 36 + 18 + 9 + 24 + 6 + 9 + 9 + 6 + 9 + 5 + 4 + 30
+    expected = 36 + 36 + 18 + 9 + 24 + 6 + 9 + 9 + 6 + 9 + 6 + 5 + 4 + 30
     assert len(folders) == len(set(folders)) == expected
 
 

@@ -125,7 +125,9 @@ class KalmanStep(TensorDictModuleBase):
 
 class KalmanStepLoss(LossModule):
     """The predictor's squared error on the noisy observation (``loss_adm`` in theta's
-    gradient-table row): reads the :class:`KalmanStep`'s ``in_keys``."""
+    gradient-table row): reads the :class:`KalmanStep`'s ``in_keys``. The target carries no
+    graph; the guidance carries whatever graph the caller gives it (the front-end detaches
+    it unless its gradient table sends theta's loss into zeta)."""
 
     def __init__(self, step: KalmanStep) -> None:
         super().__init__()
@@ -138,5 +140,5 @@ class KalmanStepLoss(LossModule):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         x, guidance = self.step.read_inputs(tensordict)
-        loss = (self.step.network(guidance.detach()) - x.detach()).pow(2).mean()
+        loss = (self.step.network(guidance) - x.detach()).pow(2).mean()
         return TensorDict({"loss_adm": loss}, batch_size=[])
