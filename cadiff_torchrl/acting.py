@@ -83,8 +83,9 @@ def acting_transforms(frontend: CaDiffFrontEnd, action_dim: int) -> list[Transfo
             out.append(transform)  # one is_init flag for both encoders
     theta = frontend.theta
     reads_prev_action = any(keys.PREV_ACTION in e.in_keys for e in encoders)
-    guidance = frontend.theta_guidance
-    if reads_prev_action or guidance in ("carried", "latent"):
+    guidance = frontend.theta_guidance  # "carried" also when there is no theta
+    theta_reads_prev_action = theta is not None and guidance in ("carried", "latent")
+    if reads_prev_action or theta_reads_prev_action:
         out.append(CarryForward(keys.ACTION, keys.PREV_ACTION, shape=(action_dim,)))
     if theta is not None:
         width = int(cast(int, theta.network.x_dim))

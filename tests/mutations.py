@@ -43,7 +43,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "delta not re-estimated": (
         "cadiff_torchrl/frontend.py",
-        "theta.set_delta(sched.delta_for_std(min(std, top)))",
+        "theta.set_delta(sched.delta_for_std(min(std, sched.noise_to_signal(sched.num_steps))))",
         "pass",
         [
             "tests/test_recipe.py::test_before_update_sets_theta_delta_and_whitening_from_the_latent_noise"
@@ -144,8 +144,8 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "the recurrent encoder's prev_action is not carried": (
         "cadiff_torchrl/acting.py",
-        "if reads_prev_action or carried:",
-        "if carried:",
+        "if reads_prev_action or theta_reads_prev_action:",
+        "if theta_reads_prev_action:",
         ["tests/test_recurrent_encoder.py"],
     ),
     "next latent reads o_t": (
@@ -837,8 +837,8 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "the README's headline drifts from the tables": (
         "README.md",
+        "| `HopperBulletEnv-v0-P` | 21.6 ± 1.5 |",
         "| `HopperBulletEnv-v0-P` | 21.7 ± 1.5 |",
-        "| `HopperBulletEnv-v0-P` | 21.8 ± 1.5 |",
         [
             "tests/test_campaign_results.py::test_the_readmes_headline_numbers_are_the_results_tables"
         ],
