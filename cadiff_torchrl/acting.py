@@ -40,14 +40,15 @@ class GatedTheta(TensorDictModuleBase):
         return tensordict.set(self.out_keys[0], tensordict.get(self.in_keys[0]))
 
 
-def theta_guidance(theta, theta_first: bool) -> str:
+def theta_guidance(theta, theta_first: bool) -> str | None:
     """What guides ``theta``: ``"window"`` (the steps before t), ``"latent"`` (zeta's latent of
     step t - 1: theta before zeta only) or ``"carried"`` (theta's own previous output), the
-    last two with ``a_{t-1}``."""
-    read = () if theta is None else theta.in_keys
-    if keys.PREV_WINDOW in read:
+    last two with ``a_{t-1}``; None without a theta."""
+    if theta is None:
+        return None
+    if keys.PREV_WINDOW in theta.in_keys:
         return "window"
-    if keys.PREV_LATENT in read:
+    if keys.PREV_LATENT in theta.in_keys:
         if not theta_first:
             raise ValueError("theta guided by zeta's previous latent must run before zeta")
         return "latent"
@@ -83,8 +84,8 @@ def acting_transforms(frontend: CaDiffFrontEnd, action_dim: int) -> list[Transfo
             out.append(transform)  # one is_init flag for both encoders
     theta = frontend.theta
     reads_prev_action = any(keys.PREV_ACTION in e.in_keys for e in encoders)
-    guidance = frontend.theta_guidance  # "carried" also when there is no theta
-    theta_reads_prev_action = theta is not None and guidance in ("carried", "latent")
+    guidance = frontend.theta_guidance
+    theta_reads_prev_action = guidance in ("carried", "latent")
     if reads_prev_action or theta_reads_prev_action:
         out.append(CarryForward(keys.ACTION, keys.PREV_ACTION, shape=(action_dim,)))
     if theta is not None:
