@@ -79,6 +79,7 @@ CAMPAIGN = {
     },
     "campaign_tier2_denoiser": {},
     "campaign_tier2_denoiser_controls": {},
+    "campaign_tier2_denoiser_noise01": {"env.obs_noise": 0.1, "env.reward_noise": 0.1},
     "campaign_tier2_denoiser_150k": {
         "collector.total_frames": 150_000,
         "logger.log_dir": "runs/campaign_150k",
@@ -150,7 +151,7 @@ def test_the_campaign_experiments_write_disjoint_run_folders():
     for experiment in CAMPAIGN:
         log_dir = compose(grid_overrides(experiment)[0]).logger.log_dir
         folders += [(log_dir, name) for name in grid_runs(experiment, ROOT)[0]]
-    expected = 36 + 36 + 18 + 9 + 24 + 6 + 9 + 9 + 6 + 9 + 6 + 5 + 4 + 30
+    expected = 36 + 36 + 18 + 9 + 24 + 6 + 9 + 9 + 6 + 9 + 6 + 15 + 12 + 30 + 3
     assert len(folders) == len(set(folders)) == expected
 
 

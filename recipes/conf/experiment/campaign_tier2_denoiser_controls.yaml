@@ -1,7 +1,7 @@
 # @package _global_
-# The denoisers' tier, its controls: recurrent SAC and SAC on Hopper-P, seeds 3-4 (seeds 0-2
-# are tier 1's runs), tier 1's settings, 50k frames: with campaign_tier2_denoiser, five
-# seeds of each.
+# The denoisers' tier, its controls: recurrent SAC and SAC on Hopper-, Walker- and Ant-P,
+# seeds 3-4 (seeds 0-2 are tier 1's runs), tier 1's settings, 50k frames: with
+# campaign_tier2_denoiser, five seeds of each.
 #
 #   python recipes/sac_cadiff.py -m +experiment=campaign_tier2_denoiser_controls
 defaults:
@@ -10,5 +10,5 @@ hydra:
   sweeper:
     params:
       +method: sac_encoder,sac
-      env.name: HopperBulletEnv-v0
+      env.name: HopperBulletEnv-v0,Walker2DBulletEnv-v0,AntBulletEnv-v0
       seed: 3,4
