@@ -74,10 +74,12 @@ def peak_memory_mb(trainer: Trainer, device: str) -> float:
 
 
 def _denoiser_parts(denoiser) -> list[torch.nn.Module] | None:
-    """The score network and, when whitened, the whitening maps (matmuls of theta's too)."""
+    """The score network (the Kalman step's predictor) and, when whitened, the whitening maps
+    (matmuls of theta's too)."""
     if denoiser is None:
         return None
-    maps = [denoiser.whiten_map, denoiser.unwhiten_map] if denoiser.whitened else []
+    whitened = getattr(denoiser, "whitened", False)  # a KalmanStep has no whitening
+    maps = [denoiser.whiten_map, denoiser.unwhiten_map] if whitened else []
     return [denoiser.network, *maps]
 
 
@@ -265,7 +267,7 @@ def main() -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument(
         "--variants",
-        default="sac,dbc,dmbp,sac_encoder,cadiff,paper,sac@td3,cadiff@td3,sac@crossq,cadiff@crossq",
+        default="sac,dbc,dmbp,sac_encoder,cadiff,theta_obs_kalman_gated,paper,sac@td3,cadiff@td3,sac@crossq,cadiff@crossq",
         help="recipe variants or +method= names (paper: the paper's CaDiff); variant@algo "
         "runs it on TorchRL's TD3Loss or CrossQLoss",
     )
