@@ -510,6 +510,12 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "method=None,",
         ["tests/test_cost_table.py::test_recipe_trainer_builds_any_method_and_names_a_wrong_one"],
     ),
+    "the cost table counts no Kalman step": (
+        "benchmarks/cost_table.py",
+        '    whitened = getattr(denoiser, "whitened", False)  # a KalmanStep has no whitening',
+        "    whitened = denoiser.whitened",
+        ["tests/test_cost_table.py::test_every_denoiser_on_the_path_is_counted_as_theta"],
+    ),
     "permutation p drops the observed split": (
         "recipes/ranking.py",
         "at_least += statistics.mean(first) - statistics.mean(rest) >= observed - 1e-9",

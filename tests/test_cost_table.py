@@ -92,3 +92,15 @@ def test_recipe_trainer_builds_any_method_and_names_a_wrong_one(tmp_path):
     cfg = trainer.cfg
     assert cfg.variant == "cadiff" and cfg.algo == "td3" and cfg.buffer.batch_size == 32
     assert _is_paper_method(cfg)  # every field of paper_method() as the paper preset sets it
+
+
+def test_every_denoiser_on_the_path_is_counted_as_theta(tmp_path):
+    """The FLOP counter names theta's parts whatever theta is: the Kalman step before zeta
+    (a predictor, no whitening maps) is counted, and its share is part of the update's."""
+    from benchmarks import kit
+
+    trainer = kit.recipe_trainer(
+        "theta_obs_kalman_gated", log_dir=str(tmp_path), preset="pendulum", batch=16
+    )
+    total, per = cost_table.update_flops(trainer, 16)
+    assert per["theta"] > 0 and per["theta"] < total
