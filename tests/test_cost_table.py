@@ -24,7 +24,8 @@ def _qvalue_flops(in_dim: int, hidden: int, rows: int) -> int:
 def result(tmp_path_factory) -> dict:
     out = tmp_path_factory.mktemp("cost") / "table"
     argv = ["cost_table.py", "--preset", "pendulum", "--batch", "32", "--updates", "2"]
-    argv += ["--repeats", "1", "--variants", "sac,cadiff,theta_obs_kalman_gated", "--out", str(out), "--device", "cpu"]
+    argv += ["--repeats", "1", "--variants", "sac,cadiff,theta_obs_kalman_gated"]
+    argv += ["--out", str(out), "--device", "cpu"]
     saved, sys.argv = sys.argv, argv
     try:
         cost_table.main()
@@ -42,7 +43,8 @@ def test_table_has_every_section_and_a_ratio_per_target(result):
         assert u["update_ms"] > 0 and u["act_ms"] > 0 and u["peak_mb"] > 0
     assert result["updates"]["cadiff"]["gflops"] > result["updates"]["sac"]["gflops"]
     # the Kalman step (a predictor, no whitening) is counted as theta: more than sac's
-    assert result["updates"]["theta_obs_kalman_gated"]["gflops"] > result["updates"]["sac"]["gflops"]
+    kalman = result["updates"]["theta_obs_kalman_gated"]
+    assert kalman["gflops"] > result["updates"]["sac"]["gflops"]
     # update, acting and replay bytes against sac, the ADM FLOPs
     assert [t["bound"] for t in result["targets"]] == [2.0, 1.5, 1.5, 1.4]
     assert all(u["replay_bytes"] > 0 for u in result["updates"].values())
