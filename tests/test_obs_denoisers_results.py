@@ -28,3 +28,24 @@ def test_adm_is_below_the_kalman_step_and_sure_tracks_the_clean_copies():
         for row in rows.values():
             assert abs(row["sure_ratio"] - row["mse_ratio"]) < 0.01
         assert run["kalman_gain_from_training_steps"] < 0.01 < run["kalman_gain_mean"]
+
+
+HISTORY = ROOT / "benchmarks" / "results" / "obs_denoisers_history"
+
+
+def test_more_history_does_not_help_the_kalman_step_offline():
+    """docs/recipe.md's history table is the committed runs', and what its text says holds:
+    the Kalman step's information ratio rises with the window (4 < 8 < 16) and the whole
+    history through a GRU is worse than all three; one data draw (the window-4 rows of the
+    two window-4 runs are equal)."""
+    doc = (ROOT / "docs" / "recipe.md").read_text()
+    shown = doc.split("<!-- obs-denoisers-history: start -->")[1]
+    assert shown.split("<!-- obs-denoisers-history: end -->")[0].strip() == table(HISTORY)
+    runs = [json.loads(p.read_text()) for p in sorted(HISTORY.glob("*.json"))]
+    rows = [{r["denoiser"]: r["information_ratio"] for r in run["rows"]} for run in runs]
+    by_window = {run["window"]: row["kalman"] for run, row in zip(runs, rows, strict=True)}
+    assert by_window[4] < by_window[8] < by_window[16]
+    gru = {row["kalman_gru"] for row in rows if "kalman_gru" in row}
+    assert len(gru) == 1 and gru.pop() > by_window[16]
+    window_4 = {row["kalman"] for run, row in zip(runs, rows, strict=True) if run["window"] == 4}
+    assert len(window_4) == 1

@@ -21,6 +21,11 @@ previous ``--window`` noisy observations and actions, zero before the episode's 
   trained on the noisy targets: their conditional mean is the clean one's), and the
   per-dimension gain ``K = P / (P + s^2)``, ``P`` the predictor's residual variance on the
   held-out steps minus ``s^2`` (on its own training steps it is overfit): ``mu + K (y - mu)``.
+- ``kalman_gru``: the same gain on a recurrent predictor: a GRU over the episode's whole
+  noisy history (each step reads the previous noisy observation and action; its state reset
+  at the episode's start), trained on the noisy targets like the MLP (chunks of 48 steps, the
+  first 16 a burn-in without loss): a filter over the whole history, trained by prediction
+  alone (a self-predictive objective), against the window's 4 steps.
 - ``adm``: ADM (``AsyncDiffusionDenoiser`` + ``ADMLoss``) on the normalised observation, delta
   from the known std (the mean over dimensions, as the recipe's raw-observation theta), guided
   by the window, trained on the noisy data only.
@@ -113,7 +118,42 @@ def fit_predictor(x: torch.Tensor, y: torch.Tensor, steps: int, seed: int) -> nn
     return net.eval()
 
 
-def fit_adm(x: torch.Tensor, guide: torch.Tensor, std: float, steps: int, seed: int):
+class RecurrentPredictor(nn.Module):
+    """``mu_t`` of ``o_t`` from the noisy steps before t: a GRU over (o_{t-1}, a_{t-1}, flag),
+    its state zeroed where a step starts an episode (the flag 0)."""
+
+    def __init__(self, in_dim: int, out_dim: int, hidden: int = 128) -> None:
+        super().__init__()
+        self.cell = nn.GRUCell(in_dim, hidden)
+        self.head = nn.Sequential(nn.Linear(hidden, 256), nn.ReLU(), nn.Linear(256, out_dim))
+
+    def forward(self, steps: torch.Tensor) -> torch.Tensor:
+        """``steps``: ``(T, B, in_dim)``, the last feature the episode flag -> ``(T, B, D)``."""
+        h = steps.new_zeros(steps.shape[1], self.cell.hidden_size)
+        out = []
+        for u in steps:
+            h = self.cell(u, h * u[:, -1:])
+            out.append(self.head(h))
+        return torch.stack(out)
+
+
+def fit_recurrent_predictor(u, y, steps: int, seed: int, burn_in: int = 16, length: int = 32):
+    torch.manual_seed(seed)
+    net = RecurrentPredictor(u.shape[1], y.shape[1])
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    span = burn_in + length
+    for _ in range(steps):
+        start = torch.randint(0, u.shape[0] - span, (128,))
+        idx = start[None, :] + torch.arange(span)[:, None]  # (T, B)
+        pred = net(u[idx])[burn_in:]
+        loss = (pred - y[idx][burn_in:]).pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return net.eval()
+
+
+def fit_adm(x: torch.Tensor, guide: torch.Tensor, std: float, steps: int, seed: int, lr: float):
     torch.manual_seed(seed)
     theta = AsyncDiffusionDenoiser(
         network=ResidualMLPScoreNet(x_dim=x.shape[1], guidance_dim=guide.shape[1], hidden_dim=256),
@@ -127,7 +167,7 @@ def fit_adm(x: torch.Tensor, guide: torch.Tensor, std: float, steps: int, seed: 
         num_sampling_steps=2,
     )
     loss_fn = ADMLoss(theta)
-    opt = torch.optim.Adam(theta.network.parameters(), lr=1e-3)
+    opt = torch.optim.Adam(theta.network.parameters(), lr=lr)
     for _ in range(steps):
         i = torch.randint(0, x.shape[0], (256,))
         td = TensorDict({keys.OBSERVATION: x[i], "window": guide[i]}, batch_size=[256])
@@ -161,6 +201,7 @@ def main() -> None:
     parser.add_argument("--window", type=int, default=4)
     parser.add_argument("--updates", type=int, default=3_000)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--adm-lr", type=float, default=1e-3, help="the recipe's: 3e-4")
     parser.add_argument("--out", type=Path, default=None, help="write the rows as JSON")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -186,7 +227,20 @@ def main() -> None:
     p_train = (resid_train - sigma**2).clamp_min(0)  # the gain its own training steps give
     k_train = p_train / (p_train + sigma**2)
 
-    theta = fit_adm(train["noisy"], w_train, float(sigma.mean()), args.updates, args.seed)
+    u_train, u_held, u_test = (windows(d, 1) for d in (train, held, test))
+    gru = fit_recurrent_predictor(u_train, train["noisy"], args.updates, args.seed)
+    with torch.no_grad():  # each split in one pass, its episodes one after another
+        mu_held, mu_test_gru = (gru(v[:, None])[:, 0] for v in (u_held, u_test))
+    p_gru = ((held["noisy"] - mu_held).var(0) - sigma**2).clamp_min(0)
+    k_gru = p_gru / (p_gru + sigma**2)
+
+    def kalman_gru(y, w):
+        return mu_test_gru + k_gru * (y - mu_test_gru)
+
+    rows.append(scores("kalman_gru", kalman_gru, test, w_test, sigma))
+
+    std = float(sigma.mean())
+    theta = fit_adm(train["noisy"], w_train, std, args.updates, args.seed, args.adm_lr)
 
     def adm(y, w):  # one draw for every call: a function of y, as SURE needs
         return theta.denoise(y, w, generator=torch.Generator().manual_seed(0))
@@ -200,8 +254,10 @@ def main() -> None:
         ),
         "window": args.window,
         "updates": args.updates,
+        "adm_lr": args.adm_lr,
         "kalman_gain_mean": float(k.mean()),
         "kalman_gain_from_training_steps": float(k_train.mean()),
+        "kalman_gru_gain_mean": float(k_gru.mean()),
         "noisy_unexplained": float(unexplained_fraction(test["noisy"], test["clean"]).mean()),
         "rows": rows,
     }

@@ -1,6 +1,8 @@
-"""The table of ``bench_obs_denoisers.py``'s results (one JSON per task and data source):
+"""The table of ``bench_obs_denoisers.py``'s results (one JSON per task, data source, window
+and ADM learning rate):
 
 python benchmarks/experiments/obs_denoisers_table.py benchmarks/results/obs_denoisers
+python benchmarks/experiments/obs_denoisers_table.py benchmarks/results/obs_denoisers_history
 """
 
 from __future__ import annotations
@@ -18,9 +20,13 @@ def table(folder: Path) -> str:
     for path in sorted(folder.glob("*.json")):
         run = json.loads(path.read_text())
         data = "random policy" if run["policy"] == "random" else "sac_encoder's policy"
+        data += f", window {run['window']}" if run["window"] != 4 else ""
+        lr = run.get("adm_lr", 1e-3)
         for row in run["rows"]:
+            name = row["denoiser"]
+            name += f", lr {lr:g}" if name == "adm" and lr != 1e-3 else ""
             lines.append(
-                f"| {run['task']} | {data} | {run['noisy_unexplained']:.3f} | {row['denoiser']} "
+                f"| {run['task']} | {data} | {run['noisy_unexplained']:.3f} | {name} "
                 f"| {row['mse_ratio']:.3f} | {row['sure_ratio']:.3f} "
                 f"| {row['information_ratio']:.3f} |"
             )
