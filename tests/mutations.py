@@ -899,8 +899,8 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "the Kalman gain reads the noise std as its variance": (
         "cadiff_torchrl/modules/kalman.py",
-        "self.gain.copy_(prior / (prior + self.noise_var))",
-        "self.gain.copy_(prior / (prior + self.noise_var.sqrt()))",  # std for variance
+        "    return prior / (prior + noise_var)",
+        "    return prior / (prior + noise_var.sqrt())",  # std for variance
         ["tests/test_theta_first.py"],
     ),
     "the Kalman step calibrates on nothing": (

@@ -44,6 +44,7 @@ from torch import nn
 from cadiff_torchrl import ADMLoss, AsyncDiffusionDenoiser, NoiseSchedule, ResidualMLPScoreNet, keys
 from cadiff_torchrl.metrics.information import information_ratio, unexplained_fraction
 from cadiff_torchrl.metrics.sure import sure
+from cadiff_torchrl.modules.kalman import kalman_gain
 from recipes.builders import build_env, fit_env_stats, purpose_seed
 from recipes.sac_cadiff import make_config
 from recipes.settings import resolve_run
@@ -219,20 +220,17 @@ def main() -> None:
     with torch.no_grad():
         resid = (held["noisy"] - mu(w_held)).var(0)
         resid_train = (train["noisy"] - mu(w_train)).var(0)
-    p = (resid - sigma**2).clamp_min(0)
-    k = p / (p + sigma**2)
+    k = kalman_gain(resid, sigma**2)
     with torch.no_grad():
         mu_test = mu(w_test)
     rows.append(scores("kalman", lambda y, w: mu_test + k * (y - mu_test), test, w_test, sigma))
-    p_train = (resid_train - sigma**2).clamp_min(0)  # the gain its own training steps give
-    k_train = p_train / (p_train + sigma**2)
+    k_train = kalman_gain(resid_train, sigma**2)  # the gain its own training steps give
 
     u_train, u_held, u_test = (windows(d, 1) for d in (train, held, test))
     gru = fit_recurrent_predictor(u_train, train["noisy"], args.updates, args.seed)
     with torch.no_grad():  # each split in one pass, its episodes one after another
         mu_held, mu_test_gru = (gru(v[:, None])[:, 0] for v in (u_held, u_test))
-    p_gru = ((held["noisy"] - mu_held).var(0) - sigma**2).clamp_min(0)
-    k_gru = p_gru / (p_gru + sigma**2)
+    k_gru = kalman_gain((held["noisy"] - mu_held).var(0), sigma**2)
 
     def kalman_gru(y, w):
         return mu_test_gru + k_gru * (y - mu_test_gru)

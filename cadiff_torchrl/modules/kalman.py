@@ -27,7 +27,14 @@ from torchrl.objectives import LossModule
 from cadiff_torchrl import keys
 from cadiff_torchrl._utils import check_finite, check_int, check_number
 
-__all__ = ["KalmanStep", "KalmanStepLoss", "Predictor"]
+__all__ = ["KalmanStep", "KalmanStepLoss", "Predictor", "kalman_gain"]
+
+
+def kalman_gain(residual_var: Tensor, noise_var: Tensor) -> Tensor:
+    """``K = P / (P + sigma^2)`` per dimension, ``P`` the predictor's residual variance on
+    the noisy observation minus the noise's (``sigma^2``), floored at 0."""
+    prior = (residual_var - noise_var).clamp_min(0)
+    return prior / (prior + noise_var)
 
 
 class Predictor(nn.Module):
@@ -113,8 +120,7 @@ class KalmanStep(TensorDictModuleBase):
         var = residual.pow(2).mean(0)
         old = self.residual_var
         self.residual_var.copy_(torch.where(old.isnan(), var, torch.lerp(old, var, self.momentum)))
-        prior = (self.residual_var - self.noise_var).clamp_min(0)
-        self.gain.copy_(prior / (prior + self.noise_var))
+        self.gain.copy_(kalman_gain(self.residual_var, self.noise_var))
         return self.gain
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
