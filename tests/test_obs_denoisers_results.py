@@ -49,3 +49,22 @@ def test_more_history_does_not_help_the_kalman_step_offline():
     assert len(gru) == 1 and gru.pop() > by_window[16]
     window_4 = {row["kalman"] for run, row in zip(runs, rows, strict=True) if run["window"] == 4}
     assert len(window_4) == 1
+
+
+REPLAY = ROOT / "benchmarks" / "results" / "obs_denoisers_replay"
+
+
+def test_on_a_runs_replay_the_kalman_step_beats_adm_offline():
+    """docs/recipe.md's replay table is the committed run's, and what its text says holds:
+    trained on a run's first 15k replayed frames both denoisers keep little (information
+    ratio above 0.8), on all 50k the Kalman step gains (below its ratio from the policy's own
+    steps) and beats ADM, which beats it on the policy's own steps."""
+    doc = (ROOT / "docs" / "recipe.md").read_text()
+    shown = doc.split("<!-- obs-denoisers-replay: start -->")[1]
+    assert shown.split("<!-- obs-denoisers-replay: end -->")[0].strip() == table(REPLAY)
+    (run,) = [json.loads(p.read_text()) for p in REPLAY.glob("*.json")]
+    info = {r["denoiser"]: r["information_ratio"] for r in run["rows"]}
+    assert info["adm"] < info["kalman"]
+    assert min(info["adm, replay 0:15000"], info["kalman, replay 0:15000"]) > 0.8
+    assert info["kalman, replay 0:50000"] < info["adm, replay 0:50000"]
+    assert info["kalman, replay 0:50000"] < info["kalman"]

@@ -29,6 +29,11 @@ previous ``--window`` noisy observations and actions, zero before the episode's 
 - ``adm``: ADM (``AsyncDiffusionDenoiser`` + ``ADMLoss``) on the normalised observation, delta
   from the known std (the mean over dimensions, as the recipe's raw-observation theta), guided
   by the window, trained on the noisy data only.
+
+``--train-buffer RUN --train-frames 0:15000 0:50000`` adds a ``kalman`` and an ``adm`` row per
+range, each trained on those frames of a run's replay buffer (what a run's denoiser trains on:
+random warm-up frames, then the changing policy's) instead of the policy's training split;
+the gain still comes from the held-out split, the scores from the test split.
 """
 
 from __future__ import annotations
@@ -154,10 +159,28 @@ def fit_recurrent_predictor(u, y, steps: int, seed: int, burn_in: int = 16, leng
     return net.eval()
 
 
-def fit_adm(x: torch.Tensor, guide: torch.Tensor, std: float, steps: int, seed: int, lr: float):
-    torch.manual_seed(seed)
+def replay_steps(run: Path, frames: str) -> dict[str, torch.Tensor]:
+    """Frames ``a:b`` of the replay buffer in ``run``'s newest checkpoint: noisy observations,
+    actions and episode ids (the buffer holds no clean copy)."""
+    folder = max(run.glob("checkpoint.pt.buffer-*"), key=lambda f: int(f.name.split("-")[1]))
+    storage = TensorDict.load_memmap(folder / "storage")
+    a, b = (int(v) for v in frames.split(":"))
+    if not 0 <= a < b <= len(storage):
+        raise ValueError(f"--train-frames: expected a:b within 0:{len(storage)}, got {frames!r}")
+    obs = storage[keys.OBSERVATION][a:b]
+    return {
+        "noisy": obs.reshape(b - a, -1).float(),
+        "action": storage[keys.ACTION][a:b].reshape(b - a, -1).float(),
+        "episode": storage[keys.IS_INIT][a:b].reshape(-1).long().cumsum(0),
+    }
+
+
+def fit_adm(x, guide, std: float, args) -> AsyncDiffusionDenoiser:
+    torch.manual_seed(args.seed)
     theta = AsyncDiffusionDenoiser(
-        network=ResidualMLPScoreNet(x_dim=x.shape[1], guidance_dim=guide.shape[1], hidden_dim=256),
+        network=ResidualMLPScoreNet(
+            x_dim=x.shape[1], guidance_dim=guide.shape[1], hidden_dim=args.adm_hidden
+        ),
         schedule=NoiseSchedule(num_steps=500),
         in_key=keys.OBSERVATION,
         guidance_keys=("window",),
@@ -168,10 +191,11 @@ def fit_adm(x: torch.Tensor, guide: torch.Tensor, std: float, steps: int, seed: 
         num_sampling_steps=2,
     )
     loss_fn = ADMLoss(theta)
-    opt = torch.optim.Adam(theta.network.parameters(), lr=lr)
-    for _ in range(steps):
-        i = torch.randint(0, x.shape[0], (256,))
-        td = TensorDict({keys.OBSERVATION: x[i], "window": guide[i]}, batch_size=[256])
+    opt = torch.optim.Adam(theta.network.parameters(), lr=args.adm_lr)
+    batch = args.adm_batch
+    for _ in range(args.adm_updates or args.updates):
+        i = torch.randint(0, x.shape[0], (batch,))
+        td = TensorDict({keys.OBSERVATION: x[i], "window": guide[i]}, batch_size=[batch])
         loss = loss_fn(td).get("loss_adm")
         opt.zero_grad()
         loss.backward()
@@ -203,6 +227,11 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=3_000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--adm-lr", type=float, default=1e-3, help="the recipe's: 3e-4")
+    parser.add_argument("--adm-hidden", type=int, default=256, help="the recipe's: 64")
+    parser.add_argument("--adm-batch", type=int, default=256, help="the recipe's: 64")
+    parser.add_argument("--adm-updates", type=int, default=None, help="default: --updates")
+    parser.add_argument("--train-buffer", type=Path, default=None, help="a run folder")
+    parser.add_argument("--train-frames", nargs="+", default=["0:50000"], help="ranges a:b")
     parser.add_argument("--out", type=Path, default=None, help="write the rows as JSON")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -238,12 +267,26 @@ def main() -> None:
     rows.append(scores("kalman_gru", kalman_gru, test, w_test, sigma))
 
     std = float(sigma.mean())
-    theta = fit_adm(train["noisy"], w_train, std, args.updates, args.seed, args.adm_lr)
 
-    def adm(y, w):  # one draw for every call: a function of y, as SURE needs
-        return theta.denoise(y, w, generator=torch.Generator().manual_seed(0))
+    def adm_row(name, x, guide):
+        theta = fit_adm(x, guide, std, args)
 
-    rows.append(scores("adm", adm, test, w_test, sigma))
+        def adm(y, w):  # one draw for every call: a function of y, as SURE needs
+            return theta.denoise(y, w, generator=torch.Generator().manual_seed(0))
+
+        return scores(name, adm, test, w_test, sigma)
+
+    rows.append(adm_row("adm", train["noisy"], w_train))
+    for frames in args.train_frames if args.train_buffer is not None else ():
+        replay = replay_steps(args.train_buffer, frames)
+        w_replay = windows(replay, args.window)
+        mu_r = fit_predictor(w_replay, replay["noisy"], args.updates, args.seed)
+        with torch.no_grad():
+            k_r = kalman_gain((held["noisy"] - mu_r(w_held)).var(0), sigma**2)
+            m_r = mu_r(w_test)
+        kalman_r = lambda y, w, m=m_r, k=k_r: m + k * (y - m)  # noqa: E731
+        rows.append(scores(f"kalman, replay {frames}", kalman_r, test, w_test, sigma))
+        rows.append(adm_row(f"adm, replay {frames}", replay["noisy"], w_replay))
     info = {
         "task": args.task,
         "policy": str(args.policy) if args.policy else "random",
@@ -253,6 +296,10 @@ def main() -> None:
         "window": args.window,
         "updates": args.updates,
         "adm_lr": args.adm_lr,
+        "adm_hidden": args.adm_hidden,
+        "adm_batch": args.adm_batch,
+        "adm_updates": args.adm_updates or args.updates,
+        "train_buffer": None if args.train_buffer is None else str(args.train_buffer),
         "kalman_gain_mean": float(k.mean()),
         "kalman_gain_from_training_steps": float(k_train.mean()),
         "kalman_gru_gain_mean": float(k_gru.mean()),

@@ -22,9 +22,15 @@ def table(folder: Path) -> str:
         data = "random policy" if run["policy"] == "random" else "sac_encoder's policy"
         data += f", window {run['window']}" if run["window"] != 4 else ""
         lr = run.get("adm_lr", 1e-3)
+        width, batch = run.get("adm_hidden", 256), run.get("adm_batch", 256)
+        updates = run.get("adm_updates", run["updates"])
+        adm = f", lr {lr:g}" if lr != 1e-3 else ""
+        adm += f", width {width}" if width != 256 else ""
+        adm += f", batch {batch}" if batch != 256 else ""
+        adm += f", {updates} updates" if updates != run["updates"] else ""
         for row in run["rows"]:
             name = row["denoiser"]
-            name += f", lr {lr:g}" if name == "adm" and lr != 1e-3 else ""
+            name = name.replace("adm", "adm" + adm, 1) if name.startswith("adm") else name
             lines.append(
                 f"| {run['task']} | {data} | {run['noisy_unexplained']:.3f} | {name} "
                 f"| {row['mse_ratio']:.3f} | {row['sure_ratio']:.3f} "
