@@ -178,7 +178,8 @@ def prefix_mismatches(longer: Path, shorter: Path) -> list[str]:
 
 def test_a_150k_run_begins_as_the_committed_50k_run_with_its_seed(tmp_path):
     """Nothing in a run depends on its budget but where it stops, so each committed run of
-    ``campaign_tier2_150k`` repeats the committed tier-1 run of its name for 50k frames."""
+    ``campaign_tier2_150k`` or ``campaign_tier2_denoiser_150k`` repeats the committed 50k run
+    of its name for 50k frames."""
     for root, rows in ((tmp_path / "short", ["5000,1.0"]), (tmp_path / "long", ["5000,1.5"])):
         for name in ("return_clean", "return_perturbed"):
             path = root / "run_s0" / "scalars" / "eval" / f"{name}.csv"
@@ -196,8 +197,12 @@ def test_a_150k_run_begins_as_the_committed_50k_run_with_its_seed(tmp_path):
     assert prefix_mismatches(tmp_path / "long", tmp_path / "short") == ["run_s0: return_perturbed"]
     longer = RESULTS.parent / "campaign_150k"
     committed = sorted(p.parent.name for p in longer.glob("*/config.yaml"))
-    grid = tables.grid_runs("campaign_tier2_150k", longer)[0]
-    assert set(committed) <= set(grid), "a 150k run outside its experiment's grid"
+    grid = {
+        name
+        for experiment in ("campaign_tier2_150k", "campaign_tier2_denoiser_150k")
+        for name in tables.grid_runs(experiment, longer)[0]
+    }
+    assert set(committed) <= grid, "a 150k run outside its experiments' grids"
     unmatched = [name for name in committed if not (RESULTS / name / "summary.json").is_file()]
     assert not unmatched, f"150k runs without a committed 50k namesake: {unmatched}"
     assert prefix_mismatches(longer, RESULTS) == []
