@@ -193,7 +193,7 @@ def fit_adm(x, guide, std: float, args) -> AsyncDiffusionDenoiser:
     loss_fn = ADMLoss(theta)
     opt = torch.optim.Adam(theta.network.parameters(), lr=args.adm_lr)
     batch = args.adm_batch
-    for _ in range(args.adm_updates or args.updates):
+    for _ in range(args.adm_updates):
         i = torch.randint(0, x.shape[0], (batch,))
         td = TensorDict({keys.OBSERVATION: x[i], "window": guide[i]}, batch_size=[batch])
         loss = loss_fn(td).get("loss_adm")
@@ -234,6 +234,7 @@ def main() -> None:
     parser.add_argument("--train-frames", nargs="+", default=["0:50000"], help="ranges a:b")
     parser.add_argument("--out", type=Path, default=None, help="write the rows as JSON")
     args = parser.parse_args()
+    args.adm_updates = args.adm_updates or args.updates
     torch.set_num_threads(1)
     data = collect(args.task, args.steps, args.policy, purpose_seed(args.seed, "eval", 999))
     sigma = data["sigma"]
@@ -245,15 +246,19 @@ def main() -> None:
     gain = (1 - sigma**2 / var).clamp(0, 1)
     rows.append(scores("shrinkage", lambda y, w: mean + gain * (y - mean), test, w_test, sigma))
 
-    mu = fit_predictor(w_train, train["noisy"], args.updates, args.seed)
-    with torch.no_grad():
-        resid = (held["noisy"] - mu(w_held)).var(0)
-        resid_train = (train["noisy"] - mu(w_train)).var(0)
-    k = kalman_gain(resid, sigma**2)
-    with torch.no_grad():
-        mu_test = mu(w_test)
-    rows.append(scores("kalman", lambda y, w: mu_test + k * (y - mu_test), test, w_test, sigma))
-    k_train = kalman_gain(resid_train, sigma**2)  # the gain its own training steps give
+    def kalman_row(name, x, guide):
+        """The Kalman step's row: its predictor fit on ``x`` from ``guide``, its gain from the
+        held-out steps; also the predictor and the gain."""
+        mu = fit_predictor(guide, x, args.updates, args.seed)
+        with torch.no_grad():
+            k = kalman_gain((held["noisy"] - mu(w_held)).var(0), sigma**2)
+            mu_test = mu(w_test)
+        return scores(name, lambda y, w: mu_test + k * (y - mu_test), test, w_test, sigma), mu, k
+
+    row, mu, k = kalman_row("kalman", train["noisy"], w_train)
+    rows.append(row)
+    with torch.no_grad():  # the gain its own training steps give
+        k_train = kalman_gain((train["noisy"] - mu(w_train)).var(0), sigma**2)
 
     u_train, u_held, u_test = (windows(d, 1) for d in (train, held, test))
     gru = fit_recurrent_predictor(u_train, train["noisy"], args.updates, args.seed)
@@ -280,12 +285,7 @@ def main() -> None:
     for frames in args.train_frames if args.train_buffer is not None else ():
         replay = replay_steps(args.train_buffer, frames)
         w_replay = windows(replay, args.window)
-        mu_r = fit_predictor(w_replay, replay["noisy"], args.updates, args.seed)
-        with torch.no_grad():
-            k_r = kalman_gain((held["noisy"] - mu_r(w_held)).var(0), sigma**2)
-            m_r = mu_r(w_test)
-        kalman_r = lambda y, w, m=m_r, k=k_r: m + k * (y - m)  # noqa: E731
-        rows.append(scores(f"kalman, replay {frames}", kalman_r, test, w_test, sigma))
+        rows.append(kalman_row(f"kalman, replay {frames}", replay["noisy"], w_replay)[0])
         rows.append(adm_row(f"adm, replay {frames}", replay["noisy"], w_replay))
     info = {
         "task": args.task,
@@ -298,7 +298,7 @@ def main() -> None:
         "adm_lr": args.adm_lr,
         "adm_hidden": args.adm_hidden,
         "adm_batch": args.adm_batch,
-        "adm_updates": args.adm_updates or args.updates,
+        "adm_updates": args.adm_updates,
         "train_buffer": None if args.train_buffer is None else str(args.train_buffer),
         "kalman_gain_mean": float(k.mean()),
         "kalman_gain_from_training_steps": float(k_train.mean()),
