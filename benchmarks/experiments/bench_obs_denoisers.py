@@ -163,10 +163,11 @@ def replay_steps(run: Path, frames: str) -> dict[str, torch.Tensor]:
     """Frames ``a:b`` of the replay buffer in ``run``'s newest checkpoint: noisy observations,
     actions and episode ids (the buffer holds no clean copy)."""
     folder = max(run.glob("checkpoint.pt.buffer-*"), key=lambda f: int(f.name.split("-")[1]))
-    storage = TensorDict.load_memmap(folder / "storage")
+    storage = TensorDict.load_memmap(folder / "storage")  # the buffer's capacity, not its fill
+    written = json.loads((folder / "storage" / "storage_metadata.json").read_text())["len"]
     a, b = (int(v) for v in frames.split(":"))
-    if not 0 <= a < b <= len(storage):
-        raise ValueError(f"--train-frames: expected a:b within 0:{len(storage)}, got {frames!r}")
+    if not 0 <= a < b <= written:
+        raise ValueError(f"--train-frames: expected a:b within 0:{written}, got {frames!r}")
     obs = storage[keys.OBSERVATION][a:b]
     return {
         "noisy": obs.reshape(b - a, -1).float(),
