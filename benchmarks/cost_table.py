@@ -7,7 +7,9 @@
 Sections (all from this run, on this machine; ratios are to ``sac``, the recipe's SAC built by
 ``kit.recipe_trainer``, measured here):
 
-* modules of the ``cadiff`` agent (theta, phi, zeta, SAC actor, Q nets): parameters, calls
+* modules of cadiff on the latent (``cadiff_latent``, else ``cadiff``: theta, phi, zeta, SAC
+  actor, Q nets; the default cadiff's theta, the Kalman step, has no score network to time
+  alone and is counted in its update): parameters, calls
   and GFLOPs per update (forward + backward, at ``--batch`` and at the paper's 64), and the
   forward+backward ms of one call at ``--batch``;
 * full update per variant (sample, losses, backward, clipping, Adam, target update): median
@@ -267,7 +269,7 @@ def main() -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument(
         "--variants",
-        default="sac,dbc,dmbp,sac_encoder,cadiff,theta_obs_kalman_gated,paper,sac@td3,cadiff@td3,sac@crossq,cadiff@crossq",
+        default="sac,dbc,dmbp,sac_encoder,cadiff,cadiff_latent,paper,sac@td3,cadiff@td3,sac@crossq,cadiff@crossq",
         help="recipe variants or +method= names (paper: the paper's CaDiff); variant@algo "
         "runs it on TorchRL's TD3Loss or CrossQLoss",
     )
@@ -310,9 +312,10 @@ def main() -> None:
             updates[v]["peak_mb"] = peak_memory_mb(t, args.device)
             updates[v]["replay_bytes"] = replay_bytes(t)
         modules: dict[str, dict] = {}
-        if "cadiff" in trainers:
-            cad = trainers["cadiff"]
-            per = flops["cadiff"][1]
+        diffusion = next((v for v in ("cadiff_latent", "cadiff") if v in trainers), None)
+        if diffusion is not None:
+            cad = trainers[diffusion]
+            per = flops[diffusion][1]
             _, per_paper = update_flops(cad, PAPER_BATCH)
             calls = call_counts(cad)
             for name, params in parameter_counts(cad).items():

@@ -6,9 +6,10 @@ compare two versions of the code (a refactor must leave them identical).
     diff before.txt after.txt
 
 Each case is ``preset=pendulum`` (Pendulum-P, noise 0.1) for ``--frames`` frames with two
-evaluations, one torch thread, seed 0: every variant on SAC, and ``sac`` / ``cadiff`` on TD3
-and CrossQ. A line per case: the digest of every ``scalars/**.csv`` (train and eval) and
-the final clean return.
+evaluations, one torch thread, seed 0: every variant on SAC, ``sac`` / ``cadiff`` on TD3
+and CrossQ, the window encoder, cadiff on the latent and ``method=paper``. A line per case:
+the digest of every ``scalars/**.csv`` (train and eval) and the final clean return
+(``--resolved``: of what the case builds, without training).
 """
 
 from __future__ import annotations
@@ -21,13 +22,17 @@ import sys
 import tempfile
 from pathlib import Path
 
-#: Cases beyond the variants' defaults: the window encoder (``network.encoder=window``).
+#: Cases beyond the variants' defaults: the window encoder (``network.encoder=window``) and
+#: cadiff with theta on the latent (``method=cadiff_latent``, the default cadiff before it
+#: was the Kalman step on the observation, which the window encoder cannot have).
 WINDOW = "network.encoder=window"
+LATENT = "adm.state_space=latent"
 
 
 def cases() -> list[str]:
     """Every variant on SAC, then ``sac`` and ``cadiff`` on TD3 and CrossQ, then the
-    encoder variants with the window encoder."""
+    encoder variants with the window encoder, then cadiff on the latent and the paper's
+    method."""
     from typing import get_args
 
     from recipes.config import Variant
@@ -36,22 +41,39 @@ def cases() -> list[str]:
     return (
         [f"{v}@sac" for v in variants]
         + [f"{v}@{a}" for a in ("td3", "crossq") for v in ("sac", "cadiff")]
-        + [f"{v}@sac/{WINDOW}" for v in ("cadiff", "sac_encoder")]
+        + [f"cadiff@sac/{LATENT}/{WINDOW}", f"sac_encoder@sac/{WINDOW}"]
+        + [f"cadiff@{a}/{LATENT}" for a in ("sac", "td3", "crossq")]
+        + ["paper@sac"]
     )
 
 
 def parse_case(case: str) -> tuple[str, str, list[str]]:
-    """``variant[@algo][/override,...]`` -> ``(variant, algo, overrides)``."""
+    """``name[@algo][/override,...]`` -> ``(name, algo, overrides)``: ``name`` a variant or a
+    ``method=`` of the recipe (``paper``, a denoiser's candidate)."""
     head, *overrides = case.split("/")
     variant, _, algo = head.partition("@")
     return variant, algo or "sac", overrides
 
 
 def fingerprint(
-    variant: str, algo: str, frames: int, overrides: list[str], exclude: list[str] = ()
+    name: str,
+    algo: str,
+    frames: int,
+    overrides: list[str],
+    exclude: list[str] = (),
+    resolved: bool = False,
 ) -> tuple[str, str]:
-    from recipes.config import CollectorConfig
+    """The case's digest and final clean return; ``resolved``: without training, the digest
+    of what the run would build (its resolved settings, the variant's name left out, and
+    its agent spec) and its folder name."""
+    from typing import get_args
+
+    from recipes.config import CollectorConfig, Variant
     from recipes.sac_cadiff import main, make_config
+
+    # a variant by its field (as every version has fingerprinted it), else a method
+    method = None if name in get_args(Variant) else name
+    variant = [] if method else [f"variant={name}"]
 
     # segments of half the run, as before the reseed period was its own setting (the
     # checkpoint period then set them), so that every version fingerprints the same run
@@ -62,7 +84,7 @@ def fingerprint(
         cfg = make_config(
             "pendulum",
             [
-                f"variant={variant}",
+                *variant,
                 f"algo={algo}",
                 f"collector.total_frames={frames}",
                 "collector.init_random_frames=400",
@@ -75,7 +97,18 @@ def fingerprint(
                 "code_commit=fingerprint",
                 *overrides,
             ],
+            method=method,
         )
+        if resolved:
+            from recipes.rundir import default_exp_name
+            from recipes.settings import resolve_run
+
+            cfg.logger.exp_name = None
+            run = resolve_run(cfg)
+            built = {k: v for k, v in run.settings.items() if k != "variant"}
+            text = repr(sorted(built.items())) + repr(run.spec)
+            name = default_exp_name(cfg).removeprefix(str(cfg.variant))
+            return hashlib.sha256(text.encode()).hexdigest()[:16], name
         summary = main(cfg)
         digest = hashlib.sha256()
         for path in sorted((Path(log_dir) / "run" / "scalars").rglob("*.csv")):
@@ -96,6 +129,12 @@ def main() -> None:
         help="comma-separated parts of scalar file names left out of the digest (a diagnostic "
         "added since: every other file must stay byte for byte)",
     )
+    parser.add_argument(
+        "--resolved",
+        action="store_true",
+        help="no training: a digest of each case's resolved settings and agent spec, and its "
+        "run folder's name after the variant (a change of the config alone must leave them)",
+    )
     args = parser.parse_args()
     code = args.code.resolve()
     import recipes
@@ -105,12 +144,13 @@ def main() -> None:
         argv = [sys.executable, __file__, "--code", str(code), "--frames", str(args.frames)]
         argv += ["--cases", args.cases] if args.cases else []
         argv += ["--exclude", args.exclude] if args.exclude else []
+        argv += ["--resolved"] if args.resolved else []
         env = {**os.environ, "PYTHONPATH": str(code)}
         raise SystemExit(subprocess.run(argv, env=env, cwd=code).returncode)
     for case in args.cases.split(",") if args.cases else cases():
         variant, algo, overrides = parse_case(case)
         exclude = [part for part in args.exclude.split(",") if part]
-        digest, final = fingerprint(variant, algo, args.frames, overrides, exclude)
+        digest, final = fingerprint(variant, algo, args.frames, overrides, exclude, args.resolved)
         print(f"{case if '@' in case else variant + '@sac'} {digest} {final}", flush=True)
 
 

@@ -16,7 +16,7 @@ from cadiff_torchrl._utils import check_int, check_number
 from recipes.config import choices
 from recipes.errors import ConfigError
 from recipes.errors import require as _require
-from recipes.variants import checked_parts
+from recipes.variants import checked_parts, theta_options
 
 #: Integer fields that must be >= the given minimum.
 _MIN_INT = {
@@ -79,13 +79,16 @@ def _in_range(check, name: str, value, *, unless: str | None = None, **bounds) -
 
 def validate(cfg: Any) -> AgentSpec:
     """Fails before training starts, naming the offending field; first fills
-    ``env.pomdp=auto`` with the task's own mask (``default_mask``), so that the run's folder
-    and its saved config name the mask it ran with. Returns the variant's parts, checked
+    ``env.pomdp=auto`` with the task's own mask (``default_mask``) and theta's null options
+    with the variant's (``recipes/variants.py::theta_options``), so that the run's folder
+    and its saved config name what it ran with. Returns the variant's parts, checked
     against the fields they read (``recipes/variants.py::checked_parts``)."""
     from cadiff_torchrl import POMDP_PRESETS, default_mask, resolve_task
 
     if cfg.env.pomdp == "auto":
         cfg.env.pomdp = default_mask(cfg.env.name)
+    for name, value in theta_options(cfg).items():
+        cfg.adm[name] = value
     get = lambda name: OmegaConf.select(cfg, name)  # noqa: E731
     for name, allowed in choices().items():
         _require(get(name) in allowed, name, f"expected one of {allowed}, got {get(name)!r}")

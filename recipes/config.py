@@ -22,6 +22,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
 from recipes.presets import CONTROLS, METHOD_GROUPS, PRESETS, methods, paper_method
+from recipes.variants import THETA_OPTIONS_BEFORE
 
 #: The variants of recipes/variants.py (a test checks they are VARIANTS' keys).
 Variant = Literal[
@@ -103,29 +104,33 @@ class ADMConfig:
     # denoising on the acting/update path: posterior mean (one call), DDIM or DDPM from delta
     sampler: Literal["tweedie", "ddim", "ddpm"] = "tweedie"
     sampling_steps: int = 2  # DDIM / DDPM steps on the acting/update path
+    # theta's four options below: null takes the variant's (recipes/variants.py::
+    # theta_options, filled in by validation): the default cadiff's theta is the learned
+    # Kalman step on the observation before zeta, guided by the window, gated by SURE; every
+    # other variant's (and cadiff's on the latent) latent / carried / diffusion / false.
     # what the RL loss reads (docs/method.md §6): theta's s_hat or the encoder's s_tilde, phi's
-    # r_hat or the observed reward. Off by default: on the path they made their inputs worse
+    # r_hat or the observed reward. Off on the latent: there they made their inputs worse
     # (docs/method.md §6); they still train and serve the bisimulation. theta on the
     # observation (DMBP's, or before zeta) is always on the path (it is that denoising).
     # Saved configs call it adm.latent_on_path until its rename (load_run_config maps it).
     # "auto" (theta on the observation before zeta only): on while the last evaluation's SURE
     # ratio of theta is below 1, off until the first evaluation (recipes/diagnostics.py)
-    state_on_path: bool | Literal["auto"] = False
+    state_on_path: bool | Literal["auto"] | None = None
     # what theta denoises beside an encoder: zeta's latent, or the observation before a
     # recurrent zeta (zeta reads theta's output; no paper-form bisimulation, which samples
-    # latents: variant=no_bisim). DMBP's theta is on the observation whatever this says.
-    state_space: Literal["latent", "observation"] = "latent"
+    # latents: cadiff then has none). DMBP's theta is on the observation whatever this says.
+    state_space: Literal["latent", "observation"] | None = None
     # theta's guidance on the observation: its carried previous output and action, the
     # adm.window noisy steps before t with their actions (o_t excluded), or (theta before a
     # recurrent zeta) zeta's latent of step t - 1 and the action, as acting computed them
-    guidance: Literal["carried", "window", "latent"] = "carried"
+    guidance: Literal["carried", "window", "latent"] | None = None
     window: int = 4
     # with guidance=latent and the Kalman step: its predictor's loss trains zeta through the
     # latent (a self-predictive loss for the encoder: the gradient table's loss_adm_state row)
     state_trains_zeta: bool = False
     # theta on the observation as a diffusion model, or as the learned Kalman step (a
     # predictor from the same guidance and a per-dimension gain: the control it must beat)
-    state_denoiser: Literal["diffusion", "kalman"] = "diffusion"
+    state_denoiser: Literal["diffusion", "kalman"] | None = None
     # "auto": phi on the path while its running SURE ratio is below 1 (recipes/diagnostics.py)
     reward_on_path: bool | Literal["auto"] = False
     network: Literal["mlp", "unet"] = "mlp"  # the score network
@@ -291,6 +296,9 @@ def load_run_config(path: str | Path):
         group, old = former.split(".")
         if old in saved.get(group, {}):
             OmegaConf.update(saved, name, saved[group].pop(old), merge=True)
+    for name, before in THETA_OPTIONS_BEFORE.items():  # written before theta's options
+        if OmegaConf.select(saved, f"adm.{name}", default=None) is None:
+            OmegaConf.update(saved, f"adm.{name}", before, merge=True)
     if OmegaConf.select(saved, "collector.reseed_every_frames", default=None) is None:
         # written before the option: its segments were its checkpoint period (0: one segment)
         OmegaConf.update(

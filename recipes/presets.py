@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from recipes.variants import VARIANTS
+from recipes.variants import THETA_OPTIONS_BEFORE, VARIANTS
 
 #: Presets: overrides on top of Config (``preset=<name>``).
 PRESETS: dict[str, dict[str, Any]] = {
@@ -15,6 +15,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper": {
         "zeta_grad": "bisim",  # Alg. 1: zeta trained by L_BS + L_BR only
         "adm": {
+            # theta on zeta's latent, as the paper has it (the default cadiff's is on the
+            # observation: recipes/variants.py::CADIFF_THETA); on the path (below)
+            **THETA_OPTIONS_BEFORE,
             "network": "unet",
             "num_steps": 500,
             "delta": 2,  # "noise intensity of observation and reward: 2", no estimate
@@ -144,14 +147,21 @@ DENOISERS: dict[str, dict[str, Any]] = {
 }
 
 
+#: Our CaDiff before the denoisers' tier (tier 1's ``cadiff``, docs/method.md §6): theta on
+#: zeta's latent, off the path, with the paper-form bisimulation.
+CADIFF_LATENT: dict[str, Any] = {"variant": "cadiff", "adm": dict(THETA_OPTIONS_BEFORE)}
+
+
 def methods() -> dict[str, dict[str, Any]]:
     """``method=<name>``, one axis of a sweep (recipes/conf/experiment/): every variant with
-    our defaults, ``paper`` (the paper's CaDiff method on the run's budget) and the recurrent
-    control's options (:data:`CONTROLS`; ``td3_gru``: pomdp-baselines' recurrent TD3) and
-    the observation denoisers' candidates (:data:`DENOISERS`)."""
+    our defaults, ``cadiff_latent`` (:data:`CADIFF_LATENT`), ``paper`` (the paper's CaDiff
+    method on the run's budget) and the recurrent control's options (:data:`CONTROLS`;
+    ``td3_gru``: pomdp-baselines' recurrent TD3) and the observation denoisers' candidates
+    (:data:`DENOISERS`)."""
     named = {name: {"variant": name} for name in VARIANTS}  # the Variant literal's
     return {
         **named,
+        "cadiff_latent": CADIFF_LATENT,
         "paper": {"variant": "cadiff", **paper_method()},
         **CONTROLS,
         **DENOISERS,

@@ -26,6 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 from cadiff_torchrl import default_mask
 from recipes.checkpoint import CheckpointMismatch
 from recipes.config import BufferConfig
+from recipes.variants import theta_options
 
 #: Fields a continued run may change: they steer how far and how visibly a run goes, not
 #: what it computes (``collector.total_frames`` lengthens a finished run).
@@ -39,14 +40,16 @@ SUMMARY = "summary.json"
 _DEFAULT_BLOCKS = (BufferConfig.burn_in, BufferConfig.block_targets)
 
 
-def _theta_tag(adm) -> str:
+def _theta_tag(cfg) -> str:
     """theta on the observation before zeta (``_tobs``), the Kalman step in its place
     (``_kalman``), its SURE gate (``_gated``), its window guidance (``_w<k>``) or zeta's
-    latent as its guidance (``_zl``; ``_zlz`` when its loss trains zeta)."""
-    tag = "_tobs" if adm.get("state_space", "latent") == "observation" else ""
-    tag += "_kalman" if adm.get("state_denoiser", "diffusion") == "kalman" else ""
-    tag += "_gated" if adm.get("state_on_path", False) == "auto" else ""
-    guidance = adm.get("guidance", "carried")
+    latent as its guidance (``_zl``; ``_zlz`` when its loss trains zeta); theta's null
+    options are the variant's (:func:`~recipes.variants.theta_options`)."""
+    options, adm = theta_options(cfg), cfg.adm
+    tag = "_tobs" if options["state_space"] == "observation" else ""
+    tag += "_kalman" if options["state_denoiser"] == "kalman" else ""
+    tag += "_gated" if options["state_on_path"] == "auto" else ""
+    guidance = options["guidance"]
     if guidance == "latent":
         return tag + ("_zlz" if adm.get("state_trains_zeta", False) else "_zl")
     return tag + (f"_w{adm.window}" if guidance == "window" else "")
@@ -56,9 +59,9 @@ def default_exp_name(cfg) -> str:
     """The run folder: ``<variant>[_<algo>][_<form>][_z<zeta_grad>][_sep][_blocks<B>+<T>]``
     ``[_tobs][_kalman][_gated][_w<k>|_zl|_zlz]``, then
     ``_<env>_<pomdp>_n<noise>_r<reward noise>_d<delta>_s<seed>`` (the bracketed tags only
-    where not the defaults: separate actor and critic encoders, the replayed blocks' burn-in
+    where not tier 1's: separate actor and critic encoders, the replayed blocks' burn-in
     and trained rows, theta on the observation, the Kalman step in its place, its gate, its
-    window or latent guidance).
+    window or latent guidance; the default cadiff's theta has the four theta tags).
 
     Noise, delta, a non-default algo, bisimulation form, ``zeta_grad`` and the recurrent
     control's options are in the name so that sweeps over them don't collide.
@@ -73,7 +76,7 @@ def default_exp_name(cfg) -> str:
             f"_z{cfg.zeta_grad}" if cfg.zeta_grad != "both" else "",
             "_sep" if cfg.network.separate_encoders else "",
             f"_blocks{blocks[0]}+{blocks[1]}" if blocks != _DEFAULT_BLOCKS else "",
-            _theta_tag(cfg.adm),
+            _theta_tag(cfg),
         ]
     )
     return (

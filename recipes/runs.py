@@ -45,8 +45,10 @@ def read_runs(root: Path, until: int | None = None) -> list[dict]:
 
 def _is_paper_method(cfg) -> bool:
     """Whether ``cfg`` runs the method of ``preset=paper`` (``method=paper``: its adm, bisim,
-    optim and zeta_grad fields; the budget and the task may differ)."""
+    optim and zeta_grad fields; the budget and the task may differ; theta's options a run
+    saved before they existed ran as :data:`~recipes.variants.THETA_OPTIONS_BEFORE`)."""
     from recipes.config import paper_method, select
+    from recipes.variants import THETA_OPTIONS_BEFORE
 
     flat = OmegaConf.to_container(OmegaConf.create(paper_method()))
     assert isinstance(flat, dict)
@@ -54,7 +56,8 @@ def _is_paper_method(cfg) -> bool:
         fields = values if isinstance(values, dict) else {None: values}
         for name, value in fields.items():
             path = group if name is None else f"{group}.{name}"
-            if select(cfg, path, default="<absent>") != value:
+            absent = THETA_OPTIONS_BEFORE.get(name, "<absent>") if group == "adm" else "<absent>"
+            if select(cfg, path, default=absent) != value:
                 return False
     return True
 
@@ -71,7 +74,7 @@ def variant_label(cfg) -> str:
         return f"{cfg.variant}[paper]"
     extra = []
     on_path = select(cfg, "adm.state_on_path", default=True)  # absent: it was on the path
-    if on_path and cfg.variant in ("cadiff", "no_reward_denoise"):
+    if on_path is True and cfg.variant in ("cadiff", "no_reward_denoise"):
         extra.append("on-path")
     if OmegaConf.select(cfg, "adm.state_space", default="latent") == "observation" and (
         cfg.variant in ("cadiff", "no_bisim", "no_reward_denoise")

@@ -18,7 +18,7 @@ from typing import Any
 from cadiff_torchrl import AgentSpec, DenoiserSpec, gradient_table
 from recipes.algos import algo_settings
 from recipes.checks import validate
-from recipes.variants import parts_of
+from recipes.variants import parts_of, theta_options
 
 #: theta's delta on the latent with ``adm.delta=auto``: re-estimated from the latent noise.
 ESTIMATED = "estimated from the latent noise"
@@ -139,7 +139,7 @@ def _table(cfg, parts: AgentSpec, algo: dict[str, Any]) -> dict[str, Any]:
             {
                 "theta.input": "latent" if latent else "raw",
                 "theta.denoises": theta.denoises,  # False: the no_obs_denoise ablation
-                "theta.objective": _theta_objective(adm, parts),
+                "theta.objective": _theta_objective(parts),
                 "theta.network": adm.network,
                 "theta.delta": delta,
                 "theta.known_obs_noise": obs_std,
@@ -147,14 +147,16 @@ def _table(cfg, parts: AgentSpec, algo: dict[str, Any]) -> dict[str, Any]:
                 "theta.whiten": latent and theta.denoises and bool(adm.whiten),
                 "theta.sampler": adm.sampler,
                 "theta.sampling_steps": int(adm.sampling_steps),
-                "theta.on_path": _theta_on_path(adm.state_on_path, theta.denoises, latent),
+                "theta.on_path": _theta_on_path(
+                    theta_options(cfg)["state_on_path"], theta.denoises, latent
+                ),
             }
         )
         if parts.encoder is not None and not latent:
             out["theta.before_encoder"] = True
-        if adm.get("guidance", "carried") == "window":
+        if theta.guidance == "window":
             out["theta.guidance"], out["theta.window"] = "window", int(adm.window)
-        if adm.get("guidance", "carried") == "latent":
+        if theta.guidance == "latent":
             out["theta.guidance"] = "latent"
     if parts.phi is not None:
         out.update(
@@ -201,9 +203,9 @@ def _theta_on_path(option, denoises: bool, latent: bool) -> bool | str:
     return denoises and (bool(option) or not latent)
 
 
-def _theta_objective(adm, parts: AgentSpec) -> str:
+def _theta_objective(parts: AgentSpec) -> str:
     """``"kalman"`` (the learned Kalman step), ``"adm"`` or ``"plain"`` (DMBP's diffusion)."""
-    if adm.get("state_denoiser", "diffusion") == "kalman":
+    if parts.theta is not None and parts.theta.kind == "kalman":
         return "kalman"
     return "adm" if parts.theta is not None and parts.theta.asynchronous else "plain"
 

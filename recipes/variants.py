@@ -43,17 +43,48 @@ VARIANTS: dict[str, AgentSpec] = {
 }
 
 
+#: theta's options (``adm.<name>``) as every variant had them before they were the variant's:
+#: every variant's but cadiff's today, cadiff's with theta on the latent, and what a config
+#: saved without them ran with (``recipes/config.py::load_run_config``).
+THETA_OPTIONS_BEFORE: dict[str, Any] = {
+    "state_space": "latent",
+    "guidance": "carried",
+    "state_denoiser": "diffusion",
+    "state_on_path": False,
+}
+
+#: The default cadiff's theta (docs/method.md §6): the learned Kalman step on the observation
+#: before the recurrent zeta, guided by the window before t, on the path while the last
+#: evaluation's SURE says it helps (the denoisers' tier ran it as method=theta_obs_kalman_gated).
+CADIFF_THETA: dict[str, Any] = {
+    "state_space": "observation",
+    "guidance": "window",
+    "state_denoiser": "kalman",
+    "state_on_path": "auto",
+}
+
+
+def theta_options(cfg) -> dict[str, Any]:
+    """``cfg``'s theta options (:data:`THETA_OPTIONS_BEFORE`'s keys), a null one the
+    variant's: ``cadiff`` puts theta on the observation, with :data:`CADIFF_THETA`'s options
+    there; every other variant, and cadiff on the latent, has :data:`THETA_OPTIONS_BEFORE`."""
+    given = {k: cfg.adm.get(k) for k in THETA_OPTIONS_BEFORE if cfg.adm.get(k) is not None}
+    space = given.get("state_space", "observation" if cfg.variant == "cadiff" else "latent")
+    cadiff_obs = cfg.variant == "cadiff" and space == "observation"
+    return {**(CADIFF_THETA if cadiff_obs else THETA_OPTIONS_BEFORE), **given, "state_space": space}
+
+
 def parts_of(cfg) -> AgentSpec:
     """The parts the run of ``cfg`` builds (:func:`variant_parts` of its fields)."""
-    adm = cfg.adm
+    adm, options = cfg.adm, theta_options(cfg)
     return variant_parts(
         cfg.variant,
         cfg.bisim.form,
         cfg.network.encoder,
-        state_space=adm.get("state_space", "latent"),
-        guidance=adm.get("guidance", "carried"),
+        state_space=options["state_space"],
+        guidance=options["guidance"],
         window=int(adm.get("window", 4)),
-        kind="kalman" if adm.get("state_denoiser", "diffusion") == "kalman" else "diffusion",
+        kind="kalman" if options["state_denoiser"] == "kalman" else "diffusion",
         trains_zeta=bool(adm.get("state_trains_zeta", False)),
     )
 
@@ -74,6 +105,8 @@ def variant_parts(
     (``adm.state_space``: ``"latent"``, or ``"observation"``, before zeta), guidance and kind,
     and whether theta's loss trains zeta (``adm.state_trains_zeta``).
 
+    ``cadiff`` with theta on the observation has no bisimulation in the paper form (it
+    samples theta's latents; the pairwise form is refused there, naming ``adm.state_space``).
     In the paper form the target is guided by ``s_hat_t`` and the prediction by
     ``zeta(o_t)``: with theta the identity (``no_obs_denoise``) the two are equal and both
     terms vanish identically, so that variant then needs neither theta nor a bisimulation
@@ -84,13 +117,15 @@ def variant_parts(
     """
     spec = VARIANTS[variant]
     theta, space, bisim = spec.theta, spec.theta_space, spec.bisim
+    if space == "latent" and state_space == "observation":
+        space = "observation"
     if bisim == "paper":  # CaDiff's bisimulation: the configured form
         denoises = theta is not None and theta.denoises
         bisim = form if (form == "pairwise" or denoises) else None
+        if variant == "cadiff" and space == "observation" and form == "paper":
+            bisim = None  # the paper form samples latents: none beside theta on the observation
     if theta is not None and not theta.denoises and bisim != "pairwise":
         theta, space = None, None
-    if space == "latent" and state_space == "observation":
-        space = "observation"
     if theta is not None:
         theta = replace(theta, guidance=guidance, window=window, kind=kind)
     fields: dict[str, Any] = dict(theta_space=space, theta=theta, bisim=bisim)
@@ -106,7 +141,9 @@ def variant_parts(
                  "theta.window": "adm.window",
                  "theta_trains_zeta": "adm.state_trains_zeta"}  # fmt: skip
         name = next((v for k, v in field.items() if str(err).startswith(k)), "variant")
-        raise ConfigError(f"{name}: {err} (variant={variant!r})") from None
+        latent = "; adm.state_space=latent (method=cadiff_latent) puts theta on zeta's latent"
+        hint = latent if variant == "cadiff" and name == "adm.state_space" else ""
+        raise ConfigError(f"{name}: {err} (variant={variant!r}{hint})") from None
 
 
 def checked_parts(cfg) -> AgentSpec:
@@ -144,21 +181,21 @@ def checked_parts(cfg) -> AgentSpec:
         f"'bisim' trains zeta by the bisimulation loss alone, which variant={cfg.variant!r} "
         "does not have (the encoder would never learn)",
     )
-    on_obs = parts.theta_space == "observation"
+    on_obs, options = parts.theta_space == "observation", theta_options(cfg)
     require(
-        cfg.adm.guidance == "carried" or on_obs,
+        options["guidance"] == "carried" or on_obs,
         "adm.guidance",
-        f"{cfg.adm.guidance!r} guides theta on the observation (variant=dmbp or "
+        f"{options['guidance']!r} guides theta on the observation (variant=dmbp or "
         f"adm.state_space=observation), got theta on {parts.theta_space!r}",
     )
     require(
-        cfg.adm.state_denoiser == "diffusion" or on_obs,
+        options["state_denoiser"] == "diffusion" or on_obs,
         "adm.state_denoiser",
         f"'kalman' denoises the observation (variant=dmbp or adm.state_space=observation), "
         f"got theta on {parts.theta_space!r}",
     )
     require(
-        cfg.adm.state_on_path != "auto" or parts.theta_first,
+        options["state_on_path"] != "auto" or parts.theta_first,
         "adm.state_on_path",
         "'auto' gates theta on the observation before zeta by the evaluations' SURE "
         "(adm.state_space=observation; theta on the latent has no SURE), got theta on "
@@ -172,5 +209,5 @@ def checked_parts(cfg) -> AgentSpec:
     return parts
 
 
-__all__ = ["GRADIENT_TABLE", "VARIANTS", "checked_parts", "gradient_table", "parts_of",
-           "variant_parts"]  # fmt: skip
+__all__ = ["CADIFF_THETA", "GRADIENT_TABLE", "THETA_OPTIONS_BEFORE", "VARIANTS", "checked_parts",
+           "gradient_table", "parts_of", "theta_options", "variant_parts"]  # fmt: skip

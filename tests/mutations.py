@@ -355,11 +355,38 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         'out[f"loss_bisim_{name}"] = 0.5 * weight * w2.mean()',
         ["tests/test_bisimulation_loss.py"],
     ),
-    "theta on the RL path by default": (
+    "theta on the latent on the RL path by default": (
+        "recipes/variants.py",
+        '    "state_on_path": False,\n}',
+        '    "state_on_path": True,\n}',
+        ["tests/test_settings.py::test_denoisers_on_the_latent_train_but_stay_off_the_rl_path"],
+    ),
+    "the default cadiff's theta back on the latent": (
+        "recipes/variants.py",
+        'space = given.get("state_space", "observation" if cfg.variant == "cadiff" else "latent")',
+        'space = given.get("state_space", "latent")',
+        ["tests/test_settings.py::test_the_default_cadiff_is_the_gated_kalman_step_before_zeta"],
+    ),
+    "the default cadiff keeps the paper bisimulation beside theta on the observation": (
+        "recipes/variants.py",
+        "            bisim = None  # the paper form samples latents",
+        "            pass  # the paper form samples latents",
+        ["tests/test_settings.py::test_the_default_cadiff_is_the_gated_kalman_step_before_zeta"],
+    ),
+    "a config saved before theta's options loads as today's default": (
         "recipes/config.py",
-        '    state_on_path: bool | Literal["auto"] = False\n',
-        '    state_on_path: bool | Literal["auto"] = True\n',
-        ["tests/test_settings.py::test_default_denoisers_train_but_stay_off_the_rl_path"],
+        '            OmegaConf.update(saved, f"adm.{name}", before, merge=True)',
+        "            pass",
+        ["tests/test_settings.py::test_a_config_saved_before_theta_s_options_loads_as_it_ran"],
+    ),
+    "a paper run saved before theta's options is not the paper's method": (
+        "recipes/runs.py",
+        'absent = THETA_OPTIONS_BEFORE.get(name, "<absent>") if group == "adm" else "<absent>"',
+        'absent = "<absent>"',
+        [
+            "tests/test_campaign_results.py::"
+            "test_the_results_section_is_the_tables_output_once_tier_1_is_complete"
+        ],
     ),
     "critic reads phi's reward off the path": (
         "cadiff_torchrl/frontend.py",

@@ -46,7 +46,10 @@ TINY = [
 
 
 def tiny(tmp_path: Path, variant: str, *extra: str, preset: str = "pendulum"):
-    overrides = [f"variant={variant}", *TINY, f"logger.log_dir={tmp_path}", *extra]
+    """A tiny run of ``variant``; ``cadiff_latent``: cadiff with theta on zeta's latent (the
+    recipe's ``method=cadiff_latent``)."""
+    named = ["variant=cadiff", "adm.state_space=latent"] if variant == "cadiff_latent" else []
+    overrides = [*(named or [f"variant={variant}"]), *TINY, f"logger.log_dir={tmp_path}", *extra]
     return make_config(preset, overrides)
 
 
@@ -81,16 +84,20 @@ def _fit_denoisers(agent, batch, steps: int = 30) -> None:
     path through it, and generates samples far outside the batch's reward range, where the
     bisimulation's reward clip cuts the gradient; a briefly trained one does neither."""
     front = agent.frontend
-    losses = [m for m in (front.adm_state_loss, front.adm_reward_loss) if m is not None]
+    # theta before zeta (the default cadiff's Kalman step) has no score network: phi only
+    theta_loss = None if front.theta_first else front.adm_state_loss
+    losses = [m for m in (theta_loss, front.adm_reward_loss) if m is not None]
     if not losses:
         return
     with torch.no_grad():
         # one forward first: the order of random draws the tests' seed-0 batches were made
         # under (without it, term-B-only phi samples of one test all fall outside the clip)
         front(batch)
-        batch, td_t, s_tilde_next = front.causal_states(batch)  # the trained transitions
-    # the front-end's guidance: theta's s_hat_t (on the RL path or not), else the RL state
-    state = keys.STATE_DENOISED if front.theta is not None else front.out_key
+        source = front.denoised_observations(batch) if front.theta_first else batch
+        batch, td_t, s_tilde_next = front.causal_states(source)  # the trained transitions
+    # the front-end's guidance: theta's s_hat_t on the latent (on the RL path or not), else
+    # the RL state
+    state = keys.STATE_DENOISED if theta_loss is not None else front.out_key
     guide = {keys.PREV_STATE_DENOISED: td_t.get(state), keys.PREV_ACTION: batch["action"]}
     nxt = batch.get("next")
     x_state = nxt.get(keys.OBSERVATION)  # DMBP: theta on the raw observation

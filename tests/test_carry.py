@@ -38,7 +38,7 @@ def test_carry_forward_writes_zeros_only_where_the_source_is_absent():
     assert (env.step(td2)["next", "prev_s_hat"] == 0).all()
 
 
-@pytest.mark.parametrize("variant", ["cadiff", "no_bisim"])
+@pytest.mark.parametrize("variant", ["cadiff_latent", "no_bisim"])
 def test_stored_guidance_is_the_previous_s_hat_and_the_update_recomputes_s_hat(
     tmp_path: Path, variant: str
 ):
@@ -75,10 +75,10 @@ def test_stored_guidance_is_the_previous_s_hat_and_the_update_recomputes_s_hat(
 
 
 def test_the_buffer_never_holds_a_clean_key(tmp_path: Path):
-    agent, batch = agent_and_batch("cadiff", tmp_path)
+    agent, batch = agent_and_batch("cadiff_latent", tmp_path)
     stored = [k for k in batch.keys(True, True) if keys.is_clean_key(k)]
     assert stored == []
-    cfg = tiny(tmp_path, "cadiff")
+    cfg = tiny(tmp_path, "cadiff_latent")
     env = build_env(cfg, PENDULUM, agent.env_transforms(), seed=0)
     with torch.no_grad():
         data = env.rollout(5, agent.policy())

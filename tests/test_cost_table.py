@@ -24,7 +24,7 @@ def _qvalue_flops(in_dim: int, hidden: int, rows: int) -> int:
 def result(tmp_path_factory) -> dict:
     out = tmp_path_factory.mktemp("cost") / "table"
     argv = ["cost_table.py", "--preset", "pendulum", "--batch", "32", "--updates", "2"]
-    argv += ["--repeats", "1", "--variants", "sac,cadiff,theta_obs_kalman_gated"]
+    argv += ["--repeats", "1", "--variants", "sac,cadiff,cadiff_latent"]
     argv += ["--out", str(out), "--device", "cpu"]
     saved, sys.argv = sys.argv, argv
     try:
@@ -38,12 +38,12 @@ def result(tmp_path_factory) -> dict:
 @pytest.mark.slow
 def test_table_has_every_section_and_a_ratio_per_target(result):
     assert set(result["modules"]) == {"zeta", "theta", "phi", "actor", "qvalue"}
-    assert set(result["updates"]) == {"sac", "cadiff", "theta_obs_kalman_gated"}
+    assert set(result["updates"]) == {"sac", "cadiff", "cadiff_latent"}
     for u in result["updates"].values():
         assert u["update_ms"] > 0 and u["act_ms"] > 0 and u["peak_mb"] > 0
-    assert result["updates"]["cadiff"]["gflops"] > result["updates"]["sac"]["gflops"]
-    # the Kalman step (a predictor, no whitening) is counted as theta: more than sac's
-    kalman = result["updates"]["theta_obs_kalman_gated"]
+    assert result["updates"]["cadiff_latent"]["gflops"] > result["updates"]["sac"]["gflops"]
+    # the default's Kalman step (a predictor, no whitening) is counted as theta: more than sac's
+    kalman = result["updates"]["cadiff"]
     assert kalman["gflops"] > result["updates"]["sac"]["gflops"]
     # update, acting and replay bytes against sac, the ADM FLOPs
     assert [t["bound"] for t in result["targets"]] == [2.0, 1.5, 1.5, 1.4]
@@ -54,13 +54,13 @@ def test_table_has_every_section_and_a_ratio_per_target(result):
 @pytest.mark.slow
 def test_module_flops_match_hand_counts(result):
     """The Q nets' share (the rest of the update) equals the hand count at both batch sizes;
-    the cadiff modules' shares add up to no more than the whole update."""
+    the modules' shares of cadiff on the latent add up to no more than its whole update."""
     q = result["modules"]["qvalue"]
     in_dim = 16 + 1  # latent s_hat (16) + Pendulum action (1); hidden 256
     assert q["gflops"] * 1e9 == pytest.approx(_qvalue_flops(in_dim, 256, 32), rel=1e-6)
     assert q["gflops_paper_batch"] * 1e9 == pytest.approx(_qvalue_flops(in_dim, 256, 64), rel=1e-6)
     total = sum(m["gflops"] for m in result["modules"].values())
-    assert total == pytest.approx(result["updates"]["cadiff"]["gflops"], rel=1e-6)
+    assert total == pytest.approx(result["updates"]["cadiff_latent"]["gflops"], rel=1e-6)
     assert all(m["gflops"] > 0 and m["params"] > 0 for m in result["modules"].values())
 
 

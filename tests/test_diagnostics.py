@@ -35,7 +35,7 @@ def test_nearest_neighbour_ratio_is_one_on_the_data_and_large_off_it():
 
 
 def test_an_untrained_theta_fails_the_sample_diagnostic(tmp_path):
-    cfg = tiny(tmp_path, "cadiff")
+    cfg = tiny(tmp_path, "cadiff_latent")
     agent = build_agent(cfg)  # untrained: its score network predicts eps = 0
     env = build_env(cfg, PENDULUM, agent.env_transforms(), seed=0)
     with torch.no_grad():
@@ -103,7 +103,7 @@ def test_the_low_step_error_covers_the_step_tweedie_reads():
     assert low == pytest.approx(1 / 3, abs=0.06)
 
 
-@pytest.mark.parametrize(("variant", "name"), [("cadiff", "latent"), ("dmbp", "obs")])
+@pytest.mark.parametrize(("variant", "name"), [("cadiff_latent", "latent"), ("dmbp", "obs")])
 def test_theta_s_information_ratio_is_logged_and_one_for_an_identity_theta(variant, name, tmp_path):
     """Evaluation logs theta's information ratio against the clean copies (on the latent, or
     the raw observation for DMBP). CaDiff's theta before its first update has delta 0 (its
@@ -118,7 +118,7 @@ def test_theta_s_information_ratio_is_logged_and_one_for_an_identity_theta(varia
         episode = env.rollout(80, agent.policy(), break_when_any_done=True)
     quality = denoising_quality(agent, [episode], reward_scale=PENDULUM.reward_scale)
     ratio = quality[f"{name}_information_ratio"]
-    if variant == "cadiff":
+    if variant == "cadiff_latent":
         assert agent.theta.delta == 0
         assert ratio == pytest.approx(1.0, abs=1e-6)
     else:

@@ -33,15 +33,17 @@ def gradient_table(zeta_grad: str) -> dict[str, set[str]]:
     return {n: g - {"encoder"} if n in drop[zeta_grad] else g for n, g in TABLE.items()}
 
 
-#: every variant at the defaults, then the other bisimulation form and zeta_grad settings
-GRADIENT_CASES = [(v, "paper", "both") for v in VARIANTS] + [
-    ("cadiff", "pairwise", "both"),
+#: every variant at the defaults (cadiff's: the Kalman step before zeta) and cadiff on the
+#: latent, then the other bisimulation form and zeta_grad settings
+GRADIENT_CASES = [(v, "paper", "both") for v in (*VARIANTS, "cadiff_latent")] + [
+    ("cadiff_latent", "pairwise", "both"),
     ("no_obs_denoise", "pairwise", "both"),
     ("no_reward_denoise", "pairwise", "both"),
     ("cadiff", "paper", "critic"),
-    ("cadiff", "paper", "bisim"),
-    ("cadiff", "pairwise", "critic"),
-    ("cadiff", "pairwise", "bisim"),
+    ("cadiff_latent", "paper", "critic"),
+    ("cadiff_latent", "paper", "bisim"),
+    ("cadiff_latent", "pairwise", "critic"),
+    ("cadiff_latent", "pairwise", "bisim"),
     ("dbc", "paper", "bisim"),
 ]
 
@@ -55,7 +57,7 @@ def test_each_loss_reaches_exactly_its_table_parameters(variant, form, zeta_grad
 
 
 @pytest.mark.parametrize("algo", ["td3", "crossq"])
-@pytest.mark.parametrize("variant", ["sac", "sac_encoder", "dbc", "cadiff"])
+@pytest.mark.parametrize("variant", ["sac", "sac_encoder", "dbc", "cadiff", "cadiff_latent"])
 def test_other_torchrl_losses_keep_the_gradient_table(algo, variant, tmp_path):
     """TD3Loss and CrossQLoss behind the front-end: their own loss entries (TD3 has no
     alpha), each reaching exactly its table groups; the other entries are detached."""
@@ -70,12 +72,16 @@ def test_other_torchrl_losses_keep_the_gradient_table(algo, variant, tmp_path):
 @pytest.mark.parametrize("form", ["paper", "pairwise"])
 def test_tweedie_sampler_with_term_b_alone_keeps_the_gradient_table(form, tmp_path):
     agent, batch = agent_and_batch(
-        "cadiff", tmp_path, f"bisim.form={form}", "adm.sampler=tweedie", "adm.term_a_weight=0"
+        "cadiff_latent",
+        tmp_path,
+        f"bisim.form={form}",
+        "adm.sampler=tweedie",
+        "adm.term_a_weight=0",
     )
     assert agent.theta.sampler == agent.phi.sampler == "tweedie"
     assert agent.frontend.adm_state_loss.term_a_weight == 0.0
     assert agent.frontend.bisim_loss._end(agent.theta) == agent.theta.delta > 0  # stop above delta
-    _check_gradient_table(agent, batch, "cadiff", "both")
+    _check_gradient_table(agent, batch, "cadiff_latent", "both")
 
 
 def _check_gradient_table(agent, batch, variant: str, zeta_grad: str) -> None:
@@ -131,7 +137,7 @@ def test_a_run_with_separate_encoders_acts_stores_and_resumes_its_state(tmp_path
     assert any(k.startswith("loss.frontend.actor_encoder.") for k in trainer.agent.state_dict())
 
 
-@pytest.mark.parametrize("variant", ["cadiff", "dbc", "sac_encoder"])
+@pytest.mark.parametrize("variant", ["cadiff", "cadiff_latent", "dbc", "sac_encoder"])
 def test_the_optimiser_steps_every_trained_parameter_once_by_its_table_group(variant, tmp_path):
     """``CaDiffLoss.param_groups``: one group per module group, each named in the table (the
     pairwise form's target encoder is no group: it follows zeta by a soft update)."""
@@ -142,4 +148,4 @@ def test_the_optimiser_steps_every_trained_parameter_once_by_its_table_group(var
     assert len(stepped) == len(set(stepped)) and set(stepped) == trained
     names = [g["name"] for g in optimizer.param_groups]
     assert set(names) <= set().union(*TABLE.values()) and "qvalue" in names
-    assert ("theta" in names) == (variant == "cadiff")
+    assert ("theta" in names) == variant.startswith("cadiff")

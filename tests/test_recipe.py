@@ -27,7 +27,9 @@ from recipes.variants import variant_parts
         ("adm.delta=501", "adm.delta"),
         ("adm.delta=-1", "adm.delta"),
         ("env.obs_noise=-0.1", "env.obs_noise"),
-        ("bisim.c_r=1.5 bisim.form=pairwise", "bisim.c_r/c_s"),
+        ("bisim.c_r=1.5 bisim.form=pairwise adm.state_space=latent", "bisim.c_r/c_s"),
+        ("bisim.form=pairwise", "adm.state_space"),  # the default's theta has no latent
+        ("network.encoder=window", "adm.state_space"),  # its theta needs the recurrent zeta
         ("bisim.state_weight=0", "bisim.state_weight"),
         ("bisim.reward_weight=-1", "bisim.reward_weight"),
         ("optim.max_grad_norm=0", "optim.max_grad_norm"),
@@ -74,7 +76,13 @@ def test_weights_outside_theorem_1_warn_but_run(tmp_path):
 
     with pytest.warns(UserWarning, match="Theorem 1"):
         validate(
-            tiny(tmp_path, "cadiff", "bisim.form=pairwise", "bisim.c_r=0.5", "bisim.c_s=0.495")
+            tiny(
+                tmp_path,
+                "cadiff_latent",
+                "bisim.form=pairwise",
+                "bisim.c_r=0.5",
+                "bisim.c_s=0.495",
+            )
         )
 
 
@@ -98,7 +106,7 @@ def test_losses_leave_the_batch_unchanged(tmp_path):
 
 
 #: every variant on SAC, then the plain and the CaDiff agent on TD3 and CrossQ
-TRAIN_CASES = [(v, "sac") for v in VARIANTS] + [
+TRAIN_CASES = [(v, "sac") for v in (*VARIANTS, "cadiff_latent")] + [
     (v, algo) for algo in ("td3", "crossq") for v in ("sac", "cadiff")
 ]
 
@@ -221,7 +229,7 @@ def test_training_stops_on_a_non_finite_loss_or_batch(tmp_path):
 
 
 def test_before_update_sets_theta_delta_and_whitening_from_the_latent_noise(tmp_path):
-    agent, _ = agent_and_batch("cadiff", tmp_path)
+    agent, _ = agent_and_batch("cadiff_latent", tmp_path)
     est, theta = agent.frontend.noise_estimator, agent.theta
     assert est is not None and theta.whitened and est.noise_std > 0
     w, w_inv, std_u = est.whitening(agent.cfg.adm.whiten_reg)
@@ -237,7 +245,7 @@ def test_before_update_sets_theta_delta_and_whitening_from_the_latent_noise(tmp_
 def test_evaluation_diagnostics_measure_denoising_against_the_clean_copies(tmp_path):
     from recipes.diagnostics import denoising_quality
 
-    agent, _ = agent_and_batch("cadiff", tmp_path)
+    agent, _ = agent_and_batch("cadiff_latent", tmp_path)
     cfg = agent.cfg
     env = build_env(cfg, PENDULUM, agent.env_transforms(), seed=1)
     with torch.no_grad():

@@ -130,15 +130,15 @@ def _batch(agent, cfg):
     ],
 )
 def test_an_override_changes_only_the_settings_it_names(override, changed):
-    base = resolve(make_config("default"))
-    new = resolve(make_config("default", [override]))
+    base = resolve(make_config("default", method="cadiff_latent"))
+    new = resolve(make_config("default", [override], method="cadiff_latent"))
     assert set(new) == set(base)
     assert {k for k in base if base[k] != new[k]} == changed
 
 
 def test_delta_and_whitening_are_separate_options(tmp_path):
     """A fixed theta delta with whitening on keeps the estimate for the whitening only."""
-    agent, _ = agent_and_batch("cadiff", tmp_path, "adm.delta=5", "adm.whiten=true")
+    agent, _ = agent_and_batch("cadiff_latent", tmp_path, "adm.delta=5", "adm.whiten=true")
     est, theta = agent.frontend.noise_estimator, agent.theta
     assert est is not None and theta.whitened
     assert theta.delta == 5  # before_update ran: delta kept
@@ -146,11 +146,11 @@ def test_delta_and_whitening_are_separate_options(tmp_path):
     torch.testing.assert_close(theta.whiten_map.matrix, w)
     assert not torch.allclose(w, torch.eye(w.shape[0]))
     assert resolve(agent.cfg)["theta.delta"] == 5
-    assert resolve(make_config("default"))["theta.delta"] == ESTIMATED
+    assert resolve(make_config("default", method="cadiff_latent"))["theta.delta"] == ESTIMATED
 
 
-def test_default_denoisers_train_but_stay_off_the_rl_path(tmp_path):
-    agent, batch = agent_and_batch("cadiff", tmp_path)
+def test_denoisers_on_the_latent_train_but_stay_off_the_rl_path(tmp_path):
+    agent, batch = agent_and_batch("cadiff_latent", tmp_path)
     front = agent.frontend
     assert front.out_key == keys.LATENT and agent.theta is not None and agent.phi is not None
     rl_batch, aux = front(batch)
@@ -172,7 +172,7 @@ def test_default_denoisers_train_but_stay_off_the_rl_path(tmp_path):
     assert aux["loss_bisim_state"] > 0 and aux["loss_bisim_reward"] > 0
     # on the path: the RL batch reads s_hat and r_hat
     agent, batch = agent_and_batch(
-        "cadiff", tmp_path, "adm.state_on_path=true", "adm.reward_on_path=true"
+        "cadiff_latent", tmp_path, "adm.state_on_path=true", "adm.reward_on_path=true"
     )
     front = agent.frontend
     rl_batch, _ = front(batch)
@@ -186,7 +186,7 @@ def test_default_denoisers_train_but_stay_off_the_rl_path(tmp_path):
 def test_a_run_with_nothing_to_denoise_says_so_at_start(tmp_path):
     quiet = ["env.obs_noise=0", "env.reward_noise=0"]
     with pytest.warns(UserWarning) as record:
-        Trainer(tiny(tmp_path / "a", "cadiff", *quiet))
+        Trainer(tiny(tmp_path / "a", "cadiff_latent", *quiet))
     messages = [str(w.message) for w in record]
     assert any(re.match("theta has nothing to denoise.*identically 0", m) for m in messages)
     assert any(m.startswith("phi has nothing to denoise") for m in messages)
@@ -194,13 +194,54 @@ def test_a_run_with_nothing_to_denoise_says_so_at_start(tmp_path):
     declared = [*quiet, "env.own_obs_noise=0.2", "env.own_reward_noise=0.2"]
     with warnings.catch_warnings(record=True) as record:
         warnings.simplefilter("always")
-        Trainer(tiny(tmp_path / "b", "cadiff", *declared))
+        Trainer(tiny(tmp_path / "b", "cadiff_latent", *declared))
     assert not [w for w in record if "nothing to denoise" in str(w.message)]
-    agent = build_agent(tiny(tmp_path / "c", "cadiff", *declared))
+    agent = build_agent(tiny(tmp_path / "c", "cadiff_latent", *declared))
     assert agent.phi.delta == NoiseSchedule().delta_for_std(0.2 / 3.0) > 0
     assert agent.frontend.noise_estimator.obs_noise_std.tolist() == pytest.approx([0.2 / 0.7] * 2)
     agent = build_agent(tiny(tmp_path / "d", "dmbp", *declared))
     assert agent.theta.delta == NoiseSchedule().delta_for_std(0.2 / 0.7) > 0
+
+
+def test_the_default_cadiff_is_the_gated_kalman_step_before_zeta(tmp_path):
+    """``variant=cadiff`` with theta's options null builds what the denoisers' tier ran as
+    ``method=theta_obs_kalman_gated`` (its variant's name aside), and the run's saved config
+    names the options it ran with."""
+    from recipes.settings import resolve_run
+
+    default = resolve_run(make_config("default"))
+    tier = resolve_run(make_config("default", method="theta_obs_kalman_gated"))
+    assert default.spec == tier.spec
+    assert {**default.settings, "variant": "-"} == {**tier.settings, "variant": "-"}
+    spec = default.spec
+    assert spec.theta_first and spec.theta.kind == "kalman" and spec.theta.guidance == "window"
+    assert spec.theta.on_path == "auto" and spec.bisim is None and spec.phi is not None
+    trainer = Trainer(tiny(tmp_path, "cadiff"))
+    saved = (trainer.exp_dir / "config.yaml").read_text()
+    for line in ("state_space: observation", "guidance: window", "state_denoiser: kalman",
+                 "state_on_path: auto"):  # fmt: skip
+        assert re.search(rf"^  {line}$", saved, flags=re.M), line
+    assert trainer.exp_dir.name.startswith("cadiff_tobs_kalman_gated_w4_")
+
+
+def test_a_config_saved_before_theta_s_options_loads_as_it_ran(tmp_path):
+    """A saved config without the four options (tier 1's) reruns theta on the latent with the
+    paper-form bisimulation, as it ran, not today's default."""
+    from omegaconf import OmegaConf
+
+    from cadiff_torchrl import AgentSpec
+    from recipes.checks import validate
+    from recipes.config import load_run_config
+
+    saved = OmegaConf.to_container(make_config("default", ["code_commit=dfb0878"]))
+    assert isinstance(saved, dict)
+    for name in ("state_space", "guidance", "state_denoiser", "state_on_path"):
+        del saved["adm"][name]
+    OmegaConf.save(OmegaConf.create(saved), tmp_path / "config.yaml")
+    loaded = load_run_config(tmp_path / "config.yaml")
+    assert validate(loaded) == AgentSpec()
+    assert (loaded.adm.state_space, loaded.adm.guidance) == ("latent", "carried")
+    assert (loaded.adm.state_denoiser, loaded.adm.state_on_path) == ("diffusion", False)
 
 
 def test_the_run_records_its_code_commit(tmp_path):

@@ -12,8 +12,14 @@ from recipes.sac_cadiff import make_config
 from recipes.settings import agent_spec
 
 
-def test_the_default_spec_is_the_recipes_default_cadiff():
-    assert agent_spec(make_config("default")) == AgentSpec()
+def test_the_default_spec_is_the_recipes_cadiff_on_the_latent():
+    """``AgentSpec()`` is the recipe's ``method=cadiff_latent``; the recipe's default cadiff is
+    it with the learned Kalman step on the observation in theta's place, gated, and no
+    bisimulation (the paper form samples latents)."""
+    assert agent_spec(make_config("default", method="cadiff_latent")) == AgentSpec()
+    kalman = DenoiserSpec(on_path="auto", guidance="window", kind="kalman")
+    default = AgentSpec(theta_space="observation", theta=kalman, bisim=None)
+    assert agent_spec(make_config("default")) == default
     paper = agent_spec(make_config("paper"))
     assert paper.zeta_grad == "bisim" and paper.theta is not None and paper.phi is not None
     assert paper.theta.on_path and paper.phi.on_path and paper.theta.delta == 2
@@ -92,7 +98,7 @@ def test_each_variant_s_rl_loss_reads_the_state_it_should():
     assert set(READS) == set(VARIANTS)
     for variant, key in READS.items():
         assert agent_spec(make_config("default", [f"variant={variant}"])).state_key == key
-    on_path = make_config("default", ["adm.state_on_path=true"])
+    on_path = make_config("default", ["adm.state_on_path=true"], method="cadiff_latent")
     assert agent_spec(on_path).state_key == keys.STATE_DENOISED
     assert agent_spec(make_config("paper")).state_key == keys.STATE_DENOISED
     no_denoise = make_config("default", ["variant=no_obs_denoise", "adm.state_on_path=true"])

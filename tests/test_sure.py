@@ -87,7 +87,13 @@ def test_sure_refuses_an_unknown_noise_and_a_reshaping_denoiser():
 
 @pytest.mark.parametrize(
     ("variant", "expected"),
-    [("cadiff", {"reward"}), ("dmbp", {"obs"}), ("sac", set()), ("sac_encoder", set())],
+    [
+        ("cadiff", {"reward", "obs"}),  # the default: the Kalman step on the observation
+        ("cadiff_latent", {"reward"}),
+        ("dmbp", {"obs"}),
+        ("sac", set()),
+        ("sac_encoder", set()),
+    ],
 )
 def test_a_run_logs_sure_where_the_noise_model_holds(tmp_path, variant, expected):
     """phi's reward and a raw-observation theta get SURE in training (the newest batch) and
@@ -115,7 +121,7 @@ def test_an_env_s_own_noise_withholds_the_clean_copy_ratios(tmp_path):
 
     from recipes.sac_cadiff import main
 
-    cfg = tiny(tmp_path, "cadiff", "env.own_reward_noise=0.05", "logger.exp_name=run")
+    cfg = tiny(tmp_path, "cadiff_latent", "env.own_reward_noise=0.05", "logger.exp_name=run")
     with pytest.warns(UserWarning, match="clean-copy reward diagnostics are withheld"):
         summary = main(cfg)
     assert "eval/reward_mse_ratio" not in summary

@@ -233,12 +233,13 @@ def test_the_recipe_config_maps_onto_theta_first_field_by_field():
     assert run.settings["theta.before_encoder"] and run.settings["theta.on_path"]
     kalman = resolve_run(compose(["+method=theta_obs_kalman"]))
     assert kalman.spec.theta.kind == "kalman" and kalman.settings["theta.objective"] == "kalman"
-    refused = {
-        "adm.state_space": ["adm.state_space=observation"],  # cadiff's paper-form bisimulation
-        "adm.guidance": ["adm.guidance=window"],  # theta on the latent
-        "adm.state_denoiser": ["adm.state_denoiser=kalman"],
-    }
-    for field, overrides in refused.items():
+    refused = [  # the default cadiff's theta is on the observation
+        ("adm.state_space", ["bisim.form=pairwise"]),  # the pairwise form reads latents
+        ("adm.state_space", ["network.encoder=window"]),  # a theta-first zeta is recurrent
+        ("adm.guidance", ["adm.state_space=latent", "adm.guidance=window"]),
+        ("adm.state_denoiser", ["adm.state_space=latent", "adm.state_denoiser=kalman"]),
+    ]
+    for field, overrides in refused:
         with pytest.raises(ConfigError, match=field):
             resolve_run(make_config("default", overrides))
 

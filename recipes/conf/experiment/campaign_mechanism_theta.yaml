@@ -11,7 +11,7 @@ defaults:
 hydra:
   sweeper:
     params:
-      +method: dmbp,cadiff
+      +method: dmbp,cadiff_latent
       env.name: HopperBulletEnv-v0,Walker2DBulletEnv-v0,AntBulletEnv-v0
       seed: "0"
 collector:

@@ -13,7 +13,7 @@
 hydra:
   sweeper:
     params:
-      +method: sac,sac_encoder,cadiff,paper
+      +method: sac,sac_encoder,cadiff_latent,paper
       env.name: HopperBulletEnv-v0,Walker2DBulletEnv-v0,AntBulletEnv-v0
       seed: 0,1,2
   sweep:

@@ -15,7 +15,7 @@ defaults:
 hydra:
   sweeper:
     params:
-      +method: cadiff,sac_encoder
+      +method: cadiff_latent,sac_encoder
       env.name: HopperBulletEnv-v0
       seed: 0,1,2
 collector:

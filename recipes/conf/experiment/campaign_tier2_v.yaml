@@ -10,7 +10,7 @@ defaults:
 hydra:
   sweeper:
     params:
-      +method: sac,sac_encoder,cadiff,paper
+      +method: sac,sac_encoder,cadiff_latent,paper
       env.name: HopperBulletEnv-v0,Walker2DBulletEnv-v0,AntBulletEnv-v0
       seed: 0,1,2
 env:
