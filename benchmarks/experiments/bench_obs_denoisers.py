@@ -67,6 +67,7 @@ def collect(task: str, steps: int, policy_run: Path | None, seed: int) -> dict[s
     else:
         cfg = make_config("default", [f"env.name={task}"])
         resolve_run(cfg)
+        torch.manual_seed(seed)  # the random actions (here and in the normalisation's steps)
         stats = fit_env_stats(cfg, purpose_seed(cfg.seed, "normalisation"))
         env, policy = build_env(cfg, stats, [], seed=seed), None
     with torch.no_grad():
