@@ -392,7 +392,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "cadiff_torchrl/frontend.py",
         "keys.REWARD: r_hat if self.reward_on_path else reward,",
         "keys.REWARD: r_hat,",
-        ["tests/test_settings.py::test_default_denoisers_train_but_stay_off_the_rl_path"],
+        ["tests/test_settings.py::test_denoisers_on_the_latent_train_but_stay_off_the_rl_path"],
     ),
     "a fixed delta is re-estimated anyway": (
         "cadiff_torchrl/frontend.py",
@@ -782,7 +782,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "cadiff_torchrl/spec.py",
         "    noise_momentum: float = 0.05\n",
         "    noise_momentum: float = 0.1\n",
-        ["tests/test_spec.py::test_the_default_spec_is_the_recipes_default_cadiff"],
+        ["tests/test_spec.py::test_the_default_spec_is_the_recipes_cadiff_on_the_latent"],
     ),
     "theta's loss never reaches zeta through the latent guidance": (
         "cadiff_torchrl/frontend.py",
