@@ -13,7 +13,7 @@ from cadiff_torchrl import keys
 from recipes.builders import build_env
 from recipes.checks import ConfigError
 from recipes.sac_cadiff import Trainer, main, make_config
-from recipes.variants import variant_parts
+from recipes.variants import parts_of
 
 
 @pytest.mark.parametrize(
@@ -115,10 +115,11 @@ TRAIN_CASES = [(v, "sac") for v in (*VARIANTS, "cadiff_latent")] + [
 @pytest.mark.parametrize(("variant", "algo"), TRAIN_CASES)
 @pytest.mark.parametrize("preset", ["pendulum", "default"])
 def test_every_variant_trains_logs_and_evaluates(tmp_path, variant, algo, preset):
-    summary = main(tiny(tmp_path, variant, f"algo={algo}", preset=preset))
+    cfg = tiny(tmp_path, variant, f"algo={algo}", preset=preset)
+    parts = parts_of(cfg)  # the variant's parts, theta's options as the run resolves them
+    summary = main(cfg)
     assert summary["frames"] == 400
     # exactly the losses the variant is made of, each finite (TD3 has no temperature)
-    parts = variant_parts(variant, "paper")
     expected = {"loss_qvalue", "loss_actor", *parts.bisim_terms}
     expected |= {"loss_alpha"} if algo != "td3" else set()
     expected |= {"loss_adm_state"} if parts.theta is not None else set()
@@ -135,7 +136,7 @@ def test_every_variant_trains_logs_and_evaluates(tmp_path, variant, algo, preset
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("variant", ["sac", "cadiff"])
+@pytest.mark.parametrize("variant", ["sac", "cadiff", "cadiff_latent"])
 def test_same_seed_twice_gives_identical_losses(tmp_path, variant):
     a = main(tiny(tmp_path / "a", variant))
     b = main(tiny(tmp_path / "b", variant))
@@ -143,7 +144,7 @@ def test_same_seed_twice_gives_identical_losses(tmp_path, variant):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("variant", ["sac", "cadiff"])
+@pytest.mark.parametrize("variant", ["sac", "cadiff", "cadiff_latent"])
 def test_resumed_run_matches_uninterrupted_run(tmp_path, variant):
     straight = Trainer(tiny(tmp_path / "a", variant))
     straight.run()
