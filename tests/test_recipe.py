@@ -273,7 +273,7 @@ def test_evaluation_diagnostics_measure_denoising_against_the_clean_copies(tmp_p
     "extra", [["zeta_grad=bisim", "bisim.form=pairwise"], ["zeta_grad=bisim"], ["zeta_grad=critic"]]
 )
 def test_zeta_grad_settings_train_end_to_end(tmp_path, extra):
-    summary = main(tiny(tmp_path, "cadiff", *extra))
+    summary = main(tiny(tmp_path, "cadiff_latent", *extra))  # the bisimulation's variant
     assert summary["frames"] == 400 and math.isfinite(summary["eval/return_clean"])
     grads = {k: v for k, v in summary.items() if k.startswith("train/grad_zeta/")}
     if "zeta_grad=bisim" in extra:
@@ -289,7 +289,7 @@ def test_pairwise_form_alone_keeps_the_encoder_spread(tmp_path):
     from recipes.runs import _read_scalar
 
     extra = ["zeta_grad=bisim", "bisim.form=pairwise", "collector.total_frames=1600"]
-    summary = main(tiny(tmp_path, "cadiff", *extra, "checkpoint.every_frames=400"))
+    summary = main(tiny(tmp_path, "cadiff_latent", *extra, "checkpoint.every_frames=400"))
     assert summary["frames"] == 1600
     curve = _read_scalar(next(tmp_path.rglob("train/encoded_std.csv")))
     first, lowest = curve[0][1], min(v for _, v in curve)
