@@ -316,9 +316,10 @@ def test_recurrent_encoder_learns_pendulum_p_where_plain_sac_does_not(tmp_path):
 
 @pytest.mark.slow
 def test_cadiff_itself_learns_pendulum_p_well_above_random(tmp_path):
-    """Our CaDiff on ``preset=pendulum`` (15k frames, seed 0): the committed default run
-    (benchmarks/results/paper_and_ours/default, seed 0) reads -580, -466, -313 at 9k, 12k, 15k
-    frames; a random policy about -1,200."""
+    """The default CaDiff (the gated Kalman step before zeta) on ``preset=pendulum`` (15k
+    frames, seed 0) learns: passed in 709 s on 2 cores. A random policy scores about -1,200;
+    the committed CaDiff on the latent (benchmarks/results/paper_and_ours/default, seed 0)
+    reads -580, -466, -313 at 9k, 12k, 15k frames."""
     from recipes.runs import _read_scalar
 
     overrides = [f"logger.log_dir={tmp_path}", "logger.progress_bar=false"]
