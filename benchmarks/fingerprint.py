@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -62,10 +63,12 @@ def fingerprint(
     overrides: list[str],
     exclude: list[str] = (),
     resolved: bool = False,
+    keep: Path | None = None,
 ) -> tuple[str, str]:
     """The case's digest and final clean return; ``resolved``: without training, the digest
     of what the run would build (its resolved settings, the variant's name left out, and
-    its agent spec) and its folder name."""
+    its agent spec) and its folder name. ``keep``: the run's scalars are copied there, to
+    compare two versions file by file where their digests differ."""
     from typing import get_args
 
     from recipes.config import CollectorConfig, Variant
@@ -110,6 +113,8 @@ def fingerprint(
             name = default_exp_name(cfg).removeprefix(str(cfg.variant))
             return hashlib.sha256(text.encode()).hexdigest()[:16], name
         summary = main(cfg)
+        if keep is not None:
+            shutil.copytree(Path(log_dir) / "run" / "scalars", keep, dirs_exist_ok=True)
         digest = hashlib.sha256()
         for path in sorted((Path(log_dir) / "run" / "scalars").rglob("*.csv")):
             if any(part in path.name for part in exclude):
@@ -135,6 +140,9 @@ def main() -> None:
         help="no training: a digest of each case's resolved settings and agent spec, and its "
         "run folder's name after the variant (a change of the config alone must leave them)",
     )
+    parser.add_argument(
+        "--keep", type=Path, default=None, help="copy each case's scalars to KEEP/<case>"
+    )
     args = parser.parse_args()
     code = args.code.resolve()
     import recipes
@@ -145,12 +153,16 @@ def main() -> None:
         argv += ["--cases", args.cases] if args.cases else []
         argv += ["--exclude", args.exclude] if args.exclude else []
         argv += ["--resolved"] if args.resolved else []
+        argv += ["--keep", str(args.keep.resolve())] if args.keep else []
         env = {**os.environ, "PYTHONPATH": str(code)}
         raise SystemExit(subprocess.run(argv, env=env, cwd=code).returncode)
     for case in args.cases.split(",") if args.cases else cases():
         variant, algo, overrides = parse_case(case)
         exclude = [part for part in args.exclude.split(",") if part]
-        digest, final = fingerprint(variant, algo, args.frames, overrides, exclude, args.resolved)
+        keep = args.keep / case.replace("/", "+") if args.keep else None
+        digest, final = fingerprint(
+            variant, algo, args.frames, overrides, exclude, args.resolved, keep
+        )
         print(f"{case if '@' in case else variant + '@sac'} {digest} {final}", flush=True)
 
 
