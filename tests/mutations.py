@@ -742,6 +742,12 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         "return float(unexplained_fraction(noisy, clean).mean() / before)",
         ["tests/test_information.py"],
     ),
+    "the information ratio's least squares on the CPU's default driver (gelsy)": (
+        "cadiff_torchrl/metrics/information.py",
+        'coef = torch.linalg.lstsq(f, y, driver="gelsd").solution',
+        "coef = torch.linalg.lstsq(f, y).solution",
+        ["tests/test_information.py"],
+    ),
     "the information ratio's fit has no intercept and no centring": (
         "cadiff_torchrl/metrics/information.py",
         "    f = f - f.mean(0)\n    y = y - y.mean(0)\n",

@@ -51,6 +51,19 @@ def test_a_second_independent_view_scores_the_closed_form():
     assert bool((frac > 0).all() and (frac < 1).all())
 
 
+def test_the_same_inputs_give_the_same_bytes_wherever_memory_lands():
+    """A logged diagnostic reproduces bit for bit: the least squares must not depend on
+    where its workspace is allocated (the CPU default driver, gelsy, does)."""
+    g = torch.Generator().manual_seed(3)
+    clean = torch.randn(800, 11, generator=g, dtype=torch.float64)
+    noisy = clean + 0.5 * torch.randn(800, 11, generator=g, dtype=torch.float64)
+    answers, held = set(), []
+    for i in range(16):
+        held.append(torch.empty(7 * i + 1, dtype=torch.float64))  # shift later allocations
+        answers.add(unexplained_fraction(noisy.clone(), clean.clone()).numpy().tobytes())
+    assert len(answers) == 1
+
+
 def test_bad_shapes_are_refused_naming_the_arguments():
     clean, noisy, _ = _data()
     with pytest.raises(ValueError, match="denoised, noisy, clean"):

@@ -40,7 +40,9 @@ def unexplained_fraction(features: Tensor, target: Tensor) -> Tensor:
     f, y = features.double(), target.double()
     f = f - f.mean(0)
     y = y - y.mean(0)
-    coef = torch.linalg.lstsq(f, y).solution
+    # gelsd (SVD), not the CPU default gelsy: gelsy's result moves in its last digits with
+    # where its workspace lands in memory (the same inputs, 9 different answers in 16 calls)
+    coef = torch.linalg.lstsq(f, y, driver="gelsd").solution
     residual = (y - f @ coef).pow(2).sum(0)
     total = y.pow(2).sum(0)
     return torch.where(total > 0, residual / total.clamp_min(1e-300), torch.zeros_like(total))
