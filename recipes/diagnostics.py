@@ -34,7 +34,7 @@ import torch
 from tensordict import TensorDictBase
 
 from cadiff_torchrl import keys
-from cadiff_torchrl.metrics.information import information_ratio
+from cadiff_torchrl.metrics.information import features_information_ratio, information_ratio
 from cadiff_torchrl.metrics.sure import sure_terms
 from recipes.settings import withheld
 
@@ -160,8 +160,10 @@ def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: fl
         ``reward_mse_ratio`` (with phi), ``reward_sure_ratio`` / ``obs_sure_ratio`` (the
         clean-free estimates of those two ratios, :func:`sure_sums`),
         ``latent_information_ratio`` / ``obs_information_ratio`` (theta's, against the clean
-        copies: what no rescaling can fake, ``cadiff_torchrl.metrics.information``); absent
-        entries do not apply.
+        copies: what no rescaling can fake, ``cadiff_torchrl.metrics.information``),
+        ``latent_obs_information_ratio`` (with an encoder: how much of the clean observation
+        zeta's latent, what the actor and the critic read, carries against the noisy
+        observation, by the same affine fits); absent entries do not apply.
     """
     sums: dict[str, float] = {}
     held = withheld(agent.cfg)
@@ -191,6 +193,7 @@ def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: fl
                 add("gap_ref", gap[1])
             s_tilde = td.get(keys.LATENT)
             add("tilde", (s_tilde - z_clean).pow(2).sum())
+            keep("zeta", s_tilde, td.get(keys.OBSERVATION), clean)  # what the losses read
             if latent_theta:
                 add("hat", (s_hat - z_clean).pow(2).sum())
                 keep("latent", s_hat, s_tilde, z_clean)
@@ -241,6 +244,10 @@ def denoising_quality(agent, episodes: list[TensorDictBase], *, reward_scale: fl
             hat, tilde, clean = (torch.cat(rows[f"{name}_{p}"]) for p in ("hat", "tilde", "clean"))
             if hat.shape[0] > 2 * (hat.shape[1] + 1):  # enough steps for an affine fit
                 out[f"{name}_information_ratio"] = information_ratio(hat, tilde, clean)
+    if "zeta_hat" in rows and float(agent.cfg.env.obs_noise) > 0:
+        latent, obs, clean = (torch.cat(rows[f"zeta_{p}"]) for p in ("hat", "tilde", "clean"))
+        if latent.shape[0] > 2 * (max(latent.shape[1], obs.shape[1]) + 1):
+            out["latent_obs_information_ratio"] = features_information_ratio(latent, obs, clean)
     return {**out, **sure_ratios(sums)}
 
 

@@ -738,7 +738,7 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
     ),
     "the information ratio scores the noisy input as the output": (
         "cadiff_torchrl/metrics/information.py",
-        "return float(unexplained_fraction(denoised, clean).mean() / before)",
+        "return float(unexplained_fraction(features, clean).mean() / before)",
         "return float(unexplained_fraction(noisy, clean).mean() / before)",
         ["tests/test_information.py"],
     ),
@@ -747,6 +747,18 @@ MUTATIONS: dict[str, tuple[str, str, str, list[str]]] = {
         'coef = torch.linalg.lstsq(f, y, driver="gelsd").solution',
         "coef = torch.linalg.lstsq(f, y).solution",
         ["tests/test_information.py"],
+    ),
+    "zeta's latent probe reads the noisy observation as the latent": (
+        "recipes/diagnostics.py",
+        'keep("zeta", s_tilde, td.get(keys.OBSERVATION), clean)',
+        'keep("zeta", td.get(keys.OBSERVATION), td.get(keys.OBSERVATION), clean)',
+        ["tests/test_diagnostics.py -k probed"],
+    ),
+    "the latent probe fits every feature set's target from the noisy observation": (
+        "benchmarks/experiments/bench_latent_probe.py",
+        "name: float(unexplained_fraction(x, clean).mean())",
+        'name: float(unexplained_fraction(data["noisy"], clean).mean())',
+        ["tests/test_latent_probe.py"],
     ),
     "the information ratio's fit has no intercept and no centring": (
         "cadiff_torchrl/metrics/information.py",

@@ -123,3 +123,24 @@ def test_theta_s_information_ratio_is_logged_and_one_for_an_identity_theta(varia
         assert ratio == pytest.approx(1.0, abs=1e-6)
     else:
         assert ratio > 0.9
+
+
+@pytest.mark.parametrize("variant", ["sac_encoder", "cadiff", "sac"])
+def test_zeta_s_latent_is_probed_for_the_clean_observation(variant, tmp_path):
+    """With an encoder, evaluation logs how much of the clean observation zeta's latent
+    carries against the noisy observation (the actor's and critic's input); without one,
+    nothing. Even untrained, a GRU over the history carries clean signal that one noisy step
+    does not (0.26-0.60 over seeds 0-3 here); a latent of the noisy step alone scores 1, the
+    clean observation 0."""
+    from recipes.diagnostics import denoising_quality
+
+    cfg = tiny(tmp_path, variant)
+    agent = build_agent(cfg)
+    env = build_env(cfg, PENDULUM, agent.env_transforms(), seed=0)
+    with torch.no_grad():
+        episodes = [env.rollout(200, agent.policy(), break_when_any_done=True) for _ in range(2)]
+    quality = denoising_quality(agent, episodes, reward_scale=PENDULUM.reward_scale)
+    if variant == "sac":
+        assert "latent_obs_information_ratio" not in quality
+    else:
+        assert 0.0 < quality["latent_obs_information_ratio"] < 0.8

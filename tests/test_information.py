@@ -8,7 +8,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from cadiff_torchrl.metrics.information import information_ratio, unexplained_fraction
+from cadiff_torchrl.metrics.information import (
+    features_information_ratio,
+    information_ratio,
+    unexplained_fraction,
+)
 
 N, D, SIGMA = 20_000, 4, 1.0
 
@@ -49,6 +53,20 @@ def test_a_second_independent_view_scores_the_closed_form():
     assert 0.45 < got < 0.65  # 0.55 on this draw: averaging halves the noise variance
     frac = unexplained_fraction(noisy, clean)
     assert bool((frac > 0).all() and (frac < 1).all())
+
+
+def test_features_of_another_width_score_what_they_carry():
+    """An encoder's latent is wider than the observation: features that are the clean
+    signal score 0, features unrelated to it about 1 / (the noisy input's 1 - R^2)."""
+    clean, noisy, second = _data(4)
+    unrelated = torch.randn(N, 16, generator=torch.Generator().manual_seed(5))
+    base = float(unexplained_fraction(noisy, clean).mean())
+    both = torch.cat([noisy, second, unrelated], -1)
+    assert features_information_ratio(torch.cat([clean, unrelated], -1), noisy, clean) < 1e-9
+    assert features_information_ratio(unrelated, noisy, clean) == pytest.approx(1 / base, rel=0.01)
+    assert features_information_ratio(both, noisy, clean) < 0.65  # two views: less unexplained
+    with pytest.raises(ValueError, match="noisy, clean"):
+        features_information_ratio(unrelated, noisy[:, :2], clean)
 
 
 def test_the_same_inputs_give_the_same_bytes_wherever_memory_lands():

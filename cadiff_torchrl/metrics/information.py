@@ -21,7 +21,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["information_ratio", "unexplained_fraction"]
+__all__ = ["features_information_ratio", "information_ratio", "unexplained_fraction"]
 
 
 def unexplained_fraction(features: Tensor, target: Tensor) -> Tensor:
@@ -56,7 +56,18 @@ def information_ratio(denoised: Tensor, noisy: Tensor, clean: Tensor) -> float:
             f"denoised, noisy, clean: expected one shape, got {tuple(denoised.shape)}, "
             f"{tuple(noisy.shape)}, {tuple(clean.shape)}"
         )
+    return features_information_ratio(denoised, noisy, clean)
+
+
+def features_information_ratio(features: Tensor, noisy: Tensor, clean: Tensor) -> float:
+    """:func:`information_ratio` of features of any width ``(N, F)`` (an encoder's latent,
+    say): how much of the clean signal ``(N, D)`` they carry against the noisy input
+    ``(N, D)`` they came from, by the same affine fits."""
+    if noisy.shape != clean.shape:
+        raise ValueError(
+            f"noisy, clean: expected one shape, got {tuple(noisy.shape)}, {tuple(clean.shape)}"
+        )
     before = unexplained_fraction(noisy, clean).mean()
     if before <= 1e-12:
         raise ValueError("noisy: explains the clean signal exactly (no noise to remove)")
-    return float(unexplained_fraction(denoised, clean).mean() / before)
+    return float(unexplained_fraction(features, clean).mean() / before)
