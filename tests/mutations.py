@@ -1,6 +1,6 @@
 """Break each core mechanism on purpose and check that a test goes red.
 
-    python tests/mutations.py            # every mutation (a few minutes)
+    python tests/mutations.py            # every mutation (about 150: hours on 2 cores)
     python tests/mutations.py whitening  # the ones whose name contains "whitening"
 
 Each mutation replaces one source snippet in a temporary copy of the repository and runs
