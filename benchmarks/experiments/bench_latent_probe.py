@@ -64,6 +64,8 @@ def features(trainer: Trainer, steps: int) -> dict[str, torch.Tensor]:
                     rows[name].append(td[key].reshape(td.shape[0], -1).float())
     env.close()
     out = {k: torch.cat(v) for k, v in rows.items() if v}
+    if "latent" not in out:
+        raise ValueError(f"{cfg.logger.exp_name}: expected a run with an encoder (zeta's latent)")
     out["latent+noisy"] = torch.cat([out["latent"], out["noisy"]], -1)
     return out
 
