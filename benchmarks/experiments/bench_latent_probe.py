@@ -23,27 +23,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import tempfile
 from pathlib import Path
 
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from benchmarks.experiments.latent_data import load
 from cadiff_torchrl import keys
 from cadiff_torchrl.metrics.information import unexplained_fraction
 from recipes.builders import build_env
-from recipes.config import load_run_config
 from recipes.sac_cadiff import Trainer
 
 PROBE_SEED = 12345  # the held-out env seed (as bench_latent_denoising's episodes)
-
-
-def load(run: Path, untrained: bool) -> Trainer:
-    cfg = load_run_config(run / "config.yaml")
-    cfg.resume = None if untrained else str(run / "checkpoint.pt")
-    cfg.logger.log_dir = tempfile.mkdtemp(prefix="bench_latent_probe_")
-    cfg.logger.exp_name = run.name
-    return Trainer(cfg)
 
 
 @torch.no_grad()

@@ -20,10 +20,12 @@ from recipes.config import load_run_config
 from recipes.sac_cadiff import Trainer
 
 
-def load(run: Path) -> Trainer:
+def load(run: Path, untrained: bool = False) -> Trainer:
+    """The run's agent from its newest checkpoint (``untrained``: freshly built from its
+    config), logging into a temporary folder."""
     cfg = load_run_config(run / "config.yaml")  # in today's schema
-    cfg.resume = str(run / "checkpoint.pt")
-    cfg.logger.log_dir = tempfile.mkdtemp(prefix="bench_latent_denoising_")
+    cfg.resume = None if untrained else str(run / "checkpoint.pt")
+    cfg.logger.log_dir = tempfile.mkdtemp(prefix="bench_run_")
     cfg.logger.exp_name = run.name
     return Trainer(cfg)
 
